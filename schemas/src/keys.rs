@@ -1,0 +1,147 @@
+//! Key expressions. Every key lives under `gats/<namespace>/`, so that many servers
+//! can share one Zenoh network.
+
+/// The first chunk of every gats key.
+pub const ROOT: &str = "gats";
+
+/// Namespace used when none is given.
+pub const DEFAULT_NAMESPACE: &str = "default";
+
+/// Checks that a namespace is one plain key chunk: non-empty, no `/`, no wildcards,
+/// none of the characters Zenoh reserves.
+pub fn validate_namespace(ns: &str) -> Result<(), String> {
+    if ns.is_empty() {
+        return Err("namespace must not be empty".into());
+    }
+    if let Some(c) = ns
+        .chars()
+        .find(|c| matches!(c, '/' | '*' | '$' | '?' | '#' | ' '))
+    {
+        return Err(format!("namespace {ns:?} must not contain {c:?}"));
+    }
+    Ok(())
+}
+
+/// The keys of one namespace.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    prefix: String,
+}
+
+/// What a key under the namespace addresses.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Route {
+    /// `gats/<ns>/info`
+    Info,
+    /// `gats/<ns>/env/create`
+    Create,
+    /// `gats/<ns>/env/batch`
+    Batch,
+    /// `gats/<ns>/env/<id>/reset`
+    Reset(u64),
+    /// `gats/<ns>/env/<id>/step`
+    Step(u64),
+    /// `gats/<ns>/env/<id>/render`
+    Render(u64),
+    /// `gats/<ns>/env/<id>/close`
+    Close(u64),
+}
+
+impl Keys {
+    /// Keys for `namespace` (not validated here; see [`validate_namespace`]).
+    pub fn new(namespace: &str) -> Self {
+        Keys {
+            prefix: format!("{ROOT}/{namespace}"),
+        }
+    }
+    /// `gats/<ns>/**`: what a server declares its queryable on.
+    pub fn all(&self) -> String {
+        format!("{}/**", self.prefix)
+    }
+    /// `gats/<ns>/info`
+    pub fn info(&self) -> String {
+        format!("{}/info", self.prefix)
+    }
+    /// `gats/<ns>/env/create`
+    pub fn create(&self) -> String {
+        format!("{}/env/create", self.prefix)
+    }
+    /// `gats/<ns>/env/batch`
+    pub fn batch(&self) -> String {
+        format!("{}/env/batch", self.prefix)
+    }
+    /// `gats/<ns>/env/<id>/reset`
+    pub fn reset(&self, env_id: u64) -> String {
+        format!("{}/env/{env_id}/reset", self.prefix)
+    }
+    /// `gats/<ns>/env/<id>/step`
+    pub fn step(&self, env_id: u64) -> String {
+        format!("{}/env/{env_id}/step", self.prefix)
+    }
+    /// `gats/<ns>/env/<id>/render`
+    pub fn render(&self, env_id: u64) -> String {
+        format!("{}/env/{env_id}/render", self.prefix)
+    }
+    /// `gats/<ns>/env/<id>/close`
+    pub fn close(&self, env_id: u64) -> String {
+        format!("{}/env/{env_id}/close", self.prefix)
+    }
+
+    /// Parses a concrete key of this namespace into its route; `None` for keys that
+    /// are not part of the protocol.
+    pub fn route(&self, key: &str) -> Option<Route> {
+        let rest = key.strip_prefix(&self.prefix)?.strip_prefix('/')?;
+        let parts: Vec<&str> = rest.split('/').collect();
+        match parts.as_slice() {
+            ["info"] => Some(Route::Info),
+            ["env", "create"] => Some(Route::Create),
+            ["env", "batch"] => Some(Route::Batch),
+            ["env", id, op] => {
+                let id: u64 = id.parse().ok()?;
+                match *op {
+                    "reset" => Some(Route::Reset(id)),
+                    "step" => Some(Route::Step(id)),
+                    "render" => Some(Route::Render(id)),
+                    "close" => Some(Route::Close(id)),
+                    _ => None,
+                }
+            }
+            _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_key_routes_back_to_itself() {
+        let k = Keys::new("lab");
+        assert_eq!(k.route(&k.info()), Some(Route::Info));
+        assert_eq!(k.route(&k.create()), Some(Route::Create));
+        assert_eq!(k.route(&k.batch()), Some(Route::Batch));
+        assert_eq!(k.route(&k.reset(7)), Some(Route::Reset(7)));
+        assert_eq!(k.route(&k.step(u64::MAX)), Some(Route::Step(u64::MAX)));
+        assert_eq!(k.route(&k.render(3)), Some(Route::Render(3)));
+        assert_eq!(k.route(&k.close(0)), Some(Route::Close(0)));
+    }
+
+    #[test]
+    fn foreign_and_malformed_keys_do_not_route() {
+        let k = Keys::new("lab");
+        assert_eq!(k.route("gats/other/info"), None);
+        assert_eq!(k.route("gats/lab/env/x/step"), None);
+        assert_eq!(k.route("gats/lab/env/1/jump"), None);
+        assert_eq!(k.route("gats/labx/info"), None);
+        assert_eq!(k.route("gats/lab/env/-1/step"), None);
+    }
+
+    #[test]
+    fn namespaces_with_reserved_characters_are_refused() {
+        assert!(validate_namespace("lab-1").is_ok());
+        for bad in ["", "a/b", "a*", "$x", "a?b", "a#"] {
+            assert!(validate_namespace(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+}

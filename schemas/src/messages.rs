@@ -1,0 +1,334 @@
+//! Request and reply bodies. Field names are the wire names.
+
+use serde::{Deserialize, Serialize};
+
+/// Which environment a session runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnvKind {
+    /// The real ALE emulator.
+    Real,
+    /// The learned model ("imagined" game); needs a server started with a model.
+    Dream,
+    /// The real env and the dream stepped together.
+    Paired,
+}
+
+impl EnvKind {
+    /// The wire name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EnvKind::Real => "real",
+            EnvKind::Dream => "dream",
+            EnvKind::Paired => "paired",
+        }
+    }
+}
+
+/// Error codes of the typed error body. See PROTOCOL.md for when each is sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCode {
+    /// The payload is not MessagePack, or not the message the key expects
+    /// (missing field, wrong type, unknown field).
+    BadRequest,
+    /// The message is well formed but a value is out of range (an option, a seed).
+    InvalidArgument,
+    /// The action is not in the session's action space.
+    InvalidAction,
+    /// No session with that env id (never created, closed, or expired).
+    UnknownEnv,
+    /// Step before the first reset, or after the episode ended.
+    NeedsReset,
+    /// The payload is larger than the server's limit.
+    PayloadTooLarge,
+    /// The server already holds its maximum number of sessions.
+    TooManySessions,
+    /// The server does not offer this (a kind it cannot serve, an unknown key).
+    Unsupported,
+    /// The server failed; the session may be unusable.
+    Internal,
+}
+
+impl ErrorCode {
+    /// The wire name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ErrorCode::BadRequest => "bad_request",
+            ErrorCode::InvalidArgument => "invalid_argument",
+            ErrorCode::InvalidAction => "invalid_action",
+            ErrorCode::UnknownEnv => "unknown_env",
+            ErrorCode::NeedsReset => "needs_reset",
+            ErrorCode::PayloadTooLarge => "payload_too_large",
+            ErrorCode::TooManySessions => "too_many_sessions",
+            ErrorCode::Unsupported => "unsupported",
+            ErrorCode::Internal => "internal",
+        }
+    }
+}
+
+/// The body of every error reply (sent with Zenoh's `reply_err`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, thiserror::Error)]
+#[error("{code:?}: {message}")]
+pub struct ErrorBody {
+    /// Machine-readable code.
+    pub code: ErrorCode,
+    /// Human-readable explanation, naming the offending field or value.
+    pub message: String,
+}
+
+impl ErrorBody {
+    /// Builds an error body.
+    pub fn new(code: ErrorCode, message: impl Into<String>) -> Self {
+        ErrorBody {
+            code,
+            message: message.into(),
+        }
+    }
+}
+
+/// Reply to `info`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InfoReply {
+    /// Always `"gats-serve"`.
+    pub server: String,
+    /// The server's crate version.
+    pub server_version: String,
+    /// [`crate::PROTOCOL_VERSION`] of the server.
+    pub protocol_version: u32,
+    /// The namespace the server serves.
+    pub namespace: String,
+    /// Kinds that `create` accepts on this server.
+    pub env_kinds: Vec<EnvKind>,
+    /// Sessions open now.
+    pub sessions: u64,
+    /// Most sessions the server holds at once.
+    pub max_sessions: u64,
+    /// Seconds of inactivity after which a session is closed.
+    pub idle_timeout_s: f64,
+    /// Largest request payload accepted, in bytes.
+    pub max_payload_bytes: u64,
+}
+
+/// Options of a real Atari env. Names and defaults are those of ale-py's
+/// `ALE/Pong-v5` plus Gymnasium's `AtariPreprocessing` and `FrameStackObservation`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvOptions {
+    /// Probability that the emulator repeats the previous action on each frame
+    /// (sticky actions, Machado et al. 2018). v5 default 0.25; 0.0 for v4 style.
+    pub repeat_action_probability: f64,
+    /// Emulator frames per agent step; observations max-pool the last two.
+    pub frameskip: u32,
+    /// Up to this many no-op frames after each reset (uniform in 1..=noop_max; 0 = none).
+    pub noop_max: u32,
+    /// Use all 18 Atari actions instead of the game's minimal set.
+    pub full_action_space: bool,
+    /// Truncate the episode after this many agent steps (Gymnasium's TimeLimit).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_episode_steps: Option<u64>,
+    /// Truncate the episode after this many emulator frames (ALE's own limit; v5: 108000).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_num_frames_per_episode: Option<u64>,
+    /// Side of the square grayscale observation.
+    pub screen_size: u32,
+    /// Number of stacked frames in an observation.
+    pub stack_size: u32,
+}
+
+impl Default for EnvOptions {
+    fn default() -> Self {
+        EnvOptions {
+            repeat_action_probability: 0.25,
+            frameskip: 4,
+            noop_max: 30,
+            full_action_space: false,
+            max_episode_steps: None,
+            max_num_frames_per_episode: Some(108_000),
+            screen_size: 84,
+            stack_size: 4,
+        }
+    }
+}
+
+/// `env/create` request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CreateRequest {
+    /// Which environment.
+    pub kind: EnvKind,
+    /// Options; omitted fields take their defaults.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub options: Option<EnvOptions>,
+}
+
+/// A Gymnasium `Box` space.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BoxSpace {
+    /// Lowest value of every element.
+    pub low: f64,
+    /// Highest value of every element.
+    pub high: f64,
+    /// Shape, outermost first.
+    pub shape: Vec<u32>,
+    /// NumPy dtype name, e.g. `"uint8"`.
+    pub dtype: String,
+}
+
+/// A Gymnasium `Discrete(n)` space.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DiscreteSpace {
+    /// Number of actions.
+    pub n: u32,
+}
+
+/// Reply to `env/create`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CreateReply {
+    /// Id of the new session, used in its keys.
+    pub env_id: u64,
+    /// The observation space.
+    pub observation_space: BoxSpace,
+    /// The action space.
+    pub action_space: DiscreteSpace,
+    /// ALE names of the actions, indexed by action.
+    pub action_meanings: Vec<String>,
+    /// The options in force, defaults filled in.
+    pub options: EnvOptions,
+}
+
+/// `env/<id>/reset` request.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResetRequest {
+    /// Reseeds the session's RNG (noop starts, sticky actions). Absent: continue the stream.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+}
+
+/// An observation: raw bytes in C order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    /// Shape, outermost first.
+    pub shape: Vec<u32>,
+    /// NumPy dtype name; `"uint8"`.
+    pub dtype: String,
+    /// The elements, `shape.iter().product()` of them.
+    #[serde(with = "serde_bytes")]
+    pub data: Vec<u8>,
+}
+
+/// The `info` dict of reset and step, with ale-py's key names.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StepInfo {
+    /// Lives left (ALE).
+    pub lives: i64,
+    /// Emulator frames since the episode's reset (ALE).
+    pub episode_frame_number: u64,
+    /// Emulator frames since the emulator was created (ALE).
+    pub frame_number: u64,
+    /// Agent steps since reset.
+    pub elapsed_steps: u64,
+    /// Sum of rewards since reset.
+    pub episode_return: f64,
+}
+
+/// Reply to `env/<id>/reset`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResetReply {
+    /// First observation of the episode.
+    pub obs: Observation,
+    /// Info dict.
+    pub info: StepInfo,
+}
+
+/// `env/<id>/step` request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepRequest {
+    /// Index into the action space.
+    pub action: i64,
+}
+
+/// Reply to `env/<id>/step`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepReply {
+    /// Observation after the step.
+    pub obs: Observation,
+    /// Sum of the emulator rewards over the skipped frames.
+    pub reward: f64,
+    /// The episode ended in a terminal state of the game.
+    pub terminated: bool,
+    /// The episode was cut short by a limit (see `EnvOptions`).
+    pub truncated: bool,
+    /// Info dict.
+    pub info: StepInfo,
+}
+
+/// `env/<id>/render` request (no fields).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderRequest {}
+
+/// Reply to `env/<id>/render`: the full-size RGB screen of the last emulator frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RenderReply {
+    /// `[210, 160, 3]` uint8 for Atari.
+    pub frame: Observation,
+}
+
+/// `env/<id>/close` request (no fields).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CloseRequest {}
+
+/// Reply to `env/<id>/close`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CloseReply {
+    /// The id that was closed.
+    pub env_id: u64,
+}
+
+/// One operation of a batch: a step, or a reset when `reset` is true.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchOp {
+    /// The session.
+    pub env_id: u64,
+    /// The action of a step; ignored for a reset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<i64>,
+    /// Reset instead of step.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reset: bool,
+    /// Seed of a reset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+}
+
+/// `env/batch` request: many sessions stepped or reset in one query, run in parallel.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchRequest {
+    /// The operations; each env id at most once.
+    pub ops: Vec<BatchOp>,
+}
+
+/// Result of one batch operation: exactly one of `ok` and `error` is present.
+/// A reset's `ok` has reward 0 and both flags false.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BatchResult {
+    /// The step (or reset) result.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ok: Option<StepReply>,
+    /// Why this operation failed; the others are unaffected.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<ErrorBody>,
+}
+
+/// Reply to `env/batch`, results in the order of the ops.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BatchReply {
+    /// One result per op.
+    pub results: Vec<BatchResult>,
+}

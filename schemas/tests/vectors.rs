@@ -1,0 +1,221 @@
+//! Golden vectors: one MessagePack file per message under `schemas/vectors/`.
+//! Rust must encode each sample to exactly the file's bytes and decode the file back
+//! to the sample; the Python client's tests check the same files. Regenerate after a
+//! deliberate protocol change with `GATS_WRITE_VECTORS=1 cargo test -p gats-schemas`.
+
+use gats_schemas::*;
+use serde::{de::DeserializeOwned, Serialize};
+use std::{fmt::Debug, path::PathBuf};
+
+fn dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("vectors")
+}
+
+fn check<T: Serialize + DeserializeOwned + PartialEq + Debug>(
+    name: &str,
+    value: T,
+) -> Option<String> {
+    let path = dir().join(format!("{name}.msgpack"));
+    let bytes = encode(&value).expect("encode");
+    if std::env::var_os("GATS_WRITE_VECTORS").is_some() {
+        std::fs::write(&path, &bytes).expect("write vector");
+    }
+    let golden = match std::fs::read(&path) {
+        Ok(g) => g,
+        Err(e) => return Some(format!("{name}: cannot read {}: {e}", path.display())),
+    };
+    if golden != bytes {
+        return Some(format!("{name}: encoding differs from the golden file"));
+    }
+    let back: T = decode(&golden).expect("decode golden");
+    if back != value {
+        return Some(format!("{name}: decoded {back:?}, expected {value:?}"));
+    }
+    None
+}
+
+fn obs(shape: &[u32]) -> Observation {
+    let n: u32 = shape.iter().product();
+    Observation {
+        shape: shape.to_vec(),
+        dtype: "uint8".into(),
+        data: (0..n).map(|i| (i * 37 % 256) as u8).collect(),
+    }
+}
+
+fn info() -> StepInfo {
+    StepInfo {
+        lives: 0,
+        episode_frame_number: 1234,
+        frame_number: 99_999,
+        elapsed_steps: 300,
+        episode_return: -3.0,
+    }
+}
+
+#[test]
+fn golden_vectors_match() {
+    let step = StepReply {
+        obs: obs(&[4, 2, 3]),
+        reward: 1.0,
+        terminated: false,
+        truncated: true,
+        info: info(),
+    };
+    let failures: Vec<String> = [
+        check(
+            "info_reply",
+            InfoReply {
+                server: "gats-serve".into(),
+                server_version: "0.1.0".into(),
+                protocol_version: PROTOCOL_VERSION,
+                namespace: "default".into(),
+                env_kinds: vec![EnvKind::Real],
+                sessions: 2,
+                max_sessions: 64,
+                idle_timeout_s: 300.0,
+                max_payload_bytes: 1 << 20,
+            },
+        ),
+        check(
+            "create_request_default",
+            CreateRequest {
+                kind: EnvKind::Real,
+                options: None,
+            },
+        ),
+        check(
+            "create_request_options",
+            CreateRequest {
+                kind: EnvKind::Real,
+                options: Some(EnvOptions {
+                    repeat_action_probability: 0.0,
+                    noop_max: 0,
+                    max_episode_steps: Some(1000),
+                    ..EnvOptions::default()
+                }),
+            },
+        ),
+        check(
+            "create_reply",
+            CreateReply {
+                env_id: 17,
+                observation_space: BoxSpace {
+                    low: 0.0,
+                    high: 255.0,
+                    shape: vec![4, 84, 84],
+                    dtype: "uint8".into(),
+                },
+                action_space: DiscreteSpace { n: 6 },
+                action_meanings: ["NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"]
+                    .map(String::from)
+                    .to_vec(),
+                options: EnvOptions::default(),
+            },
+        ),
+        check("reset_request_seed", ResetRequest { seed: Some(42) }),
+        check("reset_request_empty", ResetRequest { seed: None }),
+        check(
+            "reset_reply",
+            ResetReply {
+                obs: obs(&[4, 2, 3]),
+                info: info(),
+            },
+        ),
+        check("step_request", StepRequest { action: 3 }),
+        check("step_reply", step.clone()),
+        check(
+            "render_reply",
+            RenderReply {
+                frame: obs(&[2, 2, 3]),
+            },
+        ),
+        check("close_request", CloseRequest {}),
+        check("close_reply", CloseReply { env_id: 17 }),
+        check(
+            "batch_request",
+            BatchRequest {
+                ops: vec![
+                    BatchOp {
+                        env_id: 1,
+                        action: Some(2),
+                        reset: false,
+                        seed: None,
+                    },
+                    BatchOp {
+                        env_id: 2,
+                        action: None,
+                        reset: true,
+                        seed: Some(7),
+                    },
+                ],
+            },
+        ),
+        check(
+            "batch_reply",
+            BatchReply {
+                results: vec![
+                    BatchResult {
+                        ok: Some(step),
+                        error: None,
+                    },
+                    BatchResult {
+                        ok: None,
+                        error: Some(ErrorBody::new(ErrorCode::UnknownEnv, "no env 2")),
+                    },
+                ],
+            },
+        ),
+        check(
+            "error_body",
+            ErrorBody::new(ErrorCode::InvalidAction, "action 9 is not in Discrete(6)"),
+        ),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+#[test]
+fn unknown_request_fields_are_refused() {
+    let with_typo = rmp_serde::to_vec_named(&serde_json_like::Typo {
+        kind: "real",
+        optionz: 1,
+    })
+    .unwrap();
+    let err = decode::<CreateRequest>(&with_typo).unwrap_err().to_string();
+    assert!(err.contains("optionz"), "{err}");
+    let bad_option = rmp_serde::to_vec_named(&serde_json_like::BadOption {
+        frameskip: 4,
+        repeat_action_probabilty: 0.1,
+    })
+    .unwrap();
+    let err = decode::<EnvOptions>(&bad_option).unwrap_err().to_string();
+    assert!(err.contains("repeat_action_probabilty"), "{err}");
+}
+
+#[test]
+fn wrong_types_are_refused_with_the_type_named() {
+    let wrong = rmp_serde::to_vec_named(&serde_json_like::StringAction { action: "left" }).unwrap();
+    let err = decode::<StepRequest>(&wrong).unwrap_err().to_string();
+    assert!(err.contains("StepRequest"), "{err}");
+    assert!(decode::<StepRequest>(b"\xc1garbage").is_err());
+}
+
+mod serde_json_like {
+    #[derive(serde::Serialize)]
+    pub struct Typo {
+        pub kind: &'static str,
+        pub optionz: u8,
+    }
+    #[derive(serde::Serialize)]
+    pub struct BadOption {
+        pub frameskip: u32,
+        pub repeat_action_probabilty: f64,
+    }
+    #[derive(serde::Serialize)]
+    pub struct StringAction {
+        pub action: &'static str,
+    }
+}

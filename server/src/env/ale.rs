@@ -1,0 +1,184 @@
+//! A safe, owned handle on one ALE 0.6 emulator (ale-sys). ALE's own sticky actions
+//! and frame skipping stay off: both are done in Rust (see `atari.rs`) so that they are
+//! seeded by us and captured by cloned states.
+
+use super::rom::Rom;
+use std::ffi::CString;
+use std::sync::Once;
+
+/// Raw screen height of the Atari 2600.
+pub const SCREEN_HEIGHT: usize = 210;
+/// Raw screen width of the Atari 2600.
+pub const SCREEN_WIDTH: usize = 160;
+
+/// ALE's names of the 18 actions, indexed by ALE action id.
+pub const ACTION_NAMES: [&str; 18] = [
+    "NOOP",
+    "FIRE",
+    "UP",
+    "RIGHT",
+    "LEFT",
+    "DOWN",
+    "UPRIGHT",
+    "UPLEFT",
+    "DOWNRIGHT",
+    "DOWNLEFT",
+    "UPFIRE",
+    "RIGHTFIRE",
+    "LEFTFIRE",
+    "DOWNFIRE",
+    "UPRIGHTFIRE",
+    "UPLEFTFIRE",
+    "DOWNRIGHTFIRE",
+    "DOWNLEFTFIRE",
+];
+
+static QUIET: Once = Once::new();
+
+/// One emulator. Not shared between threads at once (`Send`, not `Sync`).
+pub struct Ale {
+    ptr: *mut ale_sys::ALEInterface,
+}
+
+// SAFETY: an ALEInterface is a self-contained C++ object; it is only ever used through
+// `&mut self` (one thread at a time), which is all ALE requires.
+unsafe impl Send for Ale {}
+
+/// A saved emulator state (cloneState), restorable into the emulator that made it.
+pub struct AleState {
+    ptr: *mut ale_sys::ALEState,
+}
+
+// SAFETY: the state is plain data owned by this handle.
+unsafe impl Send for AleState {}
+
+impl Drop for AleState {
+    fn drop(&mut self) {
+        // SAFETY: ptr came from cloneState and is deleted once.
+        unsafe { ale_sys::deleteState(self.ptr) }
+    }
+}
+
+fn cstr(s: &str) -> CString {
+    CString::new(s).expect("ALE keys are static strings without NUL")
+}
+
+impl Ale {
+    /// Starts an emulator on a checked ROM with ALE's RNG seeded by `seed`.
+    pub fn new(rom: &Rom, seed: i32) -> Ale {
+        // SAFETY: setLoggerMode only sets a global; Once makes it race-free.
+        QUIET.call_once(|| unsafe { ale_sys::setLoggerMode(2) });
+        // SAFETY: ALE_new returns a fresh object, freed in Drop.
+        let ptr = unsafe { ale_sys::ALE_new() };
+        let mut ale = Ale { ptr };
+        ale.load(rom, seed);
+        ale
+    }
+
+    /// (Re)loads the ROM with ALE's RNG seeded by `seed`, as ale-py does on a seeded reset.
+    pub fn load(&mut self, rom: &Rom, seed: i32) {
+        let path = cstr(&rom.path().to_string_lossy());
+        // SAFETY: valid object and NUL-terminated strings; the ROM was md5-checked, so
+        // loadROM cannot hit ALE's abort paths.
+        unsafe {
+            ale_sys::setInt(self.ptr, cstr("random_seed").as_ptr(), seed);
+            ale_sys::setFloat(self.ptr, cstr("repeat_action_probability").as_ptr(), 0.0);
+            ale_sys::setInt(self.ptr, cstr("frame_skip").as_ptr(), 1);
+            ale_sys::setInt(self.ptr, cstr("max_num_frames_per_episode").as_ptr(), 0);
+            ale_sys::loadROM(self.ptr, path.as_ptr());
+        }
+    }
+
+    /// Emulates one frame with ALE action id `action`; returns the reward.
+    pub fn act(&mut self, action: i32) -> i32 {
+        // SAFETY: valid object; action ids come from the legal/minimal sets.
+        unsafe { ale_sys::act(self.ptr, action) }
+    }
+
+    /// Resets the game (ALE's own reset sequence).
+    pub fn reset_game(&mut self) {
+        // SAFETY: valid object.
+        unsafe { ale_sys::reset_game(self.ptr) }
+    }
+
+    /// The game reached a terminal state.
+    pub fn game_over(&mut self) -> bool {
+        // SAFETY: valid object.
+        unsafe { ale_sys::game_over(self.ptr) }
+    }
+
+    /// Lives left.
+    pub fn lives(&mut self) -> i32 {
+        // SAFETY: valid object.
+        unsafe { ale_sys::lives(self.ptr) }
+    }
+
+    /// Frames since the emulator started.
+    pub fn frame_number(&mut self) -> u64 {
+        // SAFETY: valid object.
+        unsafe { ale_sys::getFrameNumber(self.ptr) as u64 }
+    }
+
+    /// Frames since the last reset.
+    pub fn episode_frame_number(&mut self) -> u64 {
+        // SAFETY: valid object.
+        unsafe { ale_sys::getEpisodeFrameNumber(self.ptr) as u64 }
+    }
+
+    /// ALE action ids of the game's minimal action set.
+    pub fn minimal_actions(&mut self) -> Vec<i32> {
+        // SAFETY: the buffer is sized by getMinimalActionSize.
+        unsafe {
+            let n = ale_sys::getMinimalActionSize(self.ptr) as usize;
+            let mut v = vec![0i32; n];
+            ale_sys::getMinimalActionSet(self.ptr, v.as_mut_ptr());
+            v
+        }
+    }
+
+    /// ALE action ids of all 18 actions.
+    pub fn legal_actions(&mut self) -> Vec<i32> {
+        // SAFETY: the buffer is sized by getLegalActionSize.
+        unsafe {
+            let n = ale_sys::getLegalActionSize(self.ptr) as usize;
+            let mut v = vec![0i32; n];
+            ale_sys::getLegalActionSet(self.ptr, v.as_mut_ptr());
+            v
+        }
+    }
+
+    /// Writes the grayscale screen (210×160) into `out`.
+    pub fn screen_grayscale(&mut self, out: &mut [u8]) {
+        assert_eq!(out.len(), SCREEN_HEIGHT * SCREEN_WIDTH);
+        // SAFETY: out holds exactly one screen.
+        unsafe { ale_sys::getScreenGrayscale(self.ptr, out.as_mut_ptr()) }
+    }
+
+    /// Writes the RGB screen (210×160×3) into `out`.
+    pub fn screen_rgb(&mut self, out: &mut [u8]) {
+        assert_eq!(out.len(), SCREEN_HEIGHT * SCREEN_WIDTH * 3);
+        // SAFETY: out holds exactly one RGB screen.
+        unsafe { ale_sys::getScreenRGB(self.ptr, out.as_mut_ptr()) }
+    }
+
+    /// Saves the emulator state (≈ 3 µs). The screen is not part of it.
+    pub fn clone_state(&mut self) -> AleState {
+        // SAFETY: valid object; the state is owned by the returned handle.
+        AleState {
+            ptr: unsafe { ale_sys::cloneState(self.ptr) },
+        }
+    }
+
+    /// Restores a state made by [`Ale::clone_state`]. The screen stays stale until the next act.
+    pub fn restore_state(&mut self, state: &AleState) {
+        // SAFETY: both pointers are valid; ALE copies from the state.
+        unsafe { ale_sys::restoreState(self.ptr, state.ptr) }
+    }
+}
+
+impl Drop for Ale {
+    fn drop(&mut self) {
+        // SAFETY: ptr came from ALE_new and is freed once.
+        unsafe { ale_sys::ALE_del(self.ptr) }
+    }
+}

@@ -1,0 +1,164 @@
+//! Area-interpolated downscaling, bit-identical to OpenCV's `cv2.resize(...,
+//! interpolation=cv2.INTER_AREA)` for uint8 single-channel images at non-integer
+//! scales, which is what Gymnasium's `AtariPreprocessing` calls (210×160 → 84×84).
+//! Same weight tables, same f32 accumulation order, same round-half-to-even.
+
+/// One weight: destination index `di` takes `alpha` of source index `si`.
+#[derive(Debug, Clone, Copy)]
+struct Tap {
+    di: usize,
+    si: usize,
+    alpha: f32,
+}
+
+/// OpenCV's `computeResizeAreaTab` for one axis.
+fn area_taps(ssize: usize, dsize: usize) -> Vec<Tap> {
+    let scale = ssize as f64 / dsize as f64;
+    let mut taps = Vec::with_capacity(ssize * 2);
+    for dx in 0..dsize {
+        let fsx1 = dx as f64 * scale;
+        let fsx2 = fsx1 + scale;
+        let cell_width = scale.min(ssize as f64 - fsx1);
+        let mut sx1 = fsx1.ceil() as usize;
+        let sx2 = (fsx2.floor() as usize).min(ssize - 1);
+        sx1 = sx1.min(sx2);
+        if sx1 as f64 - fsx1 > 1e-3 {
+            taps.push(Tap {
+                di: dx,
+                si: sx1 - 1,
+                alpha: ((sx1 as f64 - fsx1) / cell_width) as f32,
+            });
+        }
+        for sx in sx1..sx2 {
+            taps.push(Tap {
+                di: dx,
+                si: sx,
+                alpha: (1.0 / cell_width) as f32,
+            });
+        }
+        if fsx2 - sx2 as f64 > 1e-3 {
+            let w = (fsx2 - sx2 as f64).min(1.0).min(cell_width);
+            taps.push(Tap {
+                di: dx,
+                si: sx2,
+                alpha: (w / cell_width) as f32,
+            });
+        }
+    }
+    taps
+}
+
+/// A precomputed area resize from `src_h×src_w` to `dst_h×dst_w`.
+#[derive(Debug, Clone)]
+pub struct AreaResize {
+    src_w: usize,
+    dst_h: usize,
+    dst_w: usize,
+    xtaps: Vec<Tap>,
+    ytaps: Vec<Tap>,
+}
+
+impl AreaResize {
+    /// Builds the tables. Downscaling only (as the Atari pipeline needs).
+    pub fn new(src_h: usize, src_w: usize, dst_h: usize, dst_w: usize) -> Self {
+        assert!(
+            dst_h > 0 && dst_w > 0 && dst_h <= src_h && dst_w <= src_w,
+            "area resize downscales only"
+        );
+        AreaResize {
+            src_w,
+            dst_h,
+            dst_w,
+            xtaps: area_taps(src_w, dst_w),
+            ytaps: area_taps(src_h, dst_h),
+        }
+    }
+
+    /// Resizes `src` (row-major `src_h×src_w`) into `dst` (`dst_h×dst_w`).
+    pub fn apply(&self, src: &[u8], dst: &mut [u8]) {
+        debug_assert_eq!(dst.len(), self.dst_h * self.dst_w);
+        let w = self.dst_w;
+        let mut buf = vec![0f32; w];
+        let mut sum = vec![0f32; w];
+        let mut prev_dy = self.ytaps[0].di;
+        for tap in &self.ytaps {
+            let row = &src[tap.si * self.src_w..(tap.si + 1) * self.src_w];
+            buf.fill(0.0);
+            for x in &self.xtaps {
+                buf[x.di] += row[x.si] as f32 * x.alpha;
+            }
+            if tap.di != prev_dy {
+                let out = &mut dst[prev_dy * w..(prev_dy + 1) * w];
+                for i in 0..w {
+                    out[i] = saturate_u8(sum[i]);
+                    sum[i] = tap.alpha * buf[i];
+                }
+                prev_dy = tap.di;
+            } else {
+                for i in 0..w {
+                    sum[i] += tap.alpha * buf[i];
+                }
+            }
+        }
+        let out = &mut dst[prev_dy * w..(prev_dy + 1) * w];
+        for i in 0..w {
+            out[i] = saturate_u8(sum[i]);
+        }
+    }
+}
+
+/// OpenCV's `saturate_cast<uchar>(float)`: round half to even, then clamp.
+fn saturate_u8(v: f32) -> u8 {
+    v.round_ties_even().clamp(0.0, 255.0) as u8
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constant_image_stays_constant() {
+        let r = AreaResize::new(210, 160, 84, 84);
+        for v in [0u8, 1, 87, 255] {
+            let src = vec![v; 210 * 160];
+            let mut dst = vec![0; 84 * 84];
+            r.apply(&src, &mut dst);
+            assert!(dst.iter().all(|&d| d == v), "constant {v} changed");
+        }
+    }
+
+    #[test]
+    fn output_pixel_is_the_area_mean_of_its_cell() {
+        // 160 columns → 84 is s = 1.905 source columns per output column. A bright
+        // band over source columns [0, 20) fills output columns 0..=9 entirely,
+        // half of column 10 (it spans [19.05, 20.95)), and nothing beyond.
+        let mut src = vec![0u8; 210 * 160];
+        for y in 0..210 {
+            for x in 0..20 {
+                src[y * 160 + x] = 255;
+            }
+        }
+        let r = AreaResize::new(210, 160, 84, 84);
+        let mut dst = vec![0; 84 * 84];
+        r.apply(&src, &mut dst);
+        for y in 0..84 {
+            assert_eq!(dst[y * 84], 255);
+            assert_eq!(dst[y * 84 + 40], 0);
+            let s = 160.0f64 / 84.0;
+            let expect = 255.0 * (20.0 - 10.0 * s) / s;
+            assert!(
+                (dst[y * 84 + 10] as f64 - expect).abs() <= 1.0,
+                "{} vs {expect}",
+                dst[y * 84 + 10]
+            );
+        }
+    }
+
+    #[test]
+    fn rounding_is_half_to_even_like_opencv() {
+        assert_eq!(saturate_u8(2.5), 2);
+        assert_eq!(saturate_u8(3.5), 4);
+        assert_eq!(saturate_u8(-3.0), 0);
+        assert_eq!(saturate_u8(300.0), 255);
+    }
+}

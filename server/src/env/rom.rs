@@ -1,0 +1,139 @@
+//! Finding and checking the Pong ROM. No ROM is shipped: `scripts/setup` copies it
+//! from the `ale-py` wheel on PyPI. Everything is checked here, before ALE sees the
+//! file, because ALE aborts the process on a bad ROM.
+
+use std::path::{Path, PathBuf};
+
+/// md5 of the Pong ROM that ale-py ships (`ale_py/roms/pong.bin`).
+pub const PONG_MD5: &str = "60e0ea3cbe0913d39803477945e9e5ec";
+
+/// Environment variable that overrides the ROM location.
+pub const ROM_ENV: &str = "GATS_ROM";
+
+/// Where the ROM is looked for when neither a path nor `GATS_ROM` is given, relative
+/// to the current directory and then to the workspace this binary was built in.
+pub const DEFAULT_ROM: &str = "roms/pong.bin";
+
+const FIX: &str = "run `scripts/setup` (it copies the ROM from the ale-py wheel), \
+     or pass --rom / set GATS_ROM to a copy of ale_py/roms/pong.bin";
+
+/// Why the ROM cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum RomError {
+    /// No file at any searched place.
+    #[error("Pong ROM not found (looked in {searched}); {FIX}")]
+    NotFound {
+        /// The places looked in.
+        searched: String,
+    },
+    /// The file exists but is not the expected ROM.
+    #[error("{path} is not the Pong ROM (md5 {found}, expected {PONG_MD5}); {FIX}")]
+    WrongMd5 {
+        /// The file.
+        path: PathBuf,
+        /// Its md5.
+        found: String,
+    },
+    /// The file could not be read.
+    #[error("cannot read ROM {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+}
+
+/// A checked Pong ROM on disk, in a file named `pong.bin` as ALE requires (ALE picks
+/// the game's settings by file name).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Rom {
+    path: PathBuf,
+}
+
+impl Rom {
+    /// Finds the ROM: `explicit`, else `$GATS_ROM`, else [`DEFAULT_ROM`] under the
+    /// current directory or the workspace root; checks its md5.
+    pub fn locate(explicit: Option<&Path>) -> Result<Rom, RomError> {
+        let candidates: Vec<PathBuf> = match explicit {
+            Some(p) => vec![p.to_path_buf()],
+            None => match std::env::var_os(ROM_ENV) {
+                Some(p) => vec![PathBuf::from(p)],
+                None => vec![
+                    PathBuf::from(DEFAULT_ROM),
+                    Path::new(env!("CARGO_MANIFEST_DIR"))
+                        .join("..")
+                        .join(DEFAULT_ROM),
+                ],
+            },
+        };
+        let found = candidates
+            .iter()
+            .find(|p| p.is_file())
+            .ok_or_else(|| RomError::NotFound {
+                searched: candidates
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            })?;
+        Rom::check(found)
+    }
+
+    /// Checks that `path` holds the Pong ROM. A correct ROM under another file name is
+    /// copied to a `pong.bin` in the temp directory, since ALE goes by the name.
+    pub fn check(path: &Path) -> Result<Rom, RomError> {
+        let io = |source| RomError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let bytes = std::fs::read(path).map_err(io)?;
+        let found = format!("{:x}", md5::compute(&bytes));
+        if found != PONG_MD5 {
+            return Err(RomError::WrongMd5 {
+                path: path.to_path_buf(),
+                found,
+            });
+        }
+        if path.file_name().and_then(|n| n.to_str()) == Some("pong.bin") {
+            return Ok(Rom {
+                path: path.to_path_buf(),
+            });
+        }
+        let dir = std::env::temp_dir().join(format!("gats-rom-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(io)?;
+        let renamed = dir.join("pong.bin");
+        std::fs::write(&renamed, &bytes).map_err(io)?;
+        Ok(Rom { path: renamed })
+    }
+
+    /// The file ALE loads.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn missing_rom_names_the_fix() {
+        let err = Rom::locate(Some(Path::new("/nonexistent/pong.bin")))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("scripts/setup"), "{err}");
+        assert!(err.contains("/nonexistent/pong.bin"), "{err}");
+    }
+
+    #[test]
+    fn wrong_rom_is_refused_before_ale_sees_it() {
+        let dir = std::env::temp_dir().join(format!("gats-rom-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let fake = dir.join("pong.bin");
+        std::fs::write(&fake, b"not a rom").unwrap();
+        let err = Rom::locate(Some(&fake)).unwrap_err();
+        assert!(matches!(err, RomError::WrongMd5 { .. }), "{err}");
+        assert!(err.to_string().contains(PONG_MD5));
+    }
+}

@@ -1,0 +1,7 @@
+//! gats-server: the environments gats serves and the Zenoh service that serves them.
+//!
+//! - [`env`]: the real ALE Pong env with Gymnasium's Atari semantics.
+//! - [`serve`]: sessions, request handling and the Zenoh queryable.
+
+pub mod env;
+pub mod serve;

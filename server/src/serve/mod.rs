@@ -1,0 +1,8 @@
+//! The service: sessions, transport-free request handling, and the Zenoh queryable.
+
+pub mod handler;
+pub mod sessions;
+pub mod zenoh;
+
+pub use handler::{Limits, Service};
+pub use zenoh::{serve, shutdown_signal, zenoh_config, ZenohOptions, DEFAULT_ENDPOINT};

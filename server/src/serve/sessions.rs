@@ -1,0 +1,112 @@
+//! The table of open env sessions: ids, the session limit, idle expiry.
+
+use crate::env::AtariEnv;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+/// One open session. Its env is behind its own lock, so different sessions step in
+/// parallel while requests to one session run one at a time, in arrival order.
+pub struct Session {
+    env: Mutex<AtariEnv>,
+    last_used: Mutex<Instant>,
+}
+
+impl Session {
+    /// Locks the env for one request and marks the session as used.
+    pub fn lock(&self) -> MutexGuard<'_, AtariEnv> {
+        *self.last_used.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
+        // A panic while stepping would poison the lock; the env is still consistent
+        // enough to reset, so keep serving it rather than failing every later call.
+        self.env.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn idle_for(&self, now: Instant) -> Duration {
+        now.saturating_duration_since(*self.last_used.lock().unwrap_or_else(|p| p.into_inner()))
+    }
+}
+
+/// Sessions by env id.
+pub struct Sessions {
+    map: Mutex<HashMap<u64, Arc<Session>>>,
+    next_id: Mutex<u64>,
+    max: usize,
+}
+
+/// The table is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Full(pub usize);
+
+impl Sessions {
+    /// An empty table holding at most `max` sessions.
+    pub fn new(max: usize) -> Self {
+        Sessions {
+            map: Mutex::new(HashMap::new()),
+            next_id: Mutex::new(1),
+            max,
+        }
+    }
+
+    /// Most sessions held at once.
+    pub fn max(&self) -> usize {
+        self.max
+    }
+
+    /// Sessions open now.
+    pub fn len(&self) -> usize {
+        self.map().len()
+    }
+
+    /// No session is open.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn map(&self) -> MutexGuard<'_, HashMap<u64, Arc<Session>>> {
+        self.map.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Adds a session; ids are never reused within one server run.
+    pub fn insert(&self, env: AtariEnv) -> Result<u64, Full> {
+        let mut map = self.map();
+        if map.len() >= self.max {
+            return Err(Full(self.max));
+        }
+        let mut next = self.next_id.lock().unwrap_or_else(|p| p.into_inner());
+        let id = *next;
+        *next += 1;
+        map.insert(
+            id,
+            Arc::new(Session {
+                env: Mutex::new(env),
+                last_used: Mutex::new(Instant::now()),
+            }),
+        );
+        Ok(id)
+    }
+
+    /// The session with that id.
+    pub fn get(&self, id: u64) -> Option<Arc<Session>> {
+        self.map().get(&id).cloned()
+    }
+
+    /// Removes a session; false when there was none.
+    pub fn remove(&self, id: u64) -> bool {
+        self.map().remove(&id).is_some()
+    }
+
+    /// Closes every session idle for longer than `timeout`; returns their ids.
+    pub fn expire_idle(&self, timeout: Duration) -> Vec<u64> {
+        let now = Instant::now();
+        let mut map = self.map();
+        let stale: Vec<u64> = map
+            .iter()
+            .filter(|(_, s)| s.idle_for(now) > timeout)
+            .map(|(&id, _)| id)
+            .collect();
+        for id in &stale {
+            map.remove(id);
+        }
+        stale
+    }
+}

@@ -1,0 +1,164 @@
+//! The Zenoh side: open a peer, declare one queryable over the namespace, answer every
+//! query on the blocking pool, expire idle sessions, stop cleanly on SIGINT/SIGTERM.
+
+use super::handler::Service;
+use std::sync::Arc;
+use std::time::Duration;
+use zenoh::Wait;
+
+/// How the Zenoh peer is set up.
+#[derive(Debug, Clone)]
+pub struct ZenohOptions {
+    /// A JSON5 Zenoh config file to start from.
+    pub config_file: Option<std::path::PathBuf>,
+    /// Endpoints to listen on; `None` keeps the file's, or `tcp/127.0.0.1:7447`.
+    pub listen: Option<Vec<String>>,
+    /// Endpoints to connect to (routers or other peers).
+    pub connect: Vec<String>,
+}
+
+/// The endpoint the server listens on by default, and clients connect to by default.
+pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// Builds the Zenoh config: the file (if any), then our flags; multicast scouting off
+/// unless the file turns it on.
+pub fn zenoh_config(opts: &ZenohOptions) -> anyhow::Result<zenoh::Config> {
+    let mut config = match &opts.config_file {
+        Some(p) => zenoh::Config::from_file(p)
+            .map_err(|e| anyhow::anyhow!("zenoh config {}: {e}", p.display()))?,
+        None => {
+            let mut c = zenoh::Config::default();
+            c.insert_json5("scouting/multicast/enabled", "false")
+                .map_err(anyhow::Error::msg)?;
+            c
+        }
+    };
+    config
+        .insert_json5("mode", "\"peer\"")
+        .map_err(anyhow::Error::msg)?;
+    let listen = match (&opts.listen, &opts.config_file) {
+        (Some(l), _) => Some(l.clone()),
+        (None, None) => Some(vec![DEFAULT_ENDPOINT.to_string()]),
+        (None, Some(_)) => None,
+    };
+    if let Some(l) = listen {
+        config
+            .insert_json5("listen/endpoints", &serde_json::to_string(&l)?)
+            .map_err(anyhow::Error::msg)?;
+    }
+    if !opts.connect.is_empty() {
+        config
+            .insert_json5("connect/endpoints", &serde_json::to_string(&opts.connect)?)
+            .map_err(anyhow::Error::msg)?;
+    }
+    Ok(config)
+}
+
+/// Serves until `shutdown` resolves.
+pub async fn serve(
+    service: Arc<Service>,
+    config: zenoh::Config,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> anyhow::Result<()> {
+    let session = zenoh::open(config)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot open zenoh session: {e}"))?;
+    let key = service.keys().all();
+    let queryable = session
+        .declare_queryable(&key)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot declare {key}: {e}"))?;
+    let zid = session.info().zid().await;
+    // Tests and scripts wait for this line on stdout.
+    println!("gats-serve ready: key {key}, zenoh id {zid}");
+
+    let idle = service.limits().idle_timeout;
+    let sweeper = {
+        let service = service.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(
+                (idle / 4).clamp(Duration::from_millis(50), Duration::from_secs(5)),
+            );
+            loop {
+                tick.tick().await;
+                for id in service.sessions().expire_idle(idle) {
+                    tracing::info!(env_id = id, "closed idle session");
+                }
+            }
+        })
+    };
+
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            query = queryable.recv_async() => {
+                let Ok(query) = query else { break };
+                let service = service.clone();
+                tokio::spawn(async move { answer(service, query).await });
+            }
+        }
+    }
+    tracing::info!("shutting down");
+    sweeper.abort();
+    queryable.undeclare().await.map_err(anyhow::Error::msg)?;
+    session.close().await.map_err(anyhow::Error::msg)?;
+    Ok(())
+}
+
+async fn answer(service: Arc<Service>, query: zenoh::query::Query) {
+    let key = query.key_expr().as_str().to_string();
+    let payload = query
+        .payload()
+        .map(|p| p.to_bytes().into_owned())
+        .unwrap_or_default();
+    let k = key.clone();
+    let result = tokio::task::spawn_blocking(move || service.handle(&k, &payload)).await;
+    let result = result.unwrap_or_else(|e| {
+        Err(gats_schemas::ErrorBody::new(
+            gats_schemas::ErrorCode::Internal,
+            format!("handler failed: {e}"),
+        ))
+    });
+    let sent = match result {
+        Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
+        Err(body) => {
+            tracing::debug!(%key, code = body.code.as_str(), message = %body.message, "error reply");
+            match gats_schemas::encode(&body) {
+                Ok(bytes) => query.reply_err(bytes).wait(),
+                Err(e) => {
+                    tracing::error!("cannot encode error body: {e}");
+                    return;
+                }
+            }
+        }
+    };
+    if let Err(e) = sent {
+        tracing::warn!(%key, "reply not sent: {e}");
+    }
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(t) => t,
+                Err(e) => {
+                    tracing::warn!("no SIGTERM handler: {e}");
+                    let _ = ctrl_c.await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = ctrl_c => {},
+            _ = term.recv() => {},
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = ctrl_c.await;
+    }
+}
