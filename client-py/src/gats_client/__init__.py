@@ -1,0 +1,58 @@
+"""gats_client: Gymnasium environments served by a gats server over Zenoh.
+
+``import gats_client`` registers ``gats/RealPong-v0`` (single env, and a vector entry point
+for ``gymnasium.make_vec``). Without the import, ``gymnasium.make("gats_client:gats/RealPong-v0")``
+imports it for you.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from .connection import Connection
+from .env import RealPongEnv
+from .errors import (
+    BadRequest,
+    GatsError,
+    InvalidAction,
+    InvalidArgument,
+    NeedsReset,
+    PayloadTooLarge,
+    ProtocolVersionMismatch,
+    RequestTimeout,
+    ServerError,
+    ServerUnreachable,
+    TooManySessions,
+    UnknownSession,
+    Unsupported,
+)
+from .protocol import DEFAULT_ENDPOINT, PROTOCOL_VERSION
+from .vector import RealPongVectorEnv
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "PROTOCOL_VERSION",
+    "BadRequest",
+    "Connection",
+    "GatsError",
+    "InvalidAction",
+    "InvalidArgument",
+    "NeedsReset",
+    "PayloadTooLarge",
+    "ProtocolVersionMismatch",
+    "RealPongEnv",
+    "RealPongVectorEnv",
+    "RequestTimeout",
+    "ServerError",
+    "ServerUnreachable",
+    "TooManySessions",
+    "UnknownSession",
+    "Unsupported",
+]
+
+if "gats/RealPong-v0" not in gym.registry:
+    gym.register(
+        id="gats/RealPong-v0",
+        entry_point="gats_client.env:RealPongEnv",
+        vector_entry_point="gats_client.vector:RealPongVectorEnv",
+    )

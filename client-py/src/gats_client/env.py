@@ -1,0 +1,107 @@
+"""``gats/RealPong-v0``: the real ALE Pong env, run by a gats server, as a gymnasium.Env."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+
+from . import protocol
+from .connection import DEFAULT_TIMEOUT, Connection
+from .errors import GatsError, InvalidAction
+
+log = logging.getLogger(__name__)
+
+Obs = npt.NDArray[np.uint8]
+
+
+def spaces_of(created: dict[str, Any]) -> tuple[gym.spaces.Box, gym.spaces.Discrete]:
+    """Gymnasium spaces from a create reply."""
+    o = created["observation_space"]
+    obs_space = gym.spaces.Box(
+        low=int(o["low"]), high=int(o["high"]), shape=tuple(o["shape"]), dtype=np.dtype(o["dtype"])
+    )
+    return obs_space, gym.spaces.Discrete(int(created["action_space"]["n"]))
+
+
+class RealPongEnv(gym.Env[Obs, np.int64]):
+    """Real Atari Pong, emulated by the server with ``ALE/Pong-v5`` +
+    ``AtariPreprocessing`` + ``FrameStackObservation`` semantics.
+
+    Keywords: ``endpoint`` (else ``$GATS_ENDPOINT``, else ``tcp/127.0.0.1:7447``),
+    ``namespace``, ``timeout`` (seconds), ``zenoh_config`` (a JSON5 file), ``render_mode``
+    (``"rgb_array"`` or None), and the env options of ``protocol.ENV_OPTION_DEFAULTS``
+    (``repeat_action_probability``, ``frameskip``, ``noop_max``, ``full_action_space``,
+    ``max_episode_steps``, ``max_num_frames_per_episode``, ``screen_size``, ``stack_size``).
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 15}  # noqa: RUF012
+    kind = "real"
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        *,
+        endpoint: str | None = None,
+        namespace: str = protocol.DEFAULT_NAMESPACE,
+        timeout: float = DEFAULT_TIMEOUT,
+        zenoh_config: str | None = None,
+        **options: Any,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
+        self.render_mode = render_mode
+        self.conn = Connection(endpoint, namespace, timeout, zenoh_config)
+        created = self.conn.request(
+            self.conn.keys.create(), protocol.create_request(self.kind, protocol.env_options(**options))
+        )
+        self.env_id: int = int(created["env_id"])
+        self.options: dict[str, Any] = created["options"]
+        self.action_meanings: list[str] = list(created["action_meanings"])
+        self.observation_space, self.action_space = spaces_of(created)
+        self.metadata = {**self.metadata, "render_fps": max(1, 60 // int(self.options["frameskip"]))}
+        self._closed = False
+
+    def get_action_meanings(self) -> list[str]:
+        """ALE names of the actions, as ale-py's ``AtariEnv.get_action_meanings``."""
+        return list(self.action_meanings)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Obs, dict[str, Any]]:
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"reset options are not supported by gats real envs: {options}")
+        r = self.conn.request(self.conn.keys.env(self.env_id, "reset"), protocol.reset_request(seed))
+        return protocol.to_array(r["obs"]), dict(r["info"])
+
+    def step(self, action: Any) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
+        a = np.asarray(action)
+        if a.shape != () or not np.issubdtype(a.dtype, np.integer):
+            raise InvalidAction(f"action must be an integer scalar, got {action!r}", "invalid_action")
+        r = self.conn.request(self.conn.keys.env(self.env_id, "step"), protocol.step_request(int(a)))
+        return (
+            protocol.to_array(r["obs"]),
+            float(r["reward"]),
+            bool(r["terminated"]),
+            bool(r["truncated"]),
+            dict(r["info"]),
+        )
+
+    def render(self) -> Obs | None:  # type: ignore[override]
+        if self.render_mode != "rgb_array":
+            return None
+        r = self.conn.request(self.conn.keys.env(self.env_id, "render"), {})
+        return protocol.to_array(r["frame"])
+
+    def close(self) -> None:
+        if getattr(self, "_closed", True):
+            return
+        self._closed = True
+        try:
+            self.conn.request(self.conn.keys.env(self.env_id, "close"), {})
+        except GatsError as e:  # closing must not raise: the session may have expired
+            log.debug("close of env %s: %s", self.env_id, e)

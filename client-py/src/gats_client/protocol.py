@@ -1,0 +1,117 @@
+"""The wire protocol from the client's side: keys and request bodies.
+
+Mirrors the Rust crate ``gats-schemas`` (see ``schemas/PROTOCOL.md``). Request dicts are
+built with the same field order and omissions as Rust, so that they encode to the same
+bytes as the golden vectors in ``schemas/vectors/``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+import numpy.typing as npt
+
+PROTOCOL_VERSION = 1
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_NAMESPACE = "default"
+
+#: Options of a real env, with the server's defaults (ale-py ``ALE/Pong-v5`` names).
+ENV_OPTION_DEFAULTS: dict[str, Any] = {
+    "repeat_action_probability": 0.25,
+    "frameskip": 4,
+    "noop_max": 30,
+    "full_action_space": False,
+    "max_episode_steps": None,
+    "max_num_frames_per_episode": 108_000,
+    "screen_size": 84,
+    "stack_size": 4,
+}
+
+
+class Keys:
+    """Key expressions of one namespace."""
+
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE) -> None:
+        self.prefix = f"gats/{namespace}"
+
+    def info(self) -> str:
+        return f"{self.prefix}/info"
+
+    def create(self) -> str:
+        return f"{self.prefix}/env/create"
+
+    def batch(self) -> str:
+        return f"{self.prefix}/env/batch"
+
+    def env(self, env_id: int, op: str) -> str:
+        return f"{self.prefix}/env/{env_id}/{op}"
+
+
+def encode(body: dict[str, Any]) -> bytes:
+    """MessagePack with bytes as ``bin`` (as Rust's ``serde_bytes``)."""
+    out = msgpack.packb(body, use_bin_type=True)
+    assert isinstance(out, bytes)
+    return out
+
+
+def decode(payload: bytes) -> Any:
+    """Decodes a reply body."""
+    return msgpack.unpackb(payload, raw=False)
+
+
+def env_options(**kwargs: Any) -> dict[str, Any]:
+    """The options dict of a create request: the given options over the defaults, in
+    the schema's field order, unset optional limits omitted. Unknown names raise."""
+    unknown = set(kwargs) - set(ENV_OPTION_DEFAULTS)
+    if unknown:
+        raise TypeError(f"unknown env option(s): {sorted(unknown)}; known: {list(ENV_OPTION_DEFAULTS)}")
+    merged = {**ENV_OPTION_DEFAULTS, **kwargs}
+    out: dict[str, Any] = {}
+    for name, default in ENV_OPTION_DEFAULTS.items():
+        value = merged[name]
+        if value is None:
+            continue
+        if isinstance(default, bool):
+            value = bool(value)
+        elif isinstance(default, float):
+            value = float(value)
+        elif isinstance(default, int) or default is None:
+            value = int(value)
+        out[name] = value
+    return out
+
+
+def create_request(kind: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
+    body: dict[str, Any] = {"kind": kind}
+    if options is not None:
+        body["options"] = options
+    return body
+
+
+def reset_request(seed: int | None = None) -> dict[str, Any]:
+    return {} if seed is None else {"seed": int(seed)}
+
+
+def step_request(action: int) -> dict[str, Any]:
+    return {"action": int(action)}
+
+
+def batch_op(env_id: int, action: int | None = None, reset: bool = False, seed: int | None = None) -> dict[str, Any]:
+    op: dict[str, Any] = {"env_id": int(env_id)}
+    if action is not None:
+        op["action"] = int(action)
+    if reset:
+        op["reset"] = True
+    if seed is not None:
+        op["seed"] = int(seed)
+    return op
+
+
+def to_array(obs: dict[str, Any]) -> npt.NDArray[np.uint8]:
+    """An ``Observation`` body as a writable numpy array."""
+    if obs.get("dtype") != "uint8":
+        raise ValueError(f"unsupported dtype {obs.get('dtype')!r}")
+    shape = tuple(int(s) for s in obs["shape"])
+    return np.frombuffer(obs["data"], dtype=np.uint8).reshape(shape).copy()

@@ -1,0 +1,130 @@
+"""A ``gymnasium.vector.VectorEnv`` over many server sessions, stepped in one batched
+query per step (the server runs the envs in parallel).
+
+Autoreset mode is ``NEXT_STEP`` (Gymnasium's default): after a sub-env terminates or
+truncates, the *next* ``step`` resets it instead of stepping it, returning the reset
+observation with reward 0 and both flags False; the action given for it is ignored.
+Seeds: ``reset(seed=s)`` seeds sub-env ``i`` with ``s + i``; a list gives one seed each.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+from gymnasium.vector import AutoresetMode
+
+from . import protocol
+from .connection import DEFAULT_TIMEOUT, Connection
+from .env import spaces_of
+from .errors import GatsError, from_body
+
+ArrayU8 = npt.NDArray[np.uint8]
+
+
+class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], ArrayU8]):
+    """``num_envs`` real Pong sessions; keywords as :class:`gats_client.RealPongEnv`."""
+
+    metadata: dict[str, Any] = {  # noqa: RUF012
+        "render_modes": [],
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
+    kind = "real"
+
+    def __init__(
+        self,
+        num_envs: int = 8,
+        *,
+        endpoint: str | None = None,
+        namespace: str = protocol.DEFAULT_NAMESPACE,
+        timeout: float = DEFAULT_TIMEOUT,
+        zenoh_config: str | None = None,
+        render_mode: str | None = None,
+        **options: Any,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError("num_envs must be at least 1")
+        if render_mode is not None:
+            raise ValueError("the vector env does not render; use gats/RealPong-v0 for frames")
+        self.num_envs = num_envs
+        self.render_mode = None
+        self.conn = Connection(endpoint, namespace, timeout, zenoh_config)
+        opts = protocol.env_options(**options)
+        self.env_ids: list[int] = []
+        created: dict[str, Any] = {}
+        try:
+            for _ in range(num_envs):
+                created = self.conn.request(self.conn.keys.create(), protocol.create_request(self.kind, opts))
+                self.env_ids.append(int(created["env_id"]))
+        except GatsError:
+            self.close()
+            raise
+        self.single_observation_space, self.single_action_space = spaces_of(created)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._needs_reset = np.zeros(num_envs, dtype=bool)
+        self._closed = False
+
+    def _run(self, ops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        reply = self.conn.request(self.conn.keys.batch(), {"ops": ops})
+        out = []
+        for r in reply["results"]:
+            if r.get("error") is not None:
+                raise from_body(r["error"])
+            out.append(r["ok"])
+        return out
+
+    def _collect(self, results: list[dict[str, Any]]) -> tuple[ArrayU8, dict[str, Any]]:
+        obs = np.stack([protocol.to_array(r["obs"]) for r in results])
+        infos: dict[str, Any] = {}
+        for key in results[0]["info"]:
+            infos[key] = np.array([r["info"][key] for r in results])
+            infos[f"_{key}"] = np.ones(self.num_envs, dtype=bool)
+        return obs, infos
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[ArrayU8, dict[str, Any]]:
+        if options:
+            raise ValueError(f"reset options are not supported: {options}")
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, int):
+            seeds = [seed + i for i in range(self.num_envs)]
+        else:
+            if len(seed) != self.num_envs:
+                raise ValueError(f"{len(seed)} seeds for {self.num_envs} envs")
+            seeds = list(seed)
+        results = self._run(
+            [protocol.batch_op(e, reset=True, seed=s) for e, s in zip(self.env_ids, seeds, strict=True)]
+        )
+        self._needs_reset[:] = False
+        return self._collect(results)
+
+    def step(
+        self, actions: Any
+    ) -> tuple[ArrayU8, npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.bool_], dict[str, Any]]:
+        acts = np.asarray(actions)
+        if acts.shape != (self.num_envs,) or not np.issubdtype(acts.dtype, np.integer):
+            raise ValueError(f"actions must be {self.num_envs} integers, got shape {acts.shape} {acts.dtype}")
+        ops = [
+            protocol.batch_op(e, reset=True) if self._needs_reset[i] else protocol.batch_op(e, action=int(acts[i]))
+            for i, e in enumerate(self.env_ids)
+        ]
+        results = self._run(ops)
+        obs, infos = self._collect(results)
+        rewards = np.array([r["reward"] for r in results], dtype=np.float64)
+        terminated = np.array([r["terminated"] for r in results], dtype=bool)
+        truncated = np.array([r["truncated"] for r in results], dtype=bool)
+        self._needs_reset = terminated | truncated
+        return obs, rewards, terminated, truncated, infos
+
+    def close_extras(self, **kwargs: Any) -> None:
+        for e in self.env_ids:
+            try:
+                self.conn.request(self.conn.keys.env(e, "close"), {})
+            except GatsError:
+                pass
+        self.env_ids = []

@@ -1,0 +1,95 @@
+"""Fixtures that run a real `gats-serve` on a free 127.0.0.1 port for each test module."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def server_binary() -> Path:
+    explicit = os.environ.get("GATS_SERVE_BIN")
+    if explicit:
+        return Path(explicit)
+    for profile in ("debug", "release"):
+        p = ROOT / "target" / profile / "gats-serve"
+        if p.exists():
+            return p
+    pytest.exit("gats-serve is not built: run `cargo build -p gats-server` (scripts/test does)", 2)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Server:
+    endpoint: str
+    namespace: str
+    proc: subprocess.Popen[str]
+    stderr: list[str]
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+
+def start_server(*extra: str, namespace: str = "test") -> Server:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [str(server_binary()), "--listen", endpoint, "--namespace", namespace, *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    stderr: list[str] = []
+    threading.Thread(target=lambda: stderr.extend(proc.stderr or []), daemon=True).start()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line.startswith("gats-serve ready"):
+            threading.Thread(target=lambda: [None for _ in proc.stdout or []], daemon=True).start()
+            return Server(endpoint, namespace, proc, stderr)
+        if not line and proc.poll() is not None:
+            break
+    proc.kill()
+    raise RuntimeError(f"gats-serve did not start: {''.join(stderr)}")
+
+
+def stop_server(server: Server) -> None:
+    server.proc.terminate()
+    try:
+        server.proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        server.proc.kill()
+        server.proc.wait()
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[Server]:
+    s = start_server()
+    yield s
+    stop_server(s)
+    # Graceful shutdown on SIGTERM exits 0.
+    assert s.proc.returncode == 0, "".join(s.stderr)
+
+
+@pytest.fixture(scope="module")
+def env_kwargs(server: Server) -> dict[str, str]:
+    return {"endpoint": server.endpoint, "namespace": server.namespace}
+
+
+sys.path.insert(0, str(ROOT / "client-py" / "src"))
