@@ -58,7 +58,7 @@ def test_whole_episodes_match_gymnasium_bit_for_bit(
             a = int(rng.integers(ref.action_space.n))
             for _ in range(int(rng.integers(1, 8))):
                 ref_obs, ref_r, ref_term, ref_trunc, _ = ref.step(a)
-                obs, r, term, trunc, info = ours.step(a)
+                obs, r, term, trunc, _ = ours.step(a)
                 steps += 1
                 assert (r, term, trunc) == (ref_r, ref_term, ref_trunc), f"step {steps}"
                 if not np.array_equal(obs, ref_obs):

@@ -93,10 +93,15 @@ class Connection:
             err = reply.err
             if err is None:
                 continue
+            raw = err.payload.to_bytes()
             try:
-                body = protocol.decode(err.payload.to_bytes())
-            except Exception as e:
-                raise GatsError(f"undecodable error reply on {key}: {e}") from e
+                body = protocol.decode(raw)
+            except Exception:
+                # Not a gats error body: Zenoh's own error reply, sent on timeout.
+                text = raw.decode("utf-8", "replace")
+                if "timeout" in text.lower() or time.monotonic() - start >= 0.9 * self.timeout:
+                    raise RequestTimeout(f"no reply on {key} within {self.timeout:.1f} s") from None
+                raise GatsError(f"zenoh error on {key}: {text}") from None
             raise from_body(body)
         waited = time.monotonic() - start
         if waited >= 0.9 * self.timeout:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from typing import Any, SupportsFloat
+from typing import Any, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
@@ -61,7 +61,8 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
         self.env_id: int = int(created["env_id"])
         self.options: dict[str, Any] = created["options"]
         self.action_meanings: list[str] = list(created["action_meanings"])
-        self.observation_space, self.action_space = spaces_of(created)
+        obs_space, self.action_space = spaces_of(created)
+        self.observation_space = cast(gym.spaces.Space[Obs], obs_space)
         self.metadata = {**self.metadata, "render_fps": max(1, 60 // int(self.options["frameskip"]))}
         self._closed = False
 
@@ -91,7 +92,7 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
             dict(r["info"]),
         )
 
-    def render(self) -> Obs | None:  # type: ignore[override]
+    def render(self) -> Obs | None:
         if self.render_mode != "rgb_array":
             return None
         r = self.conn.request(self.conn.keys.env(self.env_id, "render"), {})

@@ -98,7 +98,9 @@ def step_request(action: int) -> dict[str, Any]:
     return {"action": int(action)}
 
 
-def batch_op(env_id: int, action: int | None = None, reset: bool = False, seed: int | None = None) -> dict[str, Any]:
+def batch_op(
+    env_id: int, action: int | None = None, reset: bool = False, seed: int | None = None
+) -> dict[str, Any]:
     op: dict[str, Any] = {"env_id": int(env_id)}
     if action is not None:
         op["action"] = int(action)

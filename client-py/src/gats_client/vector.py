@@ -9,6 +9,7 @@ Seeds: ``reset(seed=s)`` seeds sub-env ``i`` with ``s + i``; a list gives one se
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import gymnasium as gym
@@ -24,7 +25,7 @@ from .errors import GatsError, from_body
 ArrayU8 = npt.NDArray[np.uint8]
 
 
-class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], ArrayU8]):
+class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt.NDArray[Any]]):
     """``num_envs`` real Pong sessions; keywords as :class:`gats_client.RealPongEnv`."""
 
     metadata: dict[str, Any] = {  # noqa: RUF012
@@ -105,12 +106,16 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], Arr
 
     def step(
         self, actions: Any
-    ) -> tuple[ArrayU8, npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.bool_], dict[str, Any]]:
+    ) -> tuple[
+        ArrayU8, npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.bool_], dict[str, Any]
+    ]:
         acts = np.asarray(actions)
         if acts.shape != (self.num_envs,) or not np.issubdtype(acts.dtype, np.integer):
             raise ValueError(f"actions must be {self.num_envs} integers, got shape {acts.shape} {acts.dtype}")
         ops = [
-            protocol.batch_op(e, reset=True) if self._needs_reset[i] else protocol.batch_op(e, action=int(acts[i]))
+            protocol.batch_op(e, reset=True)
+            if self._needs_reset[i]
+            else protocol.batch_op(e, action=int(acts[i]))
             for i, e in enumerate(self.env_ids)
         ]
         results = self._run(ops)
@@ -123,8 +128,6 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], Arr
 
     def close_extras(self, **kwargs: Any) -> None:
         for e in self.env_ids:
-            try:
+            with contextlib.suppress(GatsError):  # closing never raises; sessions may have expired
                 self.conn.request(self.conn.keys.env(e, "close"), {})
-            except GatsError:
-                pass
         self.env_ids = []

@@ -44,7 +44,14 @@ fn err(code: ErrorCode, message: impl Into<String>) -> ErrorBody {
     ErrorBody::new(code, message)
 }
 
+/// Decodes a request body. Bodies must be MessagePack maps: rmp-serde would also take
+/// a struct as an array of its fields, which would make field order part of the protocol.
 fn parse<T: DeserializeOwned>(payload: &[u8]) -> Result<T, ErrorBody> {
+    match payload.first() {
+        Some(0x80..=0x8f | 0xde | 0xdf) => {}
+        Some(_) => return Err(err(ErrorCode::BadRequest, "a request body must be a MessagePack map")),
+        None => return Err(err(ErrorCode::BadRequest, "empty payload: a request body must be a MessagePack map")),
+    }
     decode(payload).map_err(|e| err(ErrorCode::BadRequest, e.to_string()))
 }
 
