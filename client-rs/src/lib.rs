@@ -1,1 +1,255 @@
+//! gats-client: a typed Rust client for `gats-serve`.
+//!
+//! [`Client`] is async (tokio); [`blocking::Client`] wraps it for plain code. Both speak
+//! the protocol of [`gats_schemas`] over Zenoh queries. [`blocking::RemoteEnv`] implements
+//! the [`Env`] trait, the Gymnasium-shaped interface that agents program against.
+//!
+//! ```no_run
+//! use gats_client::{blocking, ConnectOptions, Env};
+//! let client = blocking::Client::connect(ConnectOptions::default())?;
+//! let mut env = client.make_real(None)?;
+//! let (obs, _info) = env.reset(Some(0))?;
+//! let step = env.step(1)?;
+//! println!("{:?} reward {}", obs.shape, step.reward);
+//! # Ok::<(), gats_client::ClientError>(())
+//! ```
 
+use gats_schemas::*;
+use serde::{de::DeserializeOwned, Serialize};
+use std::time::{Duration, Instant};
+
+pub mod blocking;
+
+pub use gats_schemas;
+
+/// The endpoint `gats-serve` listens on by default.
+pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// Everything that can go wrong in a request.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// No server answered: not running, or not at that endpoint or namespace.
+    #[error("no gats server reachable: {0}")]
+    Unreachable(String),
+    /// The server did not answer in time.
+    #[error("no reply on {key} within {timeout:?}")]
+    Timeout {
+        /// The key asked.
+        key: String,
+        /// The timeout.
+        timeout: Duration,
+    },
+    /// The server speaks another protocol version.
+    #[error("server speaks protocol {server}, this client {client}")]
+    VersionMismatch {
+        /// The server's version.
+        server: u32,
+        /// Ours.
+        client: u32,
+    },
+    /// The server answered with a typed error.
+    #[error("server error {}: {}", .0.code.as_str(), .0.message)]
+    Server(ErrorBody),
+    /// A reply could not be decoded.
+    #[error(transparent)]
+    Codec(#[from] CodecError),
+    /// Zenoh itself failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+}
+
+impl ClientError {
+    /// The server's error code, when the server sent one.
+    pub fn code(&self) -> Option<ErrorCode> {
+        match self {
+            ClientError::Server(b) => Some(b.code),
+            _ => None,
+        }
+    }
+}
+
+/// Result of client calls.
+pub type Result<T> = std::result::Result<T, ClientError>;
+
+/// Where and how to connect.
+#[derive(Debug, Clone)]
+pub struct ConnectOptions {
+    /// Zenoh endpoint of the server (or of a router that reaches it).
+    pub endpoint: String,
+    /// The server's namespace.
+    pub namespace: String,
+    /// How long each request waits for its reply.
+    pub timeout: Duration,
+}
+
+impl Default for ConnectOptions {
+    /// `$GATS_ENDPOINT` or [`DEFAULT_ENDPOINT`], namespace `default`, 10 s.
+    fn default() -> Self {
+        ConnectOptions {
+            endpoint: std::env::var("GATS_ENDPOINT")
+                .unwrap_or_else(|_| DEFAULT_ENDPOINT.to_string()),
+            namespace: DEFAULT_NAMESPACE.to_string(),
+            timeout: Duration::from_secs(10),
+        }
+    }
+}
+
+/// An async client of one server namespace.
+#[derive(Clone)]
+pub struct Client {
+    session: zenoh::Session,
+    keys: Keys,
+    timeout: Duration,
+    server: InfoReply,
+}
+
+fn zerr(e: impl std::fmt::Display) -> ClientError {
+    ClientError::Zenoh(e.to_string())
+}
+
+impl Client {
+    /// Connects in Zenoh client mode and checks the protocol version.
+    pub async fn connect(opts: ConnectOptions) -> Result<Client> {
+        validate_namespace(&opts.namespace).map_err(ClientError::Unreachable)?;
+        let mut config = zenoh::Config::default();
+        config.insert_json5("mode", "\"client\"").map_err(zerr)?;
+        config
+            .insert_json5("connect/endpoints", &format!("[{:?}]", opts.endpoint))
+            .map_err(zerr)?;
+        config
+            .insert_json5("scouting/multicast/enabled", "false")
+            .map_err(zerr)?;
+        let session = zenoh::open(config).await.map_err(|e| {
+            ClientError::Unreachable(format!("{}: {e}; is gats-serve running?", opts.endpoint))
+        })?;
+        let keys = Keys::new(&opts.namespace);
+        let mut client = Client {
+            session,
+            keys,
+            timeout: opts.timeout,
+            server: placeholder_info(),
+        };
+        let info: InfoReply = client.call(&client.keys.info(), None::<&()>).await?;
+        if info.protocol_version != PROTOCOL_VERSION {
+            return Err(ClientError::VersionMismatch {
+                server: info.protocol_version,
+                client: PROTOCOL_VERSION,
+            });
+        }
+        client.server = info;
+        Ok(client)
+    }
+
+    /// The server's `info` as of connecting.
+    pub fn server_info(&self) -> &InfoReply {
+        &self.server
+    }
+
+    /// Sends one request and decodes its reply.
+    pub async fn call<Req: Serialize, Rep: DeserializeOwned>(
+        &self,
+        key: &str,
+        req: Option<&Req>,
+    ) -> Result<Rep> {
+        let payload = req.map(encode).transpose()?;
+        let start = Instant::now();
+        let mut get = self.session.get(key).timeout(self.timeout);
+        if let Some(p) = payload {
+            get = get.payload(p);
+        }
+        let replies = get.await.map_err(zerr)?;
+        if let Ok(reply) = replies.recv_async().await {
+            return match reply.result() {
+                Ok(sample) => Ok(decode(&sample.payload().to_bytes())?),
+                Err(err) => {
+                    let bytes = err.payload().to_bytes();
+                    match decode::<ErrorBody>(&bytes) {
+                        Ok(body) => Err(ClientError::Server(body)),
+                        // Not a gats body: Zenoh's own error reply, which it sends on timeout.
+                        Err(_) => Err(ClientError::Timeout {
+                            key: key.to_string(),
+                            timeout: self.timeout,
+                        }),
+                    }
+                }
+            };
+        }
+        if start.elapsed() >= self.timeout.mul_f64(0.9) {
+            Err(ClientError::Timeout {
+                key: key.to_string(),
+                timeout: self.timeout,
+            })
+        } else {
+            Err(ClientError::Unreachable(format!(
+                "nobody answered on {key}; is gats-serve running with this namespace?"
+            )))
+        }
+    }
+
+    /// The server's current `info`.
+    pub async fn info(&self) -> Result<InfoReply> {
+        self.call(&self.keys.info(), None::<&()>).await
+    }
+
+    /// Opens a session.
+    pub async fn create(&self, kind: EnvKind, options: Option<EnvOptions>) -> Result<CreateReply> {
+        self.call(&self.keys.create(), Some(&CreateRequest { kind, options }))
+            .await
+    }
+
+    /// Resets a session.
+    pub async fn reset(&self, env_id: u64, seed: Option<u64>) -> Result<ResetReply> {
+        self.call(&self.keys.reset(env_id), Some(&ResetRequest { seed }))
+            .await
+    }
+
+    /// Steps a session.
+    pub async fn step(&self, env_id: u64, action: i64) -> Result<StepReply> {
+        self.call(&self.keys.step(env_id), Some(&StepRequest { action }))
+            .await
+    }
+
+    /// Steps or resets many sessions in one query.
+    pub async fn batch(&self, ops: Vec<BatchOp>) -> Result<BatchReply> {
+        self.call(&self.keys.batch(), Some(&BatchRequest { ops }))
+            .await
+    }
+
+    /// The RGB screen of a session.
+    pub async fn render(&self, env_id: u64) -> Result<RenderReply> {
+        self.call(&self.keys.render(env_id), Some(&RenderRequest {}))
+            .await
+    }
+
+    /// Closes a session.
+    pub async fn close(&self, env_id: u64) -> Result<CloseReply> {
+        self.call(&self.keys.close(env_id), Some(&CloseRequest {}))
+            .await
+    }
+}
+
+fn placeholder_info() -> InfoReply {
+    InfoReply {
+        server: String::new(),
+        server_version: String::new(),
+        protocol_version: 0,
+        namespace: String::new(),
+        env_kinds: vec![],
+        sessions: 0,
+        max_sessions: 0,
+        idle_timeout_s: 0.0,
+        max_payload_bytes: 0,
+    }
+}
+
+/// A Gymnasium-shaped environment: what agents program against, local or remote.
+pub trait Env {
+    /// Starts an episode; `Some(seed)` reseeds.
+    fn reset(&mut self, seed: Option<u64>) -> Result<(Observation, StepInfo)>;
+    /// One step.
+    fn step(&mut self, action: i64) -> Result<StepReply>;
+    /// Number of discrete actions.
+    fn num_actions(&self) -> u32;
+    /// Observation shape.
+    fn observation_shape(&self) -> &[u32];
+}

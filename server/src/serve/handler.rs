@@ -49,8 +49,18 @@ fn err(code: ErrorCode, message: impl Into<String>) -> ErrorBody {
 fn parse<T: DeserializeOwned>(payload: &[u8]) -> Result<T, ErrorBody> {
     match payload.first() {
         Some(0x80..=0x8f | 0xde | 0xdf) => {}
-        Some(_) => return Err(err(ErrorCode::BadRequest, "a request body must be a MessagePack map")),
-        None => return Err(err(ErrorCode::BadRequest, "empty payload: a request body must be a MessagePack map")),
+        Some(_) => {
+            return Err(err(
+                ErrorCode::BadRequest,
+                "a request body must be a MessagePack map",
+            ))
+        }
+        None => {
+            return Err(err(
+                ErrorCode::BadRequest,
+                "empty payload: a request body must be a MessagePack map",
+            ))
+        }
     }
     decode(payload).map_err(|e| err(ErrorCode::BadRequest, e.to_string()))
 }

@@ -1,0 +1,126 @@
+//! A blocking facade over [`crate::Client`], for code without an async runtime.
+
+use crate::{ConnectOptions, Env, Result};
+use gats_schemas::*;
+
+/// A blocking client; owns a small runtime that drives the async one.
+pub struct Client {
+    inner: crate::Client,
+    rt: tokio::runtime::Runtime,
+}
+
+impl Client {
+    /// Connects and checks the protocol version.
+    pub fn connect(opts: ConnectOptions) -> Result<Client> {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .map_err(|e| crate::ClientError::Zenoh(format!("cannot start a runtime: {e}")))?;
+        let inner = rt.block_on(crate::Client::connect(opts))?;
+        Ok(Client { inner, rt })
+    }
+
+    /// The async client underneath.
+    pub fn inner(&self) -> &crate::Client {
+        &self.inner
+    }
+
+    /// The server's `info` as of connecting.
+    pub fn server_info(&self) -> &InfoReply {
+        self.inner.server_info()
+    }
+
+    /// The server's current `info`.
+    pub fn info(&self) -> Result<InfoReply> {
+        self.rt.block_on(self.inner.info())
+    }
+
+    /// Opens a session.
+    pub fn create(&self, kind: EnvKind, options: Option<EnvOptions>) -> Result<CreateReply> {
+        self.rt.block_on(self.inner.create(kind, options))
+    }
+
+    /// Resets a session.
+    pub fn reset(&self, env_id: u64, seed: Option<u64>) -> Result<ResetReply> {
+        self.rt.block_on(self.inner.reset(env_id, seed))
+    }
+
+    /// Steps a session.
+    pub fn step(&self, env_id: u64, action: i64) -> Result<StepReply> {
+        self.rt.block_on(self.inner.step(env_id, action))
+    }
+
+    /// Steps or resets many sessions in one query.
+    pub fn batch(&self, ops: Vec<BatchOp>) -> Result<BatchReply> {
+        self.rt.block_on(self.inner.batch(ops))
+    }
+
+    /// The RGB screen of a session.
+    pub fn render(&self, env_id: u64) -> Result<RenderReply> {
+        self.rt.block_on(self.inner.render(env_id))
+    }
+
+    /// Closes a session.
+    pub fn close(&self, env_id: u64) -> Result<CloseReply> {
+        self.rt.block_on(self.inner.close(env_id))
+    }
+
+    /// Opens a real env session as an [`Env`]; it closes itself when dropped.
+    pub fn make_real(&self, options: Option<EnvOptions>) -> Result<RemoteEnv<'_>> {
+        let created = self.create(EnvKind::Real, options)?;
+        Ok(RemoteEnv {
+            client: self,
+            created,
+        })
+    }
+}
+
+/// One server session seen as an [`Env`].
+pub struct RemoteEnv<'c> {
+    client: &'c Client,
+    created: CreateReply,
+}
+
+impl RemoteEnv<'_> {
+    /// The session's id.
+    pub fn env_id(&self) -> u64 {
+        self.created.env_id
+    }
+
+    /// What the server said when creating it (spaces, options, action names).
+    pub fn spec(&self) -> &CreateReply {
+        &self.created
+    }
+
+    /// The RGB screen.
+    pub fn render(&self) -> Result<Observation> {
+        Ok(self.client.render(self.created.env_id)?.frame)
+    }
+}
+
+impl Env for RemoteEnv<'_> {
+    fn reset(&mut self, seed: Option<u64>) -> Result<(Observation, StepInfo)> {
+        let r = self.client.reset(self.created.env_id, seed)?;
+        Ok((r.obs, r.info))
+    }
+
+    fn step(&mut self, action: i64) -> Result<StepReply> {
+        self.client.step(self.created.env_id, action)
+    }
+
+    fn num_actions(&self) -> u32 {
+        self.created.action_space.n
+    }
+
+    fn observation_shape(&self) -> &[u32] {
+        &self.created.observation_space.shape
+    }
+}
+
+impl Drop for RemoteEnv<'_> {
+    fn drop(&mut self) {
+        // Best effort: an expired session is already gone.
+        let _ = self.client.close(self.created.env_id);
+    }
+}

@@ -1,0 +1,186 @@
+//! End to end across the process boundary: the `gats-serve` binary on 127.0.0.1 and the
+//! Rust client, blocking and async.
+
+use gats_client::gats_schemas::{BatchOp, EnvKind, EnvOptions, ErrorCode};
+use gats_client::{blocking, Client, ClientError, ConnectOptions, Env};
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+struct Server {
+    child: Child,
+    endpoint: String,
+}
+
+impl Server {
+    fn start(namespace: &str) -> Server {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_gats-serve"))
+            .args(["--listen", &endpoint, "--namespace", namespace])
+            .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("spawn gats-serve");
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        let ready = lines.next().expect("server printed nothing").unwrap();
+        assert!(ready.starts_with("gats-serve ready"), "{ready}");
+        Server { child, endpoint }
+    }
+
+    fn opts(&self, namespace: &str) -> ConnectOptions {
+        ConnectOptions {
+            endpoint: self.endpoint.clone(),
+            namespace: namespace.into(),
+            timeout: Duration::from_secs(10),
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+#[test]
+fn blocking_client_plays_a_full_episode() {
+    let server = Server::start("rs1");
+    let client = blocking::Client::connect(server.opts("rs1")).unwrap();
+    assert_eq!(client.server_info().env_kinds, vec![EnvKind::Real]);
+    let mut env = client.make_real(None).unwrap();
+    assert_eq!(env.observation_shape(), [4, 84, 84]);
+    assert_eq!(env.num_actions(), 6);
+    let (obs, info) = env.reset(Some(1)).unwrap();
+    assert_eq!(obs.data.len(), 4 * 84 * 84);
+    assert_eq!(info.elapsed_steps, 0);
+    let (mut points_for, mut points_against, mut steps) = (0, 0, 0u64);
+    loop {
+        let s = env.step((steps % 6) as i64).unwrap();
+        steps += 1;
+        points_for += (s.reward > 0.0) as u32;
+        points_against += (s.reward < 0.0) as u32;
+        if s.terminated || s.truncated {
+            assert!(s.terminated);
+            assert_eq!(s.info.elapsed_steps, steps);
+            break;
+        }
+    }
+    assert_eq!(points_for.max(points_against), 21);
+    let frame = env.render().unwrap();
+    assert_eq!(frame.shape, [210, 160, 3]);
+    let err = env.step(0).unwrap_err();
+    assert_eq!(err.code(), Some(ErrorCode::NeedsReset), "{err}");
+    let id = env.env_id();
+    drop(env);
+    // Dropping the env closed the session.
+    assert_eq!(
+        client.reset(id, None).unwrap_err().code(),
+        Some(ErrorCode::UnknownEnv)
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn async_client_batches_and_gets_typed_errors() {
+    let server = Server::start("rs2");
+    let client = Client::connect(server.opts("rs2")).await.unwrap();
+    let opts = EnvOptions {
+        repeat_action_probability: 0.0,
+        noop_max: 0,
+        ..EnvOptions::default()
+    };
+    let a = client
+        .create(EnvKind::Real, Some(opts.clone()))
+        .await
+        .unwrap()
+        .env_id;
+    let b = client
+        .create(EnvKind::Real, Some(opts))
+        .await
+        .unwrap()
+        .env_id;
+    let resets = client
+        .batch(vec![
+            BatchOp {
+                env_id: a,
+                action: None,
+                reset: true,
+                seed: Some(4),
+            },
+            BatchOp {
+                env_id: b,
+                action: None,
+                reset: true,
+                seed: Some(4),
+            },
+        ])
+        .await
+        .unwrap();
+    let steps = client
+        .batch(vec![
+            BatchOp {
+                env_id: a,
+                action: Some(2),
+                reset: false,
+                seed: None,
+            },
+            BatchOp {
+                env_id: b,
+                action: Some(2),
+                reset: false,
+                seed: None,
+            },
+        ])
+        .await
+        .unwrap();
+    // Same seed, same action, no stochasticity: identical observations, in op order.
+    for r in [&resets, &steps] {
+        let (x, y) = (
+            r.results[0].ok.as_ref().unwrap(),
+            r.results[1].ok.as_ref().unwrap(),
+        );
+        assert_eq!(x.obs, y.obs);
+    }
+    assert_eq!(steps.results[0].ok.as_ref().unwrap().info.elapsed_steps, 1);
+
+    let err = client.step(a, 17).await.unwrap_err();
+    assert_eq!(err.code(), Some(ErrorCode::InvalidAction), "{err}");
+    let err = client.step(999, 0).await.unwrap_err();
+    assert_eq!(err.code(), Some(ErrorCode::UnknownEnv), "{err}");
+    let err = client.create(EnvKind::Dream, None).await.unwrap_err();
+    assert_eq!(err.code(), Some(ErrorCode::Unsupported), "{err}");
+    let bad = EnvOptions {
+        frameskip: 0,
+        ..EnvOptions::default()
+    };
+    let err = client.create(EnvKind::Real, Some(bad)).await.unwrap_err();
+    assert_eq!(err.code(), Some(ErrorCode::InvalidArgument), "{err}");
+    assert_eq!(client.info().await.unwrap().sessions, 2);
+    client.close(a).await.unwrap();
+    client.close(b).await.unwrap();
+    assert_eq!(client.info().await.unwrap().sessions, 0);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn unreachable_server_and_unknown_namespace_are_errors() {
+    let opts = ConnectOptions {
+        endpoint: "tcp/127.0.0.1:1".into(),
+        ..ConnectOptions::default()
+    };
+    assert!(matches!(
+        Client::connect(opts).await,
+        Err(ClientError::Unreachable(_))
+    ));
+    let server = Server::start("rs3");
+    let err = Client::connect(server.opts("nobody-here"))
+        .await
+        .err()
+        .expect("connected to nobody");
+    assert!(matches!(err, ClientError::Unreachable(_)), "{err}");
+}
