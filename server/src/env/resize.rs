@@ -49,13 +49,25 @@ fn area_taps(ssize: usize, dsize: usize) -> Vec<Tap> {
 }
 
 /// A precomputed area resize from `src_h×src_w` to `dst_h×dst_w`.
+///
+/// OpenCV accumulates, per destination pixel, the horizontal taps of each source row in
+/// tap order, then the rows in tap order. We keep exactly that order of f32 operations
+/// but lay the horizontal taps out as a fixed number per column (padding with weight 0,
+/// which adds an exact 0.0 to a non-negative sum) and compute each source row's
+/// horizontal pass once, even where two destination rows share it.
 #[derive(Debug, Clone)]
 pub struct AreaResize {
+    src_h: usize,
     src_w: usize,
     dst_h: usize,
     dst_w: usize,
-    xtaps: Vec<Tap>,
-    ytaps: Vec<Tap>,
+    /// Horizontal taps per destination column.
+    xk: usize,
+    /// Source column and weight of tap `t` of column `d` at `d * xk + t`.
+    xs: Vec<usize>,
+    xa: Vec<f32>,
+    /// Per destination row, its (source row, weight) taps in order.
+    rows: Vec<Vec<(usize, f32)>>,
 }
 
 impl AreaResize {
@@ -65,45 +77,106 @@ impl AreaResize {
             dst_h > 0 && dst_w > 0 && dst_h <= src_h && dst_w <= src_w,
             "area resize downscales only"
         );
+        let xtaps = area_taps(src_w, dst_w);
+        let mut per_col = vec![Vec::new(); dst_w];
+        for t in &xtaps {
+            per_col[t.di].push((t.si, t.alpha));
+        }
+        let xk = per_col.iter().map(Vec::len).max().unwrap_or(1);
+        let (mut xs, mut xa) = (
+            Vec::with_capacity(dst_w * xk),
+            Vec::with_capacity(dst_w * xk),
+        );
+        for col in &per_col {
+            for t in 0..xk {
+                let (si, a) = col.get(t).copied().unwrap_or((col[0].0, 0.0));
+                assert!(si < src_w);
+                xs.push(si);
+                xa.push(a);
+            }
+        }
+        let mut rows = vec![Vec::new(); dst_h];
+        for t in area_taps(src_h, dst_h) {
+            rows[t.di].push((t.si, t.alpha));
+        }
         AreaResize {
+            src_h,
             src_w,
             dst_h,
             dst_w,
-            xtaps: area_taps(src_w, dst_w),
-            ytaps: area_taps(src_h, dst_h),
+            xk,
+            xs,
+            xa,
+            rows,
         }
     }
 
     /// Resizes `src` (row-major `src_h×src_w`) into `dst` (`dst_h×dst_w`).
     pub fn apply(&self, src: &[u8], dst: &mut [u8]) {
-        debug_assert_eq!(dst.len(), self.dst_h * self.dst_w);
+        assert_eq!(src.len(), self.src_h * self.src_w, "source size");
+        assert_eq!(dst.len(), self.dst_h * self.dst_w, "destination size");
         let w = self.dst_w;
-        let mut buf = vec![0f32; w];
+        let mut xbuf = vec![0f32; w];
         let mut sum = vec![0f32; w];
-        let mut prev_dy = self.ytaps[0].di;
-        for tap in &self.ytaps {
-            let row = &src[tap.si * self.src_w..(tap.si + 1) * self.src_w];
-            buf.fill(0.0);
-            for x in &self.xtaps {
-                buf[x.di] += row[x.si] as f32 * x.alpha;
-            }
-            if tap.di != prev_dy {
-                let out = &mut dst[prev_dy * w..(prev_dy + 1) * w];
-                for i in 0..w {
-                    out[i] = saturate_u8(sum[i]);
-                    sum[i] = tap.alpha * buf[i];
+        let mut cached = usize::MAX;
+        for (taps, out) in self.rows.iter().zip(dst.chunks_exact_mut(w)) {
+            for (k, &(si, beta)) in taps.iter().enumerate() {
+                if si != cached {
+                    self.horizontal(&src[si * self.src_w..(si + 1) * self.src_w], &mut xbuf);
+                    cached = si;
                 }
-                prev_dy = tap.di;
-            } else {
-                for i in 0..w {
-                    sum[i] += tap.alpha * buf[i];
+                if k == 0 {
+                    for (s, &b) in sum.iter_mut().zip(&xbuf) {
+                        *s = beta * b;
+                    }
+                } else {
+                    for (s, &b) in sum.iter_mut().zip(&xbuf) {
+                        *s += beta * b;
+                    }
+                }
+            }
+            for (o, &s) in out.iter_mut().zip(&sum) {
+                *o = saturate_u8(s);
+            }
+        }
+    }
+
+    fn horizontal(&self, row: &[u8], out: &mut [f32]) {
+        assert_eq!(row.len(), self.src_w);
+        // A compile-time tap count lets the compiler unroll the inner loop; 2 or 3 taps
+        // cover every downscale by less than 2× (160 → 84 is 1.9×).
+        match self.xk {
+            1 => horizontal_k::<1>(&self.xs, &self.xa, row, out),
+            2 => horizontal_k::<2>(&self.xs, &self.xa, row, out),
+            3 => horizontal_k::<3>(&self.xs, &self.xa, row, out),
+            4 => horizontal_k::<4>(&self.xs, &self.xa, row, out),
+            k => {
+                for ((o, xs), xa) in out
+                    .iter_mut()
+                    .zip(self.xs.chunks_exact(k))
+                    .zip(self.xa.chunks_exact(k))
+                {
+                    *o = xs
+                        .iter()
+                        .zip(xa)
+                        .fold(0f32, |acc, (&s, &a)| acc + row[s] as f32 * a);
                 }
             }
         }
-        let out = &mut dst[prev_dy * w..(prev_dy + 1) * w];
-        for i in 0..w {
-            out[i] = saturate_u8(sum[i]);
+    }
+}
+
+fn horizontal_k<const K: usize>(xs: &[usize], xa: &[f32], row: &[u8], out: &mut [f32]) {
+    for ((o, s), a) in out
+        .iter_mut()
+        .zip(xs.chunks_exact(K))
+        .zip(xa.chunks_exact(K))
+    {
+        let mut acc = 0f32;
+        for t in 0..K {
+            acc += row[s[t]] as f32 * a[t];
         }
+        *o = acc;
     }
 }
 

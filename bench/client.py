@@ -1,0 +1,100 @@
+"""The network's cost to a Gymnasium user, side by side in one run:
+
+- in-process ``ALE/Pong-v5`` + AtariPreprocessing + FrameStackObservation (one env);
+- ``gats/RealPong-v0`` over Zenoh, one env stepped sequentially (latency p50/p99);
+- the gats vector env with 8 and 16 sub-envs (one batched query per step).
+
+    .venv/bin/python bench/client.py --endpoint tcp/127.0.0.1:7447 [--rounds 5] [--steps 1500]
+
+Needs a running release server (``bench/run`` starts one). Rounds are interleaved.
+Prints ``ROW <name> <value> <in-process value> <ratio>`` lines; for throughput the
+ratio is gats / in-process (goal >= 1.0 for the vector env).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import ale_py
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation
+
+import gats_client
+
+gym.register_envs(ale_py)
+
+
+def single_round(env: gym.Env[np.ndarray, int], steps: int, rng: np.random.Generator) -> list[float]:
+    lat = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        _, _, term, trunc, _ = env.step(int(rng.integers(6)))
+        if term or trunc:
+            env.reset()
+        lat.append(time.perf_counter() - t)
+    return lat
+
+
+def vector_round(venv: gats_client.RealPongVectorEnv, steps: int, rng: np.random.Generator) -> float:
+    n = venv.num_envs
+    batches = max(1, steps // n)
+    t = time.perf_counter()
+    for _ in range(batches):
+        venv.step(rng.integers(6, size=n))
+    return batches * n / (time.perf_counter() - t)
+
+
+def pct(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--endpoint", default=None)
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--steps", type=int, default=1500)
+    args = p.parse_args()
+    rng = np.random.default_rng(0)
+    local = FrameStackObservation(AtariPreprocessing(gym.make("ALE/Pong-v5", frameskip=1), noop_max=30), 4)
+    local.reset(seed=0)
+    remote = gats_client.RealPongEnv(endpoint=args.endpoint)
+    remote.reset(seed=0)
+    vecs = {n: gats_client.RealPongVectorEnv(n, endpoint=args.endpoint) for n in (8, 16)}
+    for v in vecs.values():
+        v.reset(seed=0)
+    single_round(remote, 100, rng)  # warm-up
+    local_lat: list[float] = []
+    remote_lat: list[float] = []
+    local_rate, remote_rate = [], []
+    vec_rate: dict[int, list[float]] = {n: [] for n in vecs}
+    for _ in range(args.rounds):
+        lat = single_round(local, args.steps, rng)
+        local_lat += lat
+        local_rate.append(len(lat) / sum(lat))
+        lat = single_round(remote, args.steps, rng)
+        remote_lat += lat
+        remote_rate.append(len(lat) / sum(lat))
+        for n, v in vecs.items():
+            vec_rate[n].append(vector_round(v, args.steps * 2, rng))
+    base = statistics.median(local_rate)
+    print(f"# rounds={args.rounds}; latency in ms per step, throughput in agent steps/s (medians)")
+    print(f"ROW step_latency_p50_ms {pct(remote_lat, 0.5) * 1e3:.3f} {pct(local_lat, 0.5) * 1e3:.3f} "
+          f"{pct(remote_lat, 0.5) / pct(local_lat, 0.5):.2f}")
+    print(f"ROW step_latency_p99_ms {pct(remote_lat, 0.99) * 1e3:.3f} {pct(local_lat, 0.99) * 1e3:.3f} "
+          f"{pct(remote_lat, 0.99) / pct(local_lat, 0.99):.2f}")
+    r = statistics.median(remote_rate)
+    print(f"ROW sequential_steps_per_s {r:.0f} {base:.0f} {r / base:.2f}")
+    for n, rates in vec_rate.items():
+        m = statistics.median(rates)
+        print(f"ROW vector{n}_steps_per_s {m:.0f} {base:.0f} {m / base:.2f}")
+    remote.close()
+    for v in vecs.values():
+        v.close()
+
+
+if __name__ == "__main__":
+    main()
