@@ -82,10 +82,14 @@ def main() -> None:
             vec_rate[n].append(vector_round(v, args.steps * 2, rng))
     base = statistics.median(local_rate)
     print(f"# rounds={args.rounds}; latency in ms per step, throughput in agent steps/s (medians)")
-    print(f"ROW step_latency_p50_ms {pct(remote_lat, 0.5) * 1e3:.3f} {pct(local_lat, 0.5) * 1e3:.3f} "
-          f"{pct(remote_lat, 0.5) / pct(local_lat, 0.5):.2f}")
-    print(f"ROW step_latency_p99_ms {pct(remote_lat, 0.99) * 1e3:.3f} {pct(local_lat, 0.99) * 1e3:.3f} "
-          f"{pct(remote_lat, 0.99) / pct(local_lat, 0.99):.2f}")
+    print(
+        f"ROW step_latency_p50_ms {pct(remote_lat, 0.5) * 1e3:.3f} {pct(local_lat, 0.5) * 1e3:.3f} "
+        f"{pct(remote_lat, 0.5) / pct(local_lat, 0.5):.2f}"
+    )
+    print(
+        f"ROW step_latency_p99_ms {pct(remote_lat, 0.99) * 1e3:.3f} {pct(local_lat, 0.99) * 1e3:.3f} "
+        f"{pct(remote_lat, 0.99) / pct(local_lat, 0.99):.2f}"
+    )
     r = statistics.median(remote_rate)
     print(f"ROW sequential_steps_per_s {r:.0f} {base:.0f} {r / base:.2f}")
     for n, rates in vec_rate.items():

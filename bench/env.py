@@ -23,6 +23,7 @@ from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation
 
 ROOT = Path(__file__).resolve().parent.parent
 gym.register_envs(ale_py)
+CARGO_BENCH = ["cargo", "bench", "-q", "-p", "gats-server", "--bench", "env_steps", "--"]
 
 
 def python_round(env: gym.Env[np.ndarray, int], steps: int, rng: np.random.Generator) -> float:
@@ -36,7 +37,7 @@ def python_round(env: gym.Env[np.ndarray, int], steps: int, rng: np.random.Gener
 
 def rust_round(steps: int) -> float:
     out = subprocess.run(
-        ["cargo", "bench", "-q", "-p", "gats-server", "--bench", "env_steps", "--", "--rounds", "1", "--steps", str(steps)],
+        [*CARGO_BENCH, "--rounds", "1", "--steps", str(steps)],
         cwd=ROOT,
         check=True,
         capture_output=True,
