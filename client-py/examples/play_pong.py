@@ -1,6 +1,6 @@
 """Plays one full episode of real Pong served by gats-serve, through Gymnasium.
 
-    python client-py/examples/play_pong.py [--endpoint tcp/127.0.0.1:7447] [--gif out.gif]
+python client-py/examples/play_pong.py [--endpoint tcp/127.0.0.1:7447] [--gif out.gif]
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import gats_client  # noqa: F401  (registers gats/RealPong-v0)
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--endpoint", default=None, help="server endpoint (default: $GATS_ENDPOINT or tcp/127.0.0.1:7447)")
+    p.add_argument("--endpoint", default=None, help="default: $GATS_ENDPOINT or tcp/127.0.0.1:7447")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gif", type=Path, default=None, help="write the first --gif-frames frames here")
     p.add_argument("--gif-frames", type=int, default=400)
@@ -25,13 +25,13 @@ def main() -> None:
 
     env = gym.make("gats/RealPong-v0", render_mode="rgb_array", endpoint=args.endpoint)
     print("action meanings:", env.unwrapped.get_action_meanings())
-    obs, info = env.reset(seed=args.seed)
+    env.reset(seed=args.seed)
     rng = np.random.default_rng(args.seed)
     frames = []
     total, steps, done = 0.0, 0, False
     start = time.perf_counter()
     while not done:
-        obs, reward, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
+        _, reward, terminated, truncated, _ = env.step(int(rng.integers(env.action_space.n)))
         total += float(reward)
         steps += 1
         done = terminated or truncated
