@@ -3,5 +3,9 @@
 //! - [`env`]: the real ALE Pong env with Gymnasium's Atari semantics.
 //! - [`serve`]: sessions, request handling and the Zenoh queryable.
 
+pub mod blocks;
 pub mod env;
+pub mod learn;
+pub mod nets;
+pub mod plan;
 pub mod serve;

@@ -51,6 +51,35 @@ pub struct AleState {
 
 // SAFETY: the state is plain data owned by this handle.
 unsafe impl Send for AleState {}
+// SAFETY: after cloneState the state is only read (restoreState takes it by const
+// reference, encodeState reads it), so sharing it between threads is sound.
+unsafe impl Sync for AleState {}
+
+impl AleState {
+    /// Serialises the state (ALE's encodeState), for checkpoints.
+    pub fn encode(&self) -> Vec<u8> {
+        // SAFETY: the buffer is sized by encodeStateLen.
+        unsafe {
+            let n = ale_sys::encodeStateLen(self.ptr);
+            let mut buf = vec![0u8; n.max(0) as usize];
+            ale_sys::encodeState(self.ptr, buf.as_mut_ptr() as *mut std::os::raw::c_char, n);
+            buf
+        }
+    }
+
+    /// Rebuilds a state from [`AleState::encode`]'s bytes.
+    pub fn decode(bytes: &[u8]) -> AleState {
+        // SAFETY: ALE copies the buffer into a new state object that we own.
+        AleState {
+            ptr: unsafe {
+                ale_sys::decodeState(
+                    bytes.as_ptr() as *const std::os::raw::c_char,
+                    bytes.len() as i32,
+                )
+            },
+        }
+    }
+}
 
 impl Drop for AleState {
     fn drop(&mut self) {

@@ -91,6 +91,32 @@ pub struct Step {
     pub truncated: bool,
 }
 
+/// Everything needed to put an env back exactly where it was: emulator state, frame
+/// buffers, stack, sticky-action memory, episode counters. Cheap to clone (the
+/// emulator state is shared). Does not include the RNG: restoring a snapshot replays
+/// the same frames only under the same draws (or with sticky actions off).
+#[derive(Clone)]
+pub struct EnvSnapshot {
+    ale: std::sync::Arc<super::ale::AleState>,
+    buf: [Vec<u8>; 2],
+    stack: Vec<Vec<u8>>,
+    head: usize,
+    last_action: i32,
+    phase: Phase,
+    elapsed_steps: u64,
+    episode_return: f64,
+}
+
+impl EnvSnapshot {
+    /// The observation at this snapshot, oldest frame first.
+    pub fn observation(&self) -> Vec<u8> {
+        let k = self.stack.len();
+        (0..k)
+            .flat_map(|i| self.stack[(self.head + i) % k].iter().copied())
+            .collect()
+    }
+}
+
 /// One real Atari environment.
 pub struct AtariEnv {
     ale: Ale,
@@ -296,6 +322,37 @@ impl AtariEnv {
     /// The emulator, for planners that clone and restore its state.
     pub fn ale_mut(&mut self) -> &mut Ale {
         &mut self.ale
+    }
+
+    /// Saves the env's state (≈ 3 µs for the emulator plus the frame buffers).
+    pub fn snapshot(&mut self) -> EnvSnapshot {
+        EnvSnapshot {
+            ale: std::sync::Arc::new(self.ale.clone_state()),
+            buf: self.buf.clone(),
+            stack: self.stack.clone(),
+            head: self.head,
+            last_action: self.last_action,
+            phase: self.phase,
+            elapsed_steps: self.elapsed_steps,
+            episode_return: self.episode_return,
+        }
+    }
+
+    /// Puts the env back to a snapshot taken from an env of the same options.
+    pub fn restore(&mut self, s: &EnvSnapshot) {
+        self.ale.restore_state(&s.ale);
+        self.buf.clone_from(&s.buf);
+        self.stack.clone_from(&s.stack);
+        self.head = s.head;
+        self.last_action = s.last_action;
+        self.phase = s.phase;
+        self.elapsed_steps = s.elapsed_steps;
+        self.episode_return = s.episode_return;
+    }
+
+    /// Whether the episode has ended (terminated or truncated).
+    pub fn episode_ended(&self) -> bool {
+        self.phase == Phase::Ended
     }
 
     /// One emulator frame with sticky actions: with probability p the previous

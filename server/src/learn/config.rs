@@ -1,0 +1,168 @@
+//! `gats-train`'s one `Config`: every hyperparameter a named flag whose default is the
+//! authors' value (GATS paper and its public code; DQN from Mnih et al. 2015), with a
+//! one-line doc each. Deviations are listed in `server/README.md`.
+
+use super::optim::OptimKind;
+use serde::{Deserialize, Serialize};
+
+/// Which planner picks the behaviour action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+pub enum PlannerKind {
+    /// Full tree of depth H (the paper's).
+    Tree,
+    /// UCT with `--uct-simulations` expansions, depth-limited to H.
+    Uct,
+}
+
+/// Where the nets run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+pub enum DeviceKind {
+    /// The CPU.
+    Cpu,
+    /// CUDA GPU 0 (needs the `cuda` cargo feature).
+    Cuda,
+}
+
+/// Hyperparameters of a GATS(H) run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+pub struct Config {
+    /// Planning depth H; 0 is plain DQN (no model is used to act, none is trained).
+    #[arg(long, default_value_t = 1)]
+    pub depth: usize,
+    /// Agent steps (env steps of 4 frames) to train for, in total.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub steps: u64,
+    /// Seed of everything: env, exploration, network init, GAN noise, sampling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Planner kind.
+    #[arg(long, value_enum, default_value_t = PlannerKind::Tree)]
+    pub planner: PlannerKind,
+    /// UCT expansions per decision.
+    #[arg(long, default_value_t = 64)]
+    pub uct_simulations: usize,
+    /// Discount γ.
+    #[arg(long, default_value_t = 0.99)]
+    pub gamma: f32,
+    /// Sticky-action probability of the env (v5: 0.25; 0.0 for v4 / Atari-100k style).
+    #[arg(long, default_value_t = 0.25)]
+    pub repeat_action_probability: f64,
+
+    // DQN (Mnih et al. 2015, Double DQN of van Hasselt et al. 2016).
+    /// Replay capacity in frames (each stored once).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub replay_capacity: usize,
+    /// Steps of uniform random play before any learning.
+    #[arg(long, default_value_t = 50_000)]
+    pub learning_starts: u64,
+    /// Agent steps between Q updates.
+    #[arg(long, default_value_t = 4)]
+    pub train_freq: u64,
+    /// Q minibatch size.
+    #[arg(long, default_value_t = 32)]
+    pub batch_size: usize,
+    /// Agent steps between target-network syncs.
+    #[arg(long, default_value_t = 10_000)]
+    pub target_update: u64,
+    /// Q optimiser.
+    #[arg(long, value_enum, default_value_t = OptimKind::Rmsprop)]
+    pub optimizer: OptimKind,
+    /// Q learning rate.
+    #[arg(long, default_value_t = 2.5e-4)]
+    pub lr: f64,
+    /// Huber threshold of the Bellman error (1 = DQN's error clipping).
+    #[arg(long, default_value_t = 1.0)]
+    pub huber_delta: f32,
+    /// Initial ε of ε-greedy.
+    #[arg(long, default_value_t = 1.0)]
+    pub eps_start: f64,
+    /// Final ε.
+    #[arg(long, default_value_t = 0.1)]
+    pub eps_end: f64,
+    /// Agent steps over which ε decays linearly.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub eps_decay_steps: u64,
+
+    // GDM, critic, RP, Q′ (GATS).
+    /// GDM base width ngf (authors: 24); the critic uses the same width.
+    #[arg(long, default_value_t = 24)]
+    pub ngf: usize,
+    /// Minibatch of GDM, critic and RP updates (authors: 128).
+    #[arg(long, default_value_t = 128)]
+    pub gan_batch: usize,
+    /// Agent steps between GDM/critic/RP/Q′ updates (authors: 16).
+    #[arg(long, default_value_t = 16)]
+    pub model_freq: u64,
+    /// Learning rate of GDM, critic, RP and Q′ (Adam).
+    #[arg(long, default_value_t = 2e-4)]
+    pub model_lr: f64,
+    /// Weight of the L1 loss (authors' code: 50).
+    #[arg(long, default_value_t = 50.0)]
+    pub lambda_l1: f32,
+    /// Weight of the L2 loss (authors' code: 50).
+    #[arg(long, default_value_t = 50.0)]
+    pub lambda_l2: f32,
+    /// Weight of the adversarial loss.
+    #[arg(long, default_value_t = 1.0)]
+    pub lambda_adv: f32,
+    /// Self-fed steps of the multi-step GDM loss (authors: 3).
+    #[arg(long, default_value_t = 3)]
+    pub rollout_len: usize,
+    /// Model updates over which scheduled sampling moves from real to self-fed inputs.
+    #[arg(long, default_value_t = 20_000)]
+    pub self_feed_ramp: u64,
+    /// Share of RP minibatches drawn among nonzero-reward transitions.
+    #[arg(long, default_value_t = 0.5)]
+    pub rp_nonzero_fraction: f64,
+
+    // Bookkeeping.
+    /// Agent steps between metric rows.
+    #[arg(long, default_value_t = 1_000)]
+    pub log_every: u64,
+    /// Agent steps between checkpoints (and PNG curves and frame strips).
+    #[arg(long, default_value_t = 25_000)]
+    pub ckpt_every: u64,
+    /// Where the nets run.
+    #[arg(long, value_enum, default_value_t = DeviceKind::Cpu)]
+    pub device: DeviceKind,
+}
+
+impl Config {
+    /// ε at agent step `t`.
+    pub fn epsilon(&self, t: u64) -> f64 {
+        let f = (t as f64 / self.eps_decay_steps.max(1) as f64).min(1.0);
+        self.eps_start + f * (self.eps_end - self.eps_start)
+    }
+
+    /// Share of self-fed GDM inputs after `updates` model updates.
+    pub fn self_feed(&self, updates: u64) -> f64 {
+        (updates as f64 / self.self_feed_ramp.max(1) as f64).min(1.0)
+    }
+
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.depth > crate::plan::tree::MAX_DEPTH {
+            return Err(format!(
+                "--depth must be at most {}",
+                crate::plan::tree::MAX_DEPTH
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return Err("--gamma must be in [0, 1]".into());
+        }
+        if self.batch_size == 0 || self.gan_batch == 0 || self.ngf == 0 || self.rollout_len == 0 {
+            return Err("batch sizes, --ngf and --rollout-len must be positive".into());
+        }
+        if self.replay_capacity < 1000 {
+            return Err("--replay-capacity must be at least 1000 frames".into());
+        }
+        if self.train_freq == 0
+            || self.model_freq == 0
+            || self.log_every == 0
+            || self.ckpt_every == 0
+        {
+            return Err("frequencies must be positive".into());
+        }
+        Ok(())
+    }
+}

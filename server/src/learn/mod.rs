@@ -1,0 +1,10 @@
+//! Learning: the replay buffer, optimisers, the agent's nets and updates, the GATS(H)
+//! training loop (Algorithm 1), evaluation, and pictures.
+
+pub mod config;
+pub mod nets;
+pub mod optim;
+pub mod plot;
+pub mod replay;
+
+pub use config::Config;

@@ -1,0 +1,481 @@
+//! The set of networks of one GATS agent, each in its own var map, and the update
+//! steps that train them. Also the learned model as the planner's blocks.
+
+use super::config::Config;
+use super::optim::Optim;
+use super::replay::Replay;
+use crate::blocks::{BlockResult, Dynamics, RewardModel, RewardPrediction, ValueFn};
+use crate::nets::critic::Critic;
+use crate::nets::gdm::{Gdm, GdmConfig};
+use crate::nets::q::QNet;
+use crate::nets::rp::{reward_class, RewardPredictor, REWARD_CLASSES};
+use crate::nets::sn::SN_SUFFIX;
+use crate::nets::{noise, one_hot, seeded_init, signed_frames, to_u8_frames, unit_frames};
+use candle_core::{DType, Device, Result, Tensor, D};
+use candle_nn::{VarBuilder, VarMap};
+use rand::Rng;
+use rand_pcg::Pcg64;
+
+/// Frames per state and frame side, fixed by the nets' shapes.
+pub const FRAMES: usize = 4;
+/// Frame side.
+pub const SIDE: usize = 84;
+const PIX: usize = SIDE * SIDE;
+
+/// Names of the var maps, also their checkpoint file stems.
+pub const NET_NAMES: [&str; 6] = ["q", "q_target", "q_prime", "gdm", "critic", "rp"];
+
+/// All networks of an agent.
+pub struct Agent {
+    /// Device of every tensor.
+    pub dev: Device,
+    /// Number of actions.
+    pub num_actions: usize,
+    /// Var maps by [`NET_NAMES`] order.
+    pub vars: Vec<VarMap>,
+    /// Q.
+    pub q: QNet,
+    /// Target Q.
+    pub q_target: QNet,
+    /// Q′, trained on generated frames.
+    pub q_prime: QNet,
+    /// The generator.
+    pub gdm: Gdm,
+    /// The critic.
+    pub critic: Critic,
+    /// The reward predictor.
+    pub rp: RewardPredictor,
+}
+
+/// Losses and figures of one model update.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ModelStats {
+    /// Mean L1 of the generator over the rollout, in [-1, 1] pixel units.
+    pub l1: f32,
+    /// Mean L2 likewise.
+    pub l2: f32,
+    /// Critic's Wasserstein estimate E[D(real)] − E[D(fake)].
+    pub w: f32,
+    /// RP reward-class accuracy on its minibatch.
+    pub rp_acc: f32,
+    /// Q′ Huber loss.
+    pub qp_loss: f32,
+}
+
+fn stacks(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
+    let mut out = Vec::with_capacity(ts.len() * FRAMES * PIX);
+    for &t in ts {
+        let ok = replay.write_stack(t + offset, &mut out);
+        debug_assert!(ok, "sampled sequences have complete stacks");
+    }
+    out
+}
+
+fn frames_at(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
+    ts.iter()
+        .flat_map(|&t| replay.frame(t + offset).iter().copied())
+        .collect()
+}
+
+fn huber(x: &Tensor, delta: f32) -> Result<Tensor> {
+    let a = x.abs()?;
+    let quad = (x.sqr()? * 0.5)?;
+    let lin = ((&a - 0.5 * delta as f64)? * delta as f64)?;
+    a.le(delta)?.where_cond(&quad, &lin)?.mean_all()
+}
+
+impl Agent {
+    /// Fresh nets, initialised from `seed`.
+    pub fn new(cfg: &Config, num_actions: usize, dev: &Device, rng: &mut Pcg64) -> Result<Agent> {
+        let vars: Vec<VarMap> = NET_NAMES.iter().map(|_| VarMap::new()).collect();
+        let vb = |i: usize| VarBuilder::from_varmap(&vars[i], DType::F32, dev);
+        let q = QNet::new(FRAMES, num_actions, vb(0))?;
+        let q_target = QNet::new(FRAMES, num_actions, vb(1))?;
+        let q_prime = QNet::new(FRAMES, num_actions, vb(2))?;
+        let gdm = Gdm::new(
+            GdmConfig {
+                ngf: cfg.ngf,
+                frames: FRAMES,
+                num_actions,
+            },
+            vb(3),
+        )?;
+        let critic = Critic::new(cfg.ngf, FRAMES, num_actions, vb(4))?;
+        let rp = RewardPredictor::new(FRAMES, num_actions, vb(5))?;
+        for v in &vars {
+            seeded_init(v, rng)?;
+        }
+        let agent = Agent {
+            dev: dev.clone(),
+            num_actions,
+            vars,
+            q,
+            q_target,
+            q_prime,
+            gdm,
+            critic,
+            rp,
+        };
+        agent.sync_target()?;
+        Ok(agent)
+    }
+
+    /// The var map of a net by name.
+    pub fn var_map(&self, name: &str) -> Option<&VarMap> {
+        NET_NAMES
+            .iter()
+            .position(|n| *n == name)
+            .map(|i| &self.vars[i])
+    }
+
+    /// Copies Q into the target net.
+    pub fn sync_target(&self) -> Result<()> {
+        let src = self.vars[0]
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("poisoned".into()))?;
+        let dst = self.vars[1]
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("poisoned".into()))?;
+        for (k, v) in src.iter() {
+            if let Some(t) = dst.get(k) {
+                t.set(v.as_tensor())?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Optimisers: Q with the configured kind and lr; the model nets with Adam at the model lr.
+    pub fn optimisers(&self, cfg: &Config) -> Result<Vec<Optim>> {
+        let make = |i: usize, kind, lr| {
+            let data = self.vars[i]
+                .data()
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("poisoned".into()))?;
+            Optim::new(kind, lr, &data, |k| k.ends_with(SN_SUFFIX))
+        };
+        use super::optim::OptimKind::Adam;
+        Ok(vec![
+            make(0, cfg.optimizer, cfg.lr)?,
+            make(2, Adam, cfg.model_lr)?,
+            make(3, Adam, cfg.model_lr)?,
+            make(4, Adam, cfg.model_lr)?,
+            make(5, Adam, cfg.model_lr)?,
+        ])
+    }
+
+    /// Q values of stacked u8 states `(n · FRAMES · 84²)`.
+    pub fn q_values(&self, net: &QNet, states: &[u8]) -> Result<Vec<Vec<f32>>> {
+        let n = states.len() / (FRAMES * PIX);
+        net.forward(&unit_frames(states, n, FRAMES, SIDE, &self.dev)?)?
+            .to_vec2::<f32>()
+    }
+
+    /// One Double-DQN update; returns the loss.
+    pub fn q_update(
+        &self,
+        opt: &mut Optim,
+        replay: &Replay,
+        cfg: &Config,
+        rng: &mut Pcg64,
+    ) -> Result<Option<f32>> {
+        let Some(ts) = replay.sample(rng, cfg.batch_size, 1, 0.0) else {
+            return Ok(None);
+        };
+        let loss = self.td_loss(&self.q, &stacks(replay, &ts, 0), replay, &ts, cfg)?;
+        opt.backward_step(&loss)?;
+        Ok(Some(loss.to_scalar::<f32>()?))
+    }
+
+    /// Huber TD loss of `net` on states `s` for the transitions at `ts`, toward the
+    /// Double-DQN target r + γ (1 − d) Q_target(s′, argmax_a Q(s′, a)).
+    fn td_loss(
+        &self,
+        net: &QNet,
+        s: &[u8],
+        replay: &Replay,
+        ts: &[u64],
+        cfg: &Config,
+    ) -> Result<Tensor> {
+        let n = ts.len();
+        let taken: Vec<_> = ts
+            .iter()
+            .map(|&t| replay.taken(t).expect("sampled transitions exist"))
+            .collect();
+        let s_next = unit_frames(&stacks(replay, ts, 1), n, FRAMES, SIDE, &self.dev)?;
+        let a_star = self.q.forward(&s_next)?.argmax(D::Minus1)?;
+        let q_next = self
+            .q_target
+            .forward(&s_next)?
+            .gather(&a_star.unsqueeze(1)?, 1)?
+            .squeeze(1)?;
+        let r: Vec<f32> = taken
+            .iter()
+            .map(|t| REWARD_CLASSES[reward_class(t.reward)])
+            .collect();
+        let notdone: Vec<f32> = taken
+            .iter()
+            .map(|t| if t.terminal { 0.0 } else { 1.0 })
+            .collect();
+        let r = Tensor::from_vec(r, n, &self.dev)?;
+        let nd = Tensor::from_vec(notdone, n, &self.dev)?;
+        let y = (r + ((q_next * nd)? * cfg.gamma as f64)?)?.detach();
+        let a = Tensor::from_vec(
+            taken.iter().map(|t| t.action as u32).collect::<Vec<_>>(),
+            (n, 1),
+            &self.dev,
+        )?;
+        let q = net
+            .forward(&unit_frames(s, n, FRAMES, SIDE, &self.dev)?)?
+            .gather(&a, 1)?
+            .squeeze(1)?;
+        huber(&(q - y)?, cfg.huber_delta)
+    }
+
+    /// One update of GDM (multi-step, scheduled sampling), critic, RP and Q′.
+    pub fn model_update(
+        &self,
+        opts: &mut [Optim],
+        replay: &Replay,
+        cfg: &Config,
+        updates: u64,
+        rng: &mut Pcg64,
+    ) -> Result<Option<ModelStats>> {
+        let l = cfg.rollout_len;
+        let Some(ts) = replay.sample(rng, cfg.gan_batch, l, 0.0) else {
+            return Ok(None);
+        };
+        let n = ts.len();
+        let dev = &self.dev;
+        let mut cur = signed_frames(&stacks(replay, &ts, 0), n, FRAMES, SIDE, dev)?;
+        let first = cur.clone();
+        let actions: Vec<Vec<usize>> = (0..l)
+            .map(|k| {
+                ts.iter()
+                    .map(|&t| replay.taken(t + k as u64).map_or(0, |x| x.action as usize))
+                    .collect()
+            })
+            .collect();
+        let p_self = cfg.self_feed(updates);
+        let (mut l1, mut l2) = (
+            Tensor::zeros((), DType::F32, dev)?,
+            Tensor::zeros((), DType::F32, dev)?,
+        );
+        let mut fake0 = None;
+        let mut real0 = None;
+        for (k, acts) in actions.iter().enumerate() {
+            let real = signed_frames(&frames_at(replay, &ts, k as u64 + 1), n, 1, SIDE, dev)?;
+            let z = noise(rng, n, SIDE, dev)?;
+            let pred = self
+                .gdm
+                .forward(&cur, &one_hot(acts, self.num_actions, dev)?, &z)?;
+            let diff = (&pred - &real)?;
+            l1 = (l1 + diff.abs()?.mean_all()?)?;
+            l2 = (l2 + diff.sqr()?.mean_all()?)?;
+            if k == 0 {
+                fake0 = Some(pred.clone());
+                real0 = Some(real.clone());
+            }
+            let fed = if rng.gen_bool(p_self) { pred } else { real };
+            cur = Tensor::cat(&[&cur.narrow(1, 1, FRAMES - 1)?, &fed], 1)?;
+        }
+        let (l1, l2) = ((l1 / l as f64)?, (l2 / l as f64)?);
+        let (fake0, real0) = (
+            fake0.expect("rollout_len ≥ 1"),
+            real0.expect("rollout_len ≥ 1"),
+        );
+        let a0 = one_hot(&actions[0], self.num_actions, dev)?;
+
+        // Critic: maximise D(real) − D(fake) (spectral norm keeps it Lipschitz).
+        let d_real = self
+            .critic
+            .forward_t(&first, &real0, &a0, true)?
+            .mean_all()?;
+        let d_fake = self
+            .critic
+            .forward_t(&first, &fake0.detach(), &a0, true)?
+            .mean_all()?;
+        let w = (&d_real - &d_fake)?;
+        opts[3].backward_step(&w.neg()?)?;
+
+        // Generator: adversarial + λ1 L1 + λ2 L2.
+        let adv = self
+            .critic
+            .forward_t(&first, &fake0, &a0, false)?
+            .mean_all()?
+            .neg()?;
+        let g_loss = ((adv * cfg.lambda_adv as f64)?
+            + (&l1 * cfg.lambda_l1 as f64)?
+            + (&l2 * cfg.lambda_l2 as f64)?)?;
+        opts[2].backward_step(&g_loss)?;
+
+        let rp_acc = self.rp_update(&mut opts[4], replay, cfg, rng)?;
+        let qp_loss = self.q_prime_update(&mut opts[1], replay, cfg, rng)?;
+        Ok(Some(ModelStats {
+            l1: l1.to_scalar()?,
+            l2: l2.to_scalar()?,
+            w: w.to_scalar()?,
+            rp_acc: rp_acc.unwrap_or(f32::NAN),
+            qp_loss: qp_loss.unwrap_or(f32::NAN),
+        }))
+    }
+
+    /// RP update on real transitions, oversampling nonzero rewards; returns accuracy.
+    fn rp_update(
+        &self,
+        opt: &mut Optim,
+        replay: &Replay,
+        cfg: &Config,
+        rng: &mut Pcg64,
+    ) -> Result<Option<f32>> {
+        let Some(ts) = replay.sample(rng, cfg.gan_batch, 1, cfg.rp_nonzero_fraction) else {
+            return Ok(None);
+        };
+        let n = ts.len();
+        let dev = &self.dev;
+        let taken: Vec<_> = ts
+            .iter()
+            .map(|&t| replay.taken(t).expect("sampled"))
+            .collect();
+        let s = signed_frames(&stacks(replay, &ts, 0), n, FRAMES, SIDE, dev)?;
+        let next = signed_frames(&frames_at(replay, &ts, 1), n, 1, SIDE, dev)?;
+        let a = one_hot(
+            &taken.iter().map(|t| t.action as usize).collect::<Vec<_>>(),
+            self.num_actions,
+            dev,
+        )?;
+        let (logits, done) = self.rp.forward(&s, &next, &a)?;
+        let classes: Vec<u32> = taken
+            .iter()
+            .map(|t| reward_class(t.reward) as u32)
+            .collect();
+        let target = Tensor::from_vec(classes.clone(), n, dev)?;
+        let ce = candle_nn::loss::cross_entropy(&logits, &target)?;
+        let dt = Tensor::from_vec(
+            taken
+                .iter()
+                .map(|t| t.terminal as u8 as f32)
+                .collect::<Vec<_>>(),
+            n,
+            dev,
+        )?;
+        let bce = candle_nn::loss::binary_cross_entropy_with_logit(&done, &dt)?;
+        opt.backward_step(&(ce + bce)?)?;
+        let pred: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
+        Ok(Some(
+            pred.iter().zip(&classes).filter(|(p, c)| p == c).count() as f32 / n as f32,
+        ))
+    }
+
+    /// Q′ update: on ŝ′ = (s frames 2..4, GDM(s, a)), toward the Double-DQN target of the
+    /// real transition taken from s′ (paper, Appendix C).
+    fn q_prime_update(
+        &self,
+        opt: &mut Optim,
+        replay: &Replay,
+        cfg: &Config,
+        rng: &mut Pcg64,
+    ) -> Result<Option<f32>> {
+        let Some(ts) = replay.sample(rng, cfg.batch_size, 2, 0.0) else {
+            return Ok(None);
+        };
+        let s = stacks(replay, &ts, 0);
+        let acts: Vec<usize> = ts
+            .iter()
+            .map(|&t| replay.taken(t).map_or(0, |x| x.action as usize))
+            .collect();
+        let gen = self.generate(&s, &acts, rng)?;
+        let next_ts: Vec<u64> = ts.iter().map(|t| t + 1).collect();
+        let loss = self.td_loss(&self.q_prime, &gen, replay, &next_ts, cfg)?;
+        opt.backward_step(&loss)?;
+        Ok(Some(loss.to_scalar::<f32>()?))
+    }
+
+    /// Next stacks from the GDM: each state's last 3 frames + the generated frame.
+    pub fn generate(&self, states: &[u8], actions: &[usize], rng: &mut Pcg64) -> Result<Vec<u8>> {
+        let n = actions.len();
+        let x = signed_frames(states, n, FRAMES, SIDE, &self.dev)?;
+        let z = noise(rng, n, SIDE, &self.dev)?;
+        let pred = self
+            .gdm
+            .forward(&x, &one_hot(actions, self.num_actions, &self.dev)?, &z)?;
+        let frames = to_u8_frames(&pred)?;
+        let mut out = Vec::with_capacity(n * FRAMES * PIX);
+        for i in 0..n {
+            let st = &states[i * FRAMES * PIX..(i + 1) * FRAMES * PIX];
+            out.extend_from_slice(&st[PIX..]);
+            out.extend_from_slice(&frames[i * PIX..(i + 1) * PIX]);
+        }
+        Ok(out)
+    }
+}
+
+/// The learned model as planning blocks over u8 frame stacks: GDM dynamics, RP rewards,
+/// Q′ (or Q) leaf values.
+pub struct Learned<'a> {
+    /// The nets.
+    pub agent: &'a Agent,
+    /// Value leaves with Q′ (true) or Q.
+    pub use_q_prime: bool,
+}
+
+impl Dynamics for Learned<'_> {
+    type State = Vec<u8>;
+
+    fn num_actions(&self) -> usize {
+        self.agent.num_actions
+    }
+
+    fn next_states(
+        &mut self,
+        states: &[Vec<u8>],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> BlockResult<Vec<Vec<u8>>> {
+        let flat: Vec<u8> = states.concat();
+        let next = self.agent.generate(&flat, actions, rng)?;
+        Ok(next.chunks(FRAMES * PIX).map(<[u8]>::to_vec).collect())
+    }
+}
+
+impl RewardModel<Vec<u8>> for Learned<'_> {
+    fn predict(
+        &mut self,
+        states: &[Vec<u8>],
+        actions: &[usize],
+        next: &[Vec<u8>],
+    ) -> BlockResult<Vec<RewardPrediction>> {
+        let a = self.agent;
+        let n = states.len();
+        let s = signed_frames(&states.concat(), n, FRAMES, SIDE, &a.dev)?;
+        let last: Vec<u8> = next
+            .iter()
+            .flat_map(|x| x[(FRAMES - 1) * PIX..].iter().copied())
+            .collect();
+        let nx = signed_frames(&last, n, 1, SIDE, &a.dev)?;
+        let (logits, done) =
+            a.rp.forward(&s, &nx, &one_hot(actions, a.num_actions, &a.dev)?)?;
+        let probs: Vec<Vec<f32>> = candle_nn::ops::softmax(&logits, D::Minus1)?.to_vec2()?;
+        let pt: Vec<f32> = candle_nn::ops::sigmoid(&done)?.to_vec1()?;
+        Ok(probs
+            .iter()
+            .zip(pt)
+            .map(|(p, t)| RewardPrediction {
+                probs: [p[0], p[1], p[2]],
+                p_terminal: t,
+            })
+            .collect())
+    }
+}
+
+impl ValueFn<Vec<u8>> for Learned<'_> {
+    fn values(&mut self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
+        let net = if self.use_q_prime {
+            &self.agent.q_prime
+        } else {
+            &self.agent.q
+        };
+        Ok(self.agent.q_values(net, &states.concat())?)
+    }
+}

@@ -1,0 +1,414 @@
+//! Replay buffer with every frame stored once (not as 4× stacks).
+//!
+//! Slot `t` holds the frame observed at time `t`, whether it opened an episode, and the
+//! transition taken from it (action, reward, terminal), if any. The stack of `t` is the
+//! `frames` newest frames up to `t`, padded at an episode start with the start frame
+//! (as Gymnasium's `FrameStackObservation`). A transition at `t` goes to frame `t + 1`.
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// The transition taken from one frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Taken {
+    /// The agent's action.
+    pub action: u8,
+    /// The env reward (unclipped).
+    pub reward: f32,
+    /// The step ended the episode by termination (not truncation).
+    pub terminal: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Slot {
+    start: bool,
+    taken: Option<Taken>,
+}
+
+/// A ring of frames.
+#[derive(Debug, Clone)]
+pub struct Replay {
+    side: usize,
+    frames_per_state: usize,
+    capacity: usize,
+    pixels: Vec<u8>,
+    slots: Vec<Slot>,
+    /// Absolute time of the next frame to write.
+    next: u64,
+    /// Times with a transition whose reward is nonzero, for oversampling.
+    nonzero: Vec<u64>,
+}
+
+/// One sampled transition, as indices into the buffer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transition {
+    /// Time of the state.
+    pub t: u64,
+    /// What was taken from it.
+    pub taken: Taken,
+}
+
+impl Replay {
+    /// A buffer of `capacity` frames of `side×side`, states of `frames_per_state` frames.
+    pub fn new(capacity: usize, side: usize, frames_per_state: usize) -> Self {
+        assert!(capacity > frames_per_state + 1);
+        Replay {
+            side,
+            frames_per_state,
+            capacity,
+            pixels: vec![0; capacity * side * side],
+            slots: vec![
+                Slot {
+                    start: false,
+                    taken: None
+                };
+                capacity
+            ],
+            next: 0,
+            nonzero: Vec::new(),
+        }
+    }
+
+    /// Bytes held by the frames at full capacity.
+    pub fn memory_bytes(&self) -> usize {
+        self.pixels.len() + self.slots.len() * std::mem::size_of::<Slot>()
+    }
+
+    /// Frames stored so far (at most the capacity).
+    pub fn len(&self) -> usize {
+        (self.next as usize).min(self.capacity)
+    }
+
+    /// Nothing stored yet.
+    pub fn is_empty(&self) -> bool {
+        self.next == 0
+    }
+
+    /// Frame side.
+    pub fn side(&self) -> usize {
+        self.side
+    }
+
+    fn oldest(&self) -> u64 {
+        self.next.saturating_sub(self.capacity as u64)
+    }
+
+    fn slot(&self, t: u64) -> usize {
+        (t % self.capacity as u64) as usize
+    }
+
+    /// Appends the first frame of an episode (the newest frame of the reset observation).
+    pub fn push_start(&mut self, frame: &[u8]) -> u64 {
+        self.push(frame, true)
+    }
+
+    /// Records the transition taken from the newest frame and appends the frame it led to.
+    pub fn push_step(&mut self, taken: Taken, next_frame: &[u8]) -> u64 {
+        assert!(self.next > 0, "push_start first");
+        let last = self.next - 1;
+        let s = self.slot(last);
+        self.slots[s].taken = Some(taken);
+        if taken.reward != 0.0 {
+            self.nonzero.push(last);
+        }
+        self.push(next_frame, false)
+    }
+
+    fn push(&mut self, frame: &[u8], start: bool) -> u64 {
+        let n = self.side * self.side;
+        assert_eq!(frame.len(), n);
+        let t = self.next;
+        let s = self.slot(t);
+        self.pixels[s * n..(s + 1) * n].copy_from_slice(frame);
+        self.slots[s] = Slot { start, taken: None };
+        self.next += 1;
+        let oldest = self.oldest();
+        if self
+            .nonzero
+            .first()
+            .is_some_and(|&f| f < oldest + self.frames_per_state as u64)
+        {
+            self.nonzero
+                .retain(|&x| x >= oldest + self.frames_per_state as u64);
+        }
+        t
+    }
+
+    /// The frame at time `t`.
+    pub fn frame(&self, t: u64) -> &[u8] {
+        let n = self.side * self.side;
+        let s = self.slot(t);
+        &self.pixels[s * n..(s + 1) * n]
+    }
+
+    /// Times of the stack ending at `t`, oldest first; `None` if it reaches frames
+    /// already overwritten.
+    fn stack_times(&self, t: u64) -> Option<Vec<u64>> {
+        let k = self.frames_per_state;
+        let mut times = vec![t; k];
+        let mut cur = t;
+        for i in (0..k - 1).rev() {
+            if !self.slots[self.slot(cur)].start && cur > self.oldest() {
+                cur -= 1;
+            } else if !self.slots[self.slot(cur)].start {
+                return None;
+            }
+            times[i] = cur;
+        }
+        Some(times)
+    }
+
+    /// Writes the stack ending at `t` (`frames·side²` bytes) into `out`.
+    pub fn write_stack(&self, t: u64, out: &mut Vec<u8>) -> bool {
+        match self.stack_times(t) {
+            Some(times) => {
+                for u in times {
+                    out.extend_from_slice(self.frame(u));
+                }
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Transitions `t, t+1, …, t+len-1` are all stored, follow each other within one
+    /// episode (only the last may be terminal), and the stack at `t` is complete.
+    pub fn valid_sequence(&self, t: u64, len: usize) -> bool {
+        if t < self.oldest() || t + len as u64 >= self.next || self.stack_times(t).is_none() {
+            return false;
+        }
+        (0..len as u64).all(|i| {
+            let s = &self.slots[self.slot(t + i)];
+            match s.taken {
+                Some(tk) => !(tk.terminal && i + 1 < len as u64),
+                None => false,
+            }
+        })
+    }
+
+    /// The transition taken at `t` (which must be valid).
+    pub fn taken(&self, t: u64) -> Option<Taken> {
+        self.slots[self.slot(t)].taken
+    }
+
+    /// Samples `n` times `t` at which a sequence of `len` transitions starts, uniformly;
+    /// with `nonzero_fraction > 0`, about that share is drawn among transitions with a
+    /// nonzero reward at `t` (RP batches oversample the rare rewards). `None` when
+    /// the buffer has no valid sequence yet.
+    pub fn sample<R: Rng>(
+        &self,
+        rng: &mut R,
+        n: usize,
+        len: usize,
+        nonzero_fraction: f64,
+    ) -> Option<Vec<u64>> {
+        let (lo, hi) = (self.oldest(), self.next);
+        if hi <= lo + len as u64 + 1 {
+            return None;
+        }
+        let mut out = Vec::with_capacity(n);
+        let mut tries = 0;
+        while out.len() < n {
+            tries += 1;
+            if tries > 1000 * n {
+                return None;
+            }
+            let t = if !self.nonzero.is_empty() && rng.gen_bool(nonzero_fraction) {
+                self.nonzero[rng.gen_range(0..self.nonzero.len())]
+            } else {
+                rng.gen_range(lo..hi)
+            };
+            if self.valid_sequence(t, len) {
+                out.push(t);
+            }
+        }
+        Some(out)
+    }
+
+    /// A compact form for checkpoints: metadata + lz4-compressed frames (Atari frames
+    /// compress 20–50×).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let meta = ReplayMeta {
+            side: self.side,
+            frames_per_state: self.frames_per_state,
+            capacity: self.capacity,
+            next: self.next,
+            slots: self.slots.clone(),
+            nonzero: self.nonzero.clone(),
+        };
+        let meta = serde_json::to_vec(&meta).expect("replay metadata serialises");
+        let pixels = lz4_flex::compress_prepend_size(&self.pixels);
+        let mut out = Vec::with_capacity(16 + meta.len() + pixels.len());
+        out.extend_from_slice(b"GATSRPL1");
+        out.extend_from_slice(&(meta.len() as u64).to_le_bytes());
+        out.extend_from_slice(&meta);
+        out.extend_from_slice(&pixels);
+        out
+    }
+
+    /// Reads [`Replay::to_bytes`]'s form.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Replay, String> {
+        let body = bytes
+            .strip_prefix(b"GATSRPL1")
+            .ok_or("not a gats replay file")?;
+        let (len, rest) = body.split_at_checked(8).ok_or("truncated replay file")?;
+        let n = u64::from_le_bytes(len.try_into().map_err(|_| "truncated")?) as usize;
+        let (meta, pixels) = rest
+            .split_at_checked(n)
+            .ok_or("truncated replay metadata")?;
+        let m: ReplayMeta =
+            serde_json::from_slice(meta).map_err(|e| format!("replay metadata: {e}"))?;
+        let pixels = lz4_flex::decompress_size_prepended(pixels)
+            .map_err(|e| format!("replay frames: {e}"))?;
+        if pixels.len() != m.capacity * m.side * m.side || m.slots.len() != m.capacity {
+            return Err("replay sizes do not match".into());
+        }
+        Ok(Replay {
+            side: m.side,
+            frames_per_state: m.frames_per_state,
+            capacity: m.capacity,
+            pixels,
+            slots: m.slots,
+            next: m.next,
+            nonzero: m.nonzero,
+        })
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct ReplayMeta {
+    side: usize,
+    frames_per_state: usize,
+    capacity: usize,
+    next: u64,
+    slots: Vec<Slot>,
+    nonzero: Vec<u64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn frame(v: u8) -> Vec<u8> {
+        vec![v; 4]
+    }
+
+    fn step(r: &mut Replay, v: u8, reward: f32, terminal: bool) {
+        r.push_step(
+            Taken {
+                action: v % 6,
+                reward,
+                terminal,
+            },
+            &frame(v),
+        );
+    }
+
+    #[test]
+    fn stacks_pad_at_episode_starts_and_respect_boundaries() {
+        let mut r = Replay::new(32, 2, 4);
+        r.push_start(&frame(1));
+        step(&mut r, 2, 0.0, false);
+        step(&mut r, 3, 1.0, true);
+        r.push_start(&frame(10));
+        step(&mut r, 11, 0.0, false);
+        let mut s = Vec::new();
+        assert!(r.write_stack(1, &mut s));
+        assert_eq!(s.chunks(4).map(|c| c[0]).collect::<Vec<_>>(), [1, 1, 1, 2]);
+        s.clear();
+        // The stack of the second episode's second frame never reaches into the first.
+        assert!(r.write_stack(4, &mut s));
+        assert_eq!(
+            s.chunks(4).map(|c| c[0]).collect::<Vec<_>>(),
+            [10, 10, 10, 11]
+        );
+        // Transitions: 0 → 1 → 2 (terminal); frame 2 has none; 3 → 4.
+        assert!(r.valid_sequence(0, 2));
+        assert!(!r.valid_sequence(0, 3), "crosses the episode end");
+        assert!(r.valid_sequence(1, 1), "a terminal last transition is fine");
+        assert!(
+            !r.valid_sequence(2, 1),
+            "the final frame of an episode has no transition"
+        );
+        assert!(r.valid_sequence(3, 1));
+        assert!(
+            !r.valid_sequence(4, 1),
+            "the newest frame has no transition yet"
+        );
+    }
+
+    #[test]
+    fn overwritten_frames_are_never_sampled() {
+        let mut r = Replay::new(8, 2, 4);
+        r.push_start(&frame(0));
+        for v in 1..30 {
+            step(&mut r, v, if v % 5 == 0 { 1.0 } else { 0.0 }, false);
+        }
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
+        let ts = r.sample(&mut rng, 200, 1, 0.5).unwrap();
+        for t in ts {
+            assert!(t >= 30 - 8 + 3, "t = {t} reaches overwritten frames");
+            let mut s = Vec::new();
+            assert!(r.write_stack(t, &mut s));
+            assert_eq!(
+                s.chunks(4).map(|c| c[0] as u64).collect::<Vec<_>>(),
+                [t - 3, t - 2, t - 1, t]
+            );
+        }
+    }
+
+    #[test]
+    fn nonzero_rewards_are_oversampled() {
+        let mut r = Replay::new(1000, 2, 4);
+        r.push_start(&frame(0));
+        for v in 1..=900u32 {
+            step(
+                &mut r,
+                (v % 250) as u8,
+                if v % 100 == 0 { -1.0 } else { 0.0 },
+                false,
+            );
+        }
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let ts = r.sample(&mut rng, 1000, 1, 0.5).unwrap();
+        let share = ts
+            .iter()
+            .filter(|&&t| r.taken(t).unwrap().reward != 0.0)
+            .count() as f64
+            / 1000.0;
+        assert!(
+            (0.4..0.6).contains(&share),
+            "nonzero share {share}, natural rate 1%"
+        );
+    }
+
+    #[test]
+    fn compact_form_roundtrips_and_compresses() {
+        let mut r = Replay::new(64, 84, 4);
+        r.push_start(&vec![87; 84 * 84]);
+        for v in 0..40u8 {
+            let mut f = vec![87u8; 84 * 84];
+            f[v as usize * 10] = 200;
+            r.push_step(
+                Taken {
+                    action: v % 6,
+                    reward: 0.0,
+                    terminal: false,
+                },
+                &f,
+            );
+        }
+        let bytes = r.to_bytes();
+        assert!(
+            bytes.len() * 20 < r.memory_bytes(),
+            "{} bytes for {}",
+            bytes.len(),
+            r.memory_bytes()
+        );
+        let back = Replay::from_bytes(&bytes).unwrap();
+        assert_eq!(back.pixels, r.pixels);
+        assert_eq!(back.next, r.next);
+        assert!(Replay::from_bytes(&bytes[..bytes.len() / 2]).is_err());
+    }
+}

@@ -1,0 +1,202 @@
+//! GDM: the generative dynamics model, a pix2pix-style U-Net that maps the last
+//! `frames` frames, an action and a noise plane to the next frame.
+//!
+//! Encoder 4×4/2 convs 84 → 42 → 20 → 10 → 5, then two 3×3/1 convs, channels
+//! ngf·(1, 2, 4, 8, 8, 8); decoder of transposed convs mirroring it, each level fed the
+//! one-hot action tiled over its plane and the encoder's skip connection. GroupNorm
+//! (not BatchNorm: no train/eval drift, batch-1 planning behaves like training),
+//! LeakyReLU 0.2 in the encoder, ReLU in the decoder, tanh output.
+
+use super::tiled_actions;
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{
+    conv2d, conv_transpose2d, group_norm, Conv2d, Conv2dConfig, ConvTranspose2d,
+    ConvTranspose2dConfig, GroupNorm, VarBuilder,
+};
+
+/// Sizes of a GDM.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct GdmConfig {
+    /// Base width (authors: 24).
+    pub ngf: usize,
+    /// Conditioning frames.
+    pub frames: usize,
+    /// Discrete actions.
+    pub num_actions: usize,
+}
+
+fn groups(channels: usize) -> usize {
+    [8, 4, 2, 1]
+        .into_iter()
+        .find(|g| channels.is_multiple_of(*g))
+        .unwrap_or(1)
+}
+
+#[derive(Debug, Clone)]
+struct Down {
+    conv: Conv2d,
+    norm: Option<GroupNorm>,
+}
+
+#[derive(Debug, Clone)]
+struct Up {
+    conv: ConvTranspose2d,
+    norm: Option<GroupNorm>,
+}
+
+/// The U-Net generator.
+#[derive(Debug, Clone)]
+pub struct Gdm {
+    cfg: GdmConfig,
+    down: Vec<Down>,
+    up: Vec<Up>,
+}
+
+// (out multiplier, kernel, stride, padding) of the six encoder levels; planes 42, 20, 10, 5, 5, 5.
+const ENC: [(usize, usize, usize, usize); 6] = [
+    (1, 4, 2, 1),
+    (2, 4, 2, 0),
+    (4, 4, 2, 1),
+    (8, 4, 2, 1),
+    (8, 3, 1, 1),
+    (8, 3, 1, 1),
+];
+
+impl Gdm {
+    /// A generator of the given sizes.
+    pub fn new(cfg: GdmConfig, vb: VarBuilder) -> Result<Self> {
+        let (ngf, a) = (cfg.ngf, cfg.num_actions);
+        let mut down = Vec::new();
+        let mut inp = cfg.frames + 1; // frames + one noise plane
+        for (i, &(m, k, s, p)) in ENC.iter().enumerate() {
+            let out = ngf * m;
+            let conv = conv2d(
+                inp,
+                out,
+                k,
+                Conv2dConfig {
+                    stride: s,
+                    padding: p,
+                    ..Default::default()
+                },
+                vb.pp(format!("e{i}")),
+            )?;
+            let norm = (i > 0)
+                .then(|| group_norm(groups(out), out, 1e-5, vb.pp(format!("e{i}n"))))
+                .transpose()?;
+            down.push(Down { conv, norm });
+            inp = out;
+        }
+        // Decoder level j undoes encoder level 5 - j; its input is the previous level's
+        // output, the skip of the matching encoder level (none at the bottleneck), and the action.
+        let mut up = Vec::new();
+        let mut prev = ngf * ENC[5].0;
+        for j in 0..6 {
+            let level = 5 - j;
+            let (_, k, s, p) = ENC[level];
+            let skip = if j == 0 { 0 } else { ngf * ENC[level].0 };
+            let out = if level == 0 {
+                1
+            } else {
+                ngf * ENC[level - 1].0
+            };
+            let cfg_t = ConvTranspose2dConfig {
+                stride: s,
+                padding: p,
+                ..Default::default()
+            };
+            let conv =
+                conv_transpose2d(prev + skip + a, out, k, cfg_t, vb.pp(format!("d{level}")))?;
+            let norm = (level > 0)
+                .then(|| group_norm(groups(out), out, 1e-5, vb.pp(format!("d{level}n"))))
+                .transpose()?;
+            up.push(Up { conv, norm });
+            prev = out;
+        }
+        Ok(Gdm { cfg, down, up })
+    }
+
+    /// The sizes.
+    pub fn config(&self) -> GdmConfig {
+        self.cfg
+    }
+
+    /// `frames (B, F, 84, 84)` in [-1, 1], `onehot (B, A)`, `noise (B, 1, 84, 84)` →
+    /// next frame `(B, 1, 84, 84)` in [-1, 1].
+    pub fn forward(&self, frames: &Tensor, onehot: &Tensor, noise: &Tensor) -> Result<Tensor> {
+        let mut x = Tensor::cat(&[frames, noise], 1)?;
+        let mut skips = Vec::with_capacity(6);
+        for d in &self.down {
+            x = d.conv.forward(&x)?;
+            if let Some(n) = &d.norm {
+                x = n.forward(&x)?;
+            }
+            x = candle_nn::ops::leaky_relu(&x, 0.2)?;
+            skips.push(x.clone());
+        }
+        for (j, u) in self.up.iter().enumerate() {
+            let (_, _, h, w) = x.dims4()?;
+            let act = tiled_actions(onehot, h, w)?;
+            let inp = if j == 0 {
+                Tensor::cat(&[&x, &act], 1)?
+            } else {
+                Tensor::cat(&[&x, &skips[5 - j], &act], 1)?
+            };
+            x = u.conv.forward(&inp)?;
+            match &u.norm {
+                Some(n) => x = n.forward(&x)?.relu()?,
+                None => x = x.tanh()?,
+            }
+        }
+        Ok(x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nets::testing::assert_grads_reach;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn shapes_and_gradient_flow() -> Result<()> {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let cfg = GdmConfig {
+            ngf: 8,
+            frames: 4,
+            num_actions: 6,
+        };
+        let g = Gdm::new(cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev))?;
+        let x = Tensor::rand(-1f32, 1.0, (2, 4, 84, 84), &dev)?;
+        let a = crate::nets::one_hot(&[1, 5], 6, &dev)?;
+        let z = Tensor::randn(0f32, 1.0, (2, 1, 84, 84), &dev)?;
+        let y = g.forward(&x, &a, &z)?;
+        assert_eq!(y.dims(), [2, 1, 84, 84]);
+        let range = y.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(range <= 1.0, "tanh output out of range: {range}");
+        assert_grads_reach(&y.sqr()?.mean_all()?, &vars.all_vars())
+    }
+
+    #[test]
+    fn the_action_changes_the_prediction() -> Result<()> {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let g = Gdm::new(
+            GdmConfig {
+                ngf: 8,
+                frames: 4,
+                num_actions: 6,
+            },
+            VarBuilder::from_varmap(&vars, DType::F32, &dev),
+        )?;
+        let x = Tensor::rand(-1f32, 1.0, (1, 4, 84, 84), &dev)?;
+        let z = Tensor::zeros((1, 1, 84, 84), DType::F32, &dev)?;
+        let y0 = g.forward(&x, &crate::nets::one_hot(&[0], 6, &dev)?, &z)?;
+        let y1 = g.forward(&x, &crate::nets::one_hot(&[3], 6, &dev)?, &z)?;
+        let diff = (y0 - y1)?.abs()?.sum_all()?.to_scalar::<f32>()?;
+        assert!(diff > 0.0);
+        Ok(())
+    }
+}

@@ -1,0 +1,126 @@
+//! The paper's networks in candle, each file one module: its struct, `new(vb)`, `forward`.
+//!
+//! - [`q::QNet`]: Nature-DQN torso (Q and Q′).
+//! - [`gdm::Gdm`]: pix2pix-style U-Net generator of the next frame.
+//! - [`critic::Critic`]: WGAN critic with spectral normalisation.
+//! - [`rp::RewardPredictor`]: reward class {-1, 0, +1} and termination.
+//!
+//! Frames enter the nets as f32: Q and RP take `x / 255`, the GDM and the critic
+//! `x / 127.5 - 1` (the range of the generator's tanh).
+
+pub mod critic;
+pub mod gdm;
+pub mod q;
+pub mod rp;
+pub mod sn;
+
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::VarMap;
+use rand::Rng;
+
+/// Frames `(B, C, H, W)` of u8 as f32 in [0, 1].
+pub fn unit_frames(bytes: &[u8], b: usize, c: usize, side: usize, dev: &Device) -> Result<Tensor> {
+    Tensor::from_slice(bytes, (b, c, side, side), dev)?.to_dtype(DType::F32)? / 255.0
+}
+
+/// Frames `(B, C, H, W)` of u8 as f32 in [-1, 1].
+pub fn signed_frames(
+    bytes: &[u8],
+    b: usize,
+    c: usize,
+    side: usize,
+    dev: &Device,
+) -> Result<Tensor> {
+    (Tensor::from_slice(bytes, (b, c, side, side), dev)?.to_dtype(DType::F32)? / 127.5)? - 1.0
+}
+
+/// Generator output in [-1, 1] back to u8 frames, rounded.
+pub fn to_u8_frames(x: &Tensor) -> Result<Vec<u8>> {
+    let x = ((x.clamp(-1.0, 1.0)? + 1.0)? * 127.5)?.round()?;
+    x.flatten_all()?.to_dtype(DType::U8)?.to_vec1::<u8>()
+}
+
+/// One-hot rows `(B, A)`.
+pub fn one_hot(actions: &[usize], num_actions: usize, dev: &Device) -> Result<Tensor> {
+    let mut v = vec![0f32; actions.len() * num_actions];
+    for (i, &a) in actions.iter().enumerate() {
+        v[i * num_actions + a.min(num_actions - 1)] = 1.0;
+    }
+    Tensor::from_vec(v, (actions.len(), num_actions), dev)
+}
+
+/// One-hot actions tiled over an `h×w` plane: `(B, A, h, w)`.
+pub fn tiled_actions(onehot: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    let (b, a) = onehot.dims2()?;
+    onehot
+        .reshape((b, a, 1, 1))?
+        .broadcast_as((b, a, h, w))?
+        .contiguous()
+}
+
+/// Gaussian noise `(B, 1, side, side)` drawn from the caller's RNG, so that generation
+/// is reproducible from a seed.
+pub fn noise<R: Rng>(rng: &mut R, b: usize, side: usize, dev: &Device) -> Result<Tensor> {
+    let v: Vec<f32> = (0..b * side * side).map(|_| standard_normal(rng)).collect();
+    Tensor::from_vec(v, (b, 1, side, side), dev)
+}
+
+/// Re-initialises every variable of `vars` from a seeded RNG (candle's CPU RNG cannot be
+/// seeded): weights of rank ≥ 2 He-normal over their fan-in, rank-1 `weight`s (norm
+/// scales) 1, `sn_u` vectors unit Gaussian, everything else (biases) 0. Variables are
+/// visited in name order, so the result depends on the seed alone.
+pub fn seeded_init<R: Rng>(vars: &VarMap, rng: &mut R) -> Result<()> {
+    let data = vars
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("var map poisoned".into()))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        let n: usize = dims.iter().product();
+        let values: Vec<f32> = if name.ends_with("sn_u") {
+            (0..n).map(|_| standard_normal(rng)).collect()
+        } else if dims.len() >= 2 {
+            let fan_in: usize = dims[1..].iter().product();
+            let std = (2.0 / fan_in as f32).sqrt();
+            (0..n).map(|_| standard_normal(rng) * std).collect()
+        } else if name.ends_with("weight") {
+            vec![1.0; n]
+        } else {
+            vec![0.0; n]
+        };
+        var.set(&Tensor::from_vec(values, dims, var.device())?)?;
+    }
+    Ok(())
+}
+
+/// One draw of N(0, 1) (Box–Muller), so that the nets need no extra crate.
+pub fn standard_normal<R: Rng>(rng: &mut R) -> f32 {
+    let u1: f64 = rng.gen::<f64>().max(1e-12);
+    let u2: f64 = rng.gen();
+    ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+}
+
+#[cfg(test)]
+pub(crate) mod testing {
+    use candle_core::{Result, Tensor, Var};
+
+    /// The gradient of `loss` reaches every variable, with a finite, non-zero norm.
+    pub fn assert_grads_reach(loss: &Tensor, vars: &[Var]) -> Result<()> {
+        let grads = loss.backward()?;
+        for v in vars {
+            let g = grads
+                .get(v)
+                .unwrap_or_else(|| panic!("no gradient for a var of shape {:?}", v.dims()));
+            let norm = g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+            assert!(
+                norm.is_finite() && norm > 0.0,
+                "gradient norm {norm} for a var of shape {:?}",
+                v.dims()
+            );
+        }
+        Ok(())
+    }
+}
