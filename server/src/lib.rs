@@ -4,6 +4,7 @@
 //! - [`serve`]: sessions, request handling and the Zenoh queryable.
 
 pub mod blocks;
+pub mod ckpt;
 pub mod env;
 pub mod learn;
 pub mod nets;

@@ -73,6 +73,21 @@ pub fn validate_options(o: &EnvOptions) -> Result<(), EnvError> {
     Ok(())
 }
 
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedEnv {
+    #[serde(with = "serde_bytes")]
+    ale: Vec<u8>,
+    buf: [Vec<u8>; 2],
+    stack: Vec<Vec<u8>>,
+    head: usize,
+    last_action: i32,
+    phase: u8,
+    elapsed_steps: u64,
+    episode_return: f64,
+    rng: Pcg64,
+    seeded: bool,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Phase {
     NeverReset,
@@ -350,6 +365,54 @@ impl AtariEnv {
         self.episode_return = s.episode_return;
     }
 
+    /// The whole env state, RNG included, as bytes (for training checkpoints): a
+    /// restored env continues exactly as this one would.
+    pub fn save_state(&mut self) -> Vec<u8> {
+        let saved = SavedEnv {
+            ale: self.ale.clone_state().encode(),
+            buf: self.buf.clone(),
+            stack: self.stack.clone(),
+            head: self.head,
+            last_action: self.last_action,
+            phase: self.phase as u8,
+            elapsed_steps: self.elapsed_steps,
+            episode_return: self.episode_return,
+            rng: self.rng.clone(),
+            seeded: self.seeded,
+        };
+        rmp_serde::to_vec(&saved).expect("env state serialises")
+    }
+
+    /// Restores [`AtariEnv::save_state`] into an env made with the same options.
+    pub fn load_state(&mut self, bytes: &[u8]) -> Result<(), String> {
+        let s: SavedEnv = rmp_serde::from_slice(bytes).map_err(|e| format!("env state: {e}"))?;
+        if s.stack.len() != self.stack.len() || s.buf.iter().any(|b| b.len() != RAW) {
+            return Err("env state does not match these options".into());
+        }
+        self.ale
+            .restore_state(&super::ale::AleState::decode(&s.ale));
+        self.buf = s.buf;
+        self.stack = s.stack;
+        self.head = s.head;
+        self.last_action = s.last_action;
+        self.phase = match s.phase {
+            0 => Phase::NeverReset,
+            1 => Phase::Running,
+            _ => Phase::Ended,
+        };
+        self.elapsed_steps = s.elapsed_steps;
+        self.episode_return = s.episode_return;
+        self.rng = s.rng;
+        self.seeded = s.seeded;
+        Ok(())
+    }
+
+    /// The newest processed frame (`size²` bytes).
+    pub fn newest_frame(&self) -> &[u8] {
+        let k = self.stack.len();
+        &self.stack[(self.head + k - 1) % k]
+    }
+
     /// Whether the episode has ended (terminated or truncated).
     pub fn episode_ended(&self) -> bool {
         self.phase == Phase::Ended
@@ -483,6 +546,24 @@ mod tests {
         assert!(matches!(env.step(0), Err(EnvError::NeedsReset(_))));
         env.reset(None);
         assert!(env.step(5).is_ok());
+    }
+
+    #[test]
+    fn saved_state_continues_exactly() {
+        let actions: Vec<i64> = (0..200).map(|i| (i * 5 % 6) as i64).collect();
+        let mut a = AtariEnv::new(&rom(), opts(0.25, 30)).unwrap();
+        a.reset(Some(9));
+        for &x in &actions[..50] {
+            a.step(x).unwrap();
+        }
+        let saved = a.save_state();
+        let mut b = AtariEnv::new(&rom(), opts(0.25, 30)).unwrap();
+        b.load_state(&saved).unwrap();
+        for &x in &actions[50..] {
+            assert_eq!(a.step(x).unwrap(), b.step(x).unwrap());
+            assert_eq!(a.observation(), b.observation());
+        }
+        assert!(b.load_state(&saved[..10]).is_err());
     }
 
     #[test]

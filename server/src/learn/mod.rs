@@ -8,3 +8,5 @@ pub mod plot;
 pub mod replay;
 
 pub use config::Config;
+pub mod eval;
+pub mod train;

@@ -92,7 +92,10 @@ impl Optim {
     pub fn state(&self, prefix: &str) -> (HashMap<String, Tensor>, u64) {
         let mut out = HashMap::new();
         for (i, (name, _)) in self.vars.iter().enumerate() {
-            out.insert(format!("{prefix}.m.{name}"), self.m[i].clone());
+            // RMSprop keeps no first moment.
+            if self.kind == OptimKind::Adam {
+                out.insert(format!("{prefix}.m.{name}"), self.m[i].clone());
+            }
             out.insert(format!("{prefix}.v.{name}"), self.v[i].clone());
         }
         (out, self.step)
@@ -112,7 +115,9 @@ impl Optim {
                     .cloned()
                     .ok_or_else(|| candle_core::Error::Msg(format!("optimiser state lacks {k}")))
             };
-            self.m[i] = get(format!("{prefix}.m.{name}"))?;
+            if self.kind == OptimKind::Adam {
+                self.m[i] = get(format!("{prefix}.m.{name}"))?;
+            }
             self.v[i] = get(format!("{prefix}.v.{name}"))?;
         }
         self.step = step;

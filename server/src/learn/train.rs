@@ -1,0 +1,500 @@
+//! GATS(H), Algorithm 1 of the paper, top to bottom in one place:
+//!
+//! 1. act ε-greedily on the planner's values (H = 0: on Q itself, plain DQN);
+//! 2. store the transition (frames once) in the replay buffer;
+//! 3. every `train_freq` steps a Double-DQN update of Q; every `target_update` steps a
+//!    target sync;
+//! 4. for H ≥ 1, every `model_freq` steps one update each of the GDM (multi-step,
+//!    scheduled sampling, adversarial + L1 + L2), the critic, the RP and Q′;
+//! 5. every `log_every` steps a metrics row, every `ckpt_every` a checkpoint, curves and
+//!    a frame strip.
+//!
+//! Logged metrics (`metrics.csv`): step, q_loss, gdm_l1, gdm_l2, gdm_w, rp_acc, qp_loss,
+//! planner_ms, steps_per_s, epsilon, replay_frames. Episodes (`episodes.csv`): step,
+//! episode, return, length.
+
+use super::config::{Config, DeviceKind, PlannerKind};
+use super::nets::{Agent, Learned, ModelStats, FRAMES, NET_NAMES, SIDE};
+use super::optim::Optim;
+use super::plot;
+use super::replay::{Replay, Taken};
+use crate::blocks::{Planner, World};
+use crate::ckpt::{self, Checkpoint, Meta};
+use crate::env::{AtariEnv, Rom};
+use crate::plan::{FullTree, Uct};
+use candle_core::Device;
+use gats_schemas::EnvOptions;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Errors of a training run.
+pub type TrainResult<T> = anyhow::Result<T>;
+
+/// The device for a config.
+pub fn device(kind: DeviceKind) -> TrainResult<Device> {
+    match kind {
+        DeviceKind::Cpu => Ok(Device::Cpu),
+        DeviceKind::Cuda => Device::new_cuda(0).map_err(|e| {
+            anyhow::anyhow!(
+                "--device cuda: {e} (build with `--features cuda` on a machine with CUDA)"
+            )
+        }),
+    }
+}
+
+/// The env options of a training run.
+pub fn env_options(cfg: &Config) -> EnvOptions {
+    EnvOptions {
+        repeat_action_probability: cfg.repeat_action_probability,
+        ..EnvOptions::default()
+    }
+}
+
+#[derive(Default)]
+struct Window {
+    q_loss: (f64, u32),
+    model: Vec<ModelStats>,
+    planner_us: (f64, u32),
+    start: Option<Instant>,
+    steps: u64,
+}
+
+fn mean(x: (f64, u32)) -> f64 {
+    if x.1 == 0 {
+        f64::NAN
+    } else {
+        x.0 / x.1 as f64
+    }
+}
+
+/// A training run in progress.
+pub struct Trainer {
+    /// Hyperparameters.
+    pub cfg: Config,
+    /// The nets.
+    pub agent: Agent,
+    opts: Vec<Optim>,
+    /// Experience.
+    pub replay: Replay,
+    env: AtariEnv,
+    rng: Pcg64,
+    /// Agent steps done.
+    pub step: u64,
+    episodes: u64,
+    model_updates: u64,
+    episode_return: f64,
+    episode_len: u64,
+    wall_s: f64,
+    out: PathBuf,
+    window: Window,
+    /// Returns of finished episodes, with the step they ended at.
+    pub returns: Vec<(u64, f64)>,
+    obs: Vec<u8>,
+}
+
+const BLOBS: [&str; 2] = ["env.bin", "replay.bin"];
+const METRICS_HEADER: &str =
+    "step,q_loss,gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss,planner_ms,steps_per_s,epsilon,replay_frames";
+
+impl Trainer {
+    /// A fresh run writing into `out`.
+    pub fn new(cfg: Config, rom: &Rom, out: &Path) -> TrainResult<Trainer> {
+        cfg.validate().map_err(anyhow::Error::msg)?;
+        let dev = device(cfg.device)?;
+        let mut rng = Pcg64::seed_from_u64(cfg.seed);
+        let mut env = AtariEnv::new(rom, env_options(&cfg))?;
+        let agent = Agent::new(&cfg, env.num_actions(), &dev, &mut rng)?;
+        let opts = agent.optimisers(&cfg)?;
+        let mut replay = Replay::new(cfg.replay_capacity, SIDE, FRAMES);
+        env.reset(Some(cfg.seed));
+        replay.push_start(env.newest_frame());
+        let obs = env.observation();
+        std::fs::create_dir_all(out)?;
+        for (name, header) in [
+            ("metrics.csv", METRICS_HEADER),
+            ("episodes.csv", "step,episode,return,length"),
+        ] {
+            std::fs::write(out.join(name), format!("{header}\n"))?;
+        }
+        Ok(Trainer {
+            cfg,
+            agent,
+            opts,
+            replay,
+            env,
+            rng,
+            step: 0,
+            episodes: 0,
+            model_updates: 0,
+            episode_return: 0.0,
+            episode_len: 0,
+            wall_s: 0.0,
+            out: out.to_path_buf(),
+            window: Window::default(),
+            returns: Vec::new(),
+            obs,
+        })
+    }
+
+    /// Continues the run saved in `dir`, with its config except `steps` (which may be
+    /// raised to train longer). CSV rows written after the checkpoint are dropped.
+    pub fn resume(dir: &Path, rom: &Rom, steps: Option<u64>) -> TrainResult<Trainer> {
+        let ck = Checkpoint::load(
+            dir,
+            &NET_NAMES
+                .iter()
+                .copied()
+                .chain(["optim"])
+                .collect::<Vec<_>>(),
+            &BLOBS,
+        )?;
+        let mut cfg = ck.meta.config.clone();
+        if let Some(s) = steps {
+            cfg.steps = s;
+        }
+        let dev = device(cfg.device)?;
+        let mut throwaway = Pcg64::seed_from_u64(0);
+        let mut env = AtariEnv::new(rom, env_options(&cfg))?;
+        let agent = Agent::new(&cfg, ck.meta.num_actions, &dev, &mut throwaway)?;
+        for (i, name) in NET_NAMES.iter().enumerate() {
+            ckpt::load_into(&agent.vars[i], &ck.tensors[*name], name)?;
+        }
+        let mut opts = agent.optimisers(&cfg)?;
+        let optim = &ck.tensors["optim"];
+        for (i, (o, &s)) in opts.iter_mut().zip(&ck.meta.optim_steps).enumerate() {
+            o.load_state(&format!("o{i}"), optim, s)?;
+        }
+        env.load_state(&ck.blobs["env.bin"])
+            .map_err(anyhow::Error::msg)?;
+        let replay = Replay::from_bytes(&ck.blobs["replay.bin"]).map_err(anyhow::Error::msg)?;
+        let out = if dir.join("meta.json").exists() {
+            dir.parent().unwrap_or(dir).to_path_buf()
+        } else {
+            dir.to_path_buf()
+        };
+        let m = &ck.meta;
+        let returns = truncate_csvs(&out, m.step)?;
+        Ok(Trainer {
+            obs: env.observation(),
+            cfg,
+            agent,
+            opts,
+            replay,
+            env,
+            rng: m.rng.clone(),
+            step: m.step,
+            episodes: m.episodes,
+            model_updates: m.model_updates,
+            episode_return: m.episode_return,
+            episode_len: m.episode_len,
+            wall_s: m.wall_s,
+            out,
+            window: Window::default(),
+            returns,
+        })
+    }
+
+    /// Runs until `cfg.steps`, with a progress bar unless `quiet`.
+    pub fn run(&mut self, quiet: bool) -> TrainResult<()> {
+        let bar = if quiet {
+            indicatif::ProgressBar::hidden()
+        } else {
+            indicatif::ProgressBar::new(self.cfg.steps)
+        };
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} steps {per_sec} eta {eta} {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        bar.set_position(self.step);
+        let sitting = Instant::now();
+        let wall0 = self.wall_s;
+        while self.step < self.cfg.steps {
+            self.train_step()?;
+            bar.set_position(self.step);
+            if self.step % self.cfg.log_every == 0 {
+                self.wall_s = wall0 + sitting.elapsed().as_secs_f64();
+                self.log_row()?;
+                let last = self
+                    .returns
+                    .last()
+                    .map_or(String::from("-"), |r| format!("{:+.0}", r.1));
+                bar.set_message(format!(
+                    "ε {:.2} last return {last} episodes {}",
+                    self.cfg.epsilon(self.step),
+                    self.episodes
+                ));
+            }
+            if self.step % self.cfg.ckpt_every == 0 || self.step == self.cfg.steps {
+                self.wall_s = wall0 + sitting.elapsed().as_secs_f64();
+                self.checkpoint()?;
+                self.pictures()?;
+            }
+        }
+        bar.finish();
+        Ok(())
+    }
+
+    /// The action for the current observation: random before learning starts or with
+    /// probability ε, else the planner's (H = 0: argmax Q).
+    fn act(&mut self) -> TrainResult<usize> {
+        let a = self.agent.num_actions;
+        if self.step < self.cfg.learning_starts || self.rng.gen_bool(self.cfg.epsilon(self.step)) {
+            return Ok(self.rng.gen_range(0..a));
+        }
+        let t = Instant::now();
+        let action = if self.cfg.depth == 0 {
+            crate::plan::argmax(&self.agent.q_values(&self.agent.q, &self.obs)?[0])
+        } else {
+            let (mut d, mut r, mut v) = (
+                Learned {
+                    agent: &self.agent,
+                    use_q_prime: true,
+                },
+                Learned {
+                    agent: &self.agent,
+                    use_q_prime: true,
+                },
+                Learned {
+                    agent: &self.agent,
+                    use_q_prime: true,
+                },
+            );
+            let mut world = World {
+                dynamics: &mut d,
+                reward: &mut r,
+                value: &mut v,
+                gamma: self.cfg.gamma,
+            };
+            let plan = match self.cfg.planner {
+                PlannerKind::Tree => FullTree {
+                    depth: self.cfg.depth,
+                }
+                .plan(&self.obs, &mut world, &mut self.rng)?,
+                PlannerKind::Uct => Uct {
+                    depth: self.cfg.depth,
+                    simulations: self.cfg.uct_simulations,
+                    exploration: 1.0,
+                }
+                .plan(&self.obs, &mut world, &mut self.rng)?,
+            };
+            plan.action
+        };
+        self.window.planner_us.0 += t.elapsed().as_secs_f64() * 1e6;
+        self.window.planner_us.1 += 1;
+        Ok(action)
+    }
+
+    /// One agent step and the updates due at it.
+    pub fn train_step(&mut self) -> TrainResult<()> {
+        self.window.start.get_or_insert_with(Instant::now);
+        let action = self.act()?;
+        let s = self.env.step(action as i64)?;
+        self.replay.push_step(
+            Taken {
+                action: action as u8,
+                reward: s.reward as f32,
+                terminal: s.terminated,
+            },
+            self.env.newest_frame(),
+        );
+        self.episode_return += s.reward;
+        self.episode_len += 1;
+        self.step += 1;
+        self.window.steps += 1;
+        if s.terminated || s.truncated {
+            self.episodes += 1;
+            self.returns.push((self.step, self.episode_return));
+            let mut f = std::fs::OpenOptions::new()
+                .append(true)
+                .open(self.out.join("episodes.csv"))?;
+            writeln!(
+                f,
+                "{},{},{},{}",
+                self.step, self.episodes, self.episode_return, self.episode_len
+            )?;
+            self.episode_return = 0.0;
+            self.episode_len = 0;
+            self.env.reset(None);
+            self.replay.push_start(self.env.newest_frame());
+        }
+        self.env.write_observation(&mut self.obs);
+        if self.step >= self.cfg.learning_starts {
+            if self.step % self.cfg.train_freq == 0 {
+                if let Some(l) = self.agent.q_update(
+                    &mut self.opts[0],
+                    &self.replay,
+                    &self.cfg,
+                    &mut self.rng,
+                )? {
+                    self.window.q_loss.0 += l as f64;
+                    self.window.q_loss.1 += 1;
+                }
+            }
+            if self.step % self.cfg.target_update == 0 {
+                self.agent.sync_target()?;
+            }
+            if self.cfg.depth > 0 && self.step % self.cfg.model_freq == 0 {
+                let u = self.model_updates;
+                if let Some(m) = self.agent.model_update(
+                    &mut self.opts,
+                    &self.replay,
+                    &self.cfg,
+                    u,
+                    &mut self.rng,
+                )? {
+                    self.model_updates += 1;
+                    self.window.model.push(m);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn log_row(&mut self) -> TrainResult<()> {
+        let w = std::mem::take(&mut self.window);
+        let m = |f: fn(&ModelStats) -> f32| {
+            let v: Vec<f64> = w
+                .model
+                .iter()
+                .map(|x| f(x) as f64)
+                .filter(|x| x.is_finite())
+                .collect();
+            mean((v.iter().sum(), v.len() as u32))
+        };
+        let sps = w
+            .start
+            .map_or(f64::NAN, |s| w.steps as f64 / s.elapsed().as_secs_f64());
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(self.out.join("metrics.csv"))?;
+        writeln!(
+            f,
+            "{},{:.6},{:.6},{:.6},{:.6},{:.4},{:.6},{:.3},{:.1},{:.4},{}",
+            self.step,
+            mean(w.q_loss),
+            m(|x| x.l1),
+            m(|x| x.l2),
+            m(|x| x.w),
+            m(|x| x.rp_acc),
+            m(|x| x.qp_loss),
+            mean(w.planner_us) / 1e3,
+            sps,
+            self.cfg.epsilon(self.step),
+            self.replay.len()
+        )?;
+        Ok(())
+    }
+
+    /// Writes the checkpoint (weights, optimiser state, env state, replay, metadata).
+    pub fn checkpoint(&mut self) -> TrainResult<()> {
+        let mut tensors = std::collections::HashMap::new();
+        for (i, name) in NET_NAMES.iter().enumerate() {
+            tensors.insert(name.to_string(), ckpt::tensors_of(&self.agent.vars[i]));
+        }
+        let mut optim = std::collections::HashMap::new();
+        let mut optim_steps = Vec::new();
+        for (i, o) in self.opts.iter().enumerate() {
+            let (t, s) = o.state(&format!("o{i}"));
+            optim.extend(t);
+            optim_steps.push(s);
+        }
+        tensors.insert("optim".into(), optim);
+        let blobs = [
+            ("env.bin".to_string(), self.env.save_state()),
+            ("replay.bin".to_string(), self.replay.to_bytes()),
+        ]
+        .into_iter()
+        .collect();
+        let meta = Meta {
+            format: ckpt::FORMAT,
+            gats_version: env!("CARGO_PKG_VERSION").into(),
+            config: self.cfg.clone(),
+            num_actions: self.agent.num_actions,
+            step: self.step,
+            episodes: self.episodes,
+            model_updates: self.model_updates,
+            episode_return: self.episode_return,
+            episode_len: self.episode_len,
+            rng: self.rng.clone(),
+            optim_steps,
+            wall_s: self.wall_s,
+            fidelity: None,
+        };
+        Checkpoint {
+            meta,
+            tensors,
+            blobs,
+        }
+        .save(&self.out)?;
+        Ok(())
+    }
+
+    /// Learning curves (`curves.png`) and, for H ≥ 1, a strip of real vs generated
+    /// 8-step rollouts (`frames.png`).
+    pub fn pictures(&mut self) -> TrainResult<()> {
+        let metrics = read_metrics(&self.out.join("metrics.csv"))?;
+        let col = |i: usize| metrics.iter().map(|r| (r[0], r[i])).collect::<Vec<_>>();
+        let returns: Vec<(f64, f64)> = self.returns.iter().map(|&(s, r)| (s as f64, r)).collect();
+        plot::line_chart(
+            &self.out.join("curves.png"),
+            &[
+                ("episode return", returns),
+                ("q loss", col(1)),
+                ("gdm l1", col(2)),
+                ("rp accuracy", col(5)),
+            ],
+        )?;
+        if self.cfg.depth > 0 {
+            if let Some(rows) =
+                super::eval::rollout_strip(&self.agent, &self.replay, 8, &mut self.rng)?
+            {
+                plot::frame_strip(&self.out.join("frames.png"), &rows, SIDE)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn read_metrics(path: &Path) -> TrainResult<Vec<Vec<f64>>> {
+    let text = std::fs::read_to_string(path)?;
+    Ok(text
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .map(|x| x.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect())
+}
+
+/// Drops CSV rows past `step` (written after the checkpoint by a run that then died);
+/// returns the episode returns kept.
+fn truncate_csvs(out: &Path, step: u64) -> TrainResult<Vec<(u64, f64)>> {
+    let mut returns = Vec::new();
+    for name in ["metrics.csv", "episodes.csv"] {
+        let p = out.join(name);
+        let text = std::fs::read_to_string(&p).unwrap_or_default();
+        let mut kept = String::new();
+        for (i, line) in text.lines().enumerate() {
+            let s: Option<u64> = line.split(',').next().and_then(|x| x.parse().ok());
+            if i == 0 || s.is_some_and(|s| s <= step) {
+                kept.push_str(line);
+                kept.push('\n');
+                if i > 0 && name == "episodes.csv" {
+                    let cols: Vec<&str> = line.split(',').collect();
+                    if let (Some(s), Some(r)) = (s, cols.get(2).and_then(|r| r.parse().ok())) {
+                        returns.push((s, r));
+                    }
+                }
+            }
+        }
+        std::fs::write(&p, kept)?;
+    }
+    Ok(returns)
+}
