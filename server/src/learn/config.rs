@@ -163,6 +163,12 @@ impl Config {
         {
             return Err("frequencies must be positive".into());
         }
+        if !self.ckpt_every.is_multiple_of(self.log_every) {
+            return Err(
+                "--ckpt-every must be a multiple of --log-every (checkpoints fall on metric rows)"
+                    .into(),
+            );
+        }
         Ok(())
     }
 }

@@ -216,7 +216,7 @@ impl Trainer {
         while self.step < self.cfg.steps {
             self.train_step()?;
             bar.set_position(self.step);
-            if self.step % self.cfg.log_every == 0 {
+            if self.step.is_multiple_of(self.cfg.log_every) {
                 self.wall_s = wall0 + sitting.elapsed().as_secs_f64();
                 self.log_row()?;
                 let last = self
@@ -229,7 +229,7 @@ impl Trainer {
                     self.episodes
                 ));
             }
-            if self.step % self.cfg.ckpt_every == 0 || self.step == self.cfg.steps {
+            if self.step.is_multiple_of(self.cfg.ckpt_every) || self.step == self.cfg.steps {
                 self.wall_s = wall0 + sitting.elapsed().as_secs_f64();
                 self.checkpoint()?;
                 self.pictures()?;
@@ -324,7 +324,7 @@ impl Trainer {
         }
         self.env.write_observation(&mut self.obs);
         if self.step >= self.cfg.learning_starts {
-            if self.step % self.cfg.train_freq == 0 {
+            if self.step.is_multiple_of(self.cfg.train_freq) {
                 if let Some(l) = self.agent.q_update(
                     &mut self.opts[0],
                     &self.replay,
@@ -335,10 +335,10 @@ impl Trainer {
                     self.window.q_loss.1 += 1;
                 }
             }
-            if self.step % self.cfg.target_update == 0 {
+            if self.step.is_multiple_of(self.cfg.target_update) {
                 self.agent.sync_target()?;
             }
-            if self.cfg.depth > 0 && self.step % self.cfg.model_freq == 0 {
+            if self.cfg.depth > 0 && self.step.is_multiple_of(self.cfg.model_freq) {
                 let u = self.model_updates;
                 if let Some(m) = self.agent.model_update(
                     &mut self.opts,
@@ -434,6 +434,51 @@ impl Trainer {
         Ok(())
     }
 
+    /// Digests of every part of the run's state (nets, optimisers, env, replay, RNG,
+    /// counters), to check that a resumed run is the same run.
+    pub fn state_digest(&mut self) -> Vec<(String, u64)> {
+        use std::hash::{Hash, Hasher};
+        let h = |bytes: &[u8]| {
+            let mut s = std::collections::hash_map::DefaultHasher::new();
+            bytes.hash(&mut s);
+            s.finish()
+        };
+        let tensors = |m: &std::collections::HashMap<String, candle_core::Tensor>| {
+            let mut keys: Vec<_> = m.keys().collect();
+            keys.sort();
+            let mut all = Vec::new();
+            for k in keys {
+                all.extend_from_slice(k.as_bytes());
+                let v: Vec<f32> = m[k]
+                    .flatten_all()
+                    .and_then(|t| t.to_vec1())
+                    .unwrap_or_default();
+                all.extend(v.iter().flat_map(|x| x.to_le_bytes()));
+            }
+            h(&all)
+        };
+        let mut out = Vec::new();
+        for (i, name) in NET_NAMES.iter().enumerate() {
+            out.push((
+                name.to_string(),
+                tensors(&ckpt::tensors_of(&self.agent.vars[i])),
+            ));
+        }
+        for (i, o) in self.opts.iter().enumerate() {
+            let (t, s) = o.state("o");
+            out.push((format!("optim{i}"), tensors(&t) ^ s));
+        }
+        out.push(("env".into(), h(&self.env.save_state())));
+        out.push(("replay".into(), h(&self.replay.to_bytes())));
+        out.push(("rng".into(), self.rng.clone().gen::<u64>()));
+        out.push(("obs".into(), h(&self.obs)));
+        out.push((
+            "counters".into(),
+            self.step ^ (self.episodes << 20) ^ (self.model_updates << 40) ^ self.episode_len,
+        ));
+        out
+    }
+
     /// Learning curves (`curves.png`) and, for H ≥ 1, a strip of real vs generated
     /// 8-step rollouts (`frames.png`).
     pub fn pictures(&mut self) -> TrainResult<()> {
@@ -450,8 +495,9 @@ impl Trainer {
             ],
         )?;
         if self.cfg.depth > 0 {
-            if let Some(rows) =
-                super::eval::rollout_strip(&self.agent, &self.replay, 8, &mut self.rng)?
+            // Its own RNG: drawing pictures must not change the training run.
+            let mut rng = Pcg64::seed_from_u64(self.cfg.seed ^ self.step);
+            if let Some(rows) = super::eval::rollout_strip(&self.agent, &self.replay, 8, &mut rng)?
             {
                 plot::frame_strip(&self.out.join("frames.png"), &rows, SIDE)?;
             }

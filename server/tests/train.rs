@@ -1,0 +1,178 @@
+//! The training loop end to end on real Pong with tiny nets: checkpoints load back to
+//! identical nets, and a resumed run continues exactly as the uninterrupted one.
+
+use clap::Parser;
+use gats_server::ckpt::{self, Checkpoint};
+use gats_server::env::Rom;
+use gats_server::learn::nets::{Agent, NET_NAMES};
+use gats_server::learn::train::Trainer;
+use gats_server::learn::Config;
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use std::path::{Path, PathBuf};
+
+#[derive(Parser)]
+struct Cli {
+    #[command(flatten)]
+    config: Config,
+}
+
+fn tiny(steps: u64) -> Config {
+    let s = steps.to_string();
+    Cli::parse_from([
+        "gats-train",
+        "--depth",
+        "1",
+        "--steps",
+        &s,
+        "--seed",
+        "3",
+        "--learning-starts",
+        "40",
+        "--replay-capacity",
+        "1000",
+        "--batch-size",
+        "4",
+        "--gan-batch",
+        "2",
+        "--ngf",
+        "4",
+        "--model-freq",
+        "8",
+        "--target-update",
+        "50",
+        "--log-every",
+        "20",
+        "--ckpt-every",
+        "60",
+        "--eps-decay-steps",
+        "100",
+        "--eps-end",
+        "0.5",
+    ])
+    .config
+}
+
+fn rom() -> Rom {
+    Rom::locate(None).expect("ROM: run scripts/setup")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gats-train-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn weights(dir: &Path) -> Vec<Vec<f32>> {
+    let ck = Checkpoint::load(dir, &NET_NAMES, &[]).unwrap();
+    let mut out = Vec::new();
+    for name in NET_NAMES {
+        let mut t: Vec<_> = ck.tensors[name].iter().collect();
+        t.sort_by(|a, b| a.0.cmp(b.0));
+        for (_, v) in t {
+            out.push(v.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        }
+    }
+    out
+}
+
+/// CSV rows without the wall-clock columns (planner_ms, steps_per_s).
+fn rows(path: &Path) -> Vec<String> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            if c.len() == 11 {
+                [&c[..7], &c[9..]].concat().join(",")
+            } else {
+                l.to_string()
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn resume_continues_exactly_like_the_uninterrupted_run() {
+    let rom = rom();
+    let (a, b) = (tmp("a"), tmp("b"));
+    let mut whole = Trainer::new(tiny(120), &rom, &a).unwrap();
+    whole.run(true).unwrap();
+
+    let mut first = Trainer::new(tiny(60), &rom, &b).unwrap();
+    first.run(true).unwrap();
+    drop(first);
+    let mut second = Trainer::resume(&b, &rom, Some(120)).unwrap();
+    assert_eq!(second.step, 60);
+    let mut at60 = Trainer::new(tiny(60), &rom, &tmp("d")).unwrap();
+    at60.run(true).unwrap();
+    assert_eq!(
+        at60.state_digest(),
+        second.state_digest(),
+        "the resumed state differs"
+    );
+    second.run(true).unwrap();
+
+    assert_eq!(rows(&a.join("metrics.csv")), rows(&b.join("metrics.csv")));
+    assert_eq!(rows(&a.join("episodes.csv")), rows(&b.join("episodes.csv")));
+    let (wa, wb) = (weights(&a), weights(&b));
+    assert_eq!(wa.len(), wb.len());
+    for (x, y) in wa.iter().zip(&wb) {
+        assert_eq!(x, y, "weights differ after resume");
+    }
+    // The run did learn something: Q moved away from its initialisation.
+    let mut init = Trainer::new(tiny(0), &rom, &tmp("c")).unwrap();
+    init.checkpoint().unwrap();
+    assert_ne!(weights(&tmp_keep("c"))[0], wa[0]);
+    for d in [a, b, tmp_keep("c")] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+fn tmp_keep(name: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("gats-train-test-{}-{name}", std::process::id()))
+}
+
+#[test]
+fn checkpoint_loads_back_to_identical_outputs() {
+    let rom = rom();
+    let dir = tmp("ck");
+    let mut t = Trainer::new(tiny(50), &rom, &dir).unwrap();
+    t.run(true).unwrap();
+    let ck = Checkpoint::load(&dir, &NET_NAMES, &[]).unwrap();
+    let mut rng = Pcg64::seed_from_u64(99);
+    let loaded = Agent::new(
+        &ck.meta.config,
+        ck.meta.num_actions,
+        &candle_core::Device::Cpu,
+        &mut rng,
+    )
+    .unwrap();
+    for (i, name) in NET_NAMES.iter().enumerate() {
+        ckpt::load_into(&loaded.vars[i], &ck.tensors[*name], name).unwrap();
+    }
+    let mut states = Vec::new();
+    assert!(t.replay.write_stack(30, &mut states));
+    assert!(t.replay.write_stack(31, &mut states));
+    assert_eq!(
+        t.agent.q_values(&t.agent.q, &states).unwrap(),
+        loaded.q_values(&loaded.q, &states).unwrap()
+    );
+    let g1 = t
+        .agent
+        .generate(&states, &[1, 2], &mut Pcg64::seed_from_u64(5))
+        .unwrap();
+    let g2 = loaded
+        .generate(&states, &[1, 2], &mut Pcg64::seed_from_u64(5))
+        .unwrap();
+    assert_eq!(g1, g2);
+    // A truncated weight file is refused with its name, not a panic.
+    let q = ckpt::dir_of(&dir).join("q.safetensors");
+    let bytes = std::fs::read(&q).unwrap();
+    std::fs::write(&q, &bytes[..bytes.len() / 3]).unwrap();
+    let err = Checkpoint::load(&dir, &NET_NAMES, &[])
+        .err()
+        .expect("truncated file accepted");
+    assert!(err.to_string().contains("q.safetensors"), "{err}");
+    let _ = std::fs::remove_dir_all(dir);
+}
