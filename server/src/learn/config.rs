@@ -87,6 +87,9 @@ pub struct Config {
     /// GDM base width ngf (authors: 24); the critic uses the same width.
     #[arg(long, default_value_t = 24)]
     pub ngf: usize,
+    /// GDM predicts the change from the last frame (not in the paper; see server/README.md).
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    pub gdm_residual: bool,
     /// Minibatch of GDM, critic and RP updates (authors: 128).
     #[arg(long, default_value_t = 128)]
     pub gan_batch: usize,

@@ -97,6 +97,7 @@ impl Agent {
                 ngf: cfg.ngf,
                 frames: FRAMES,
                 num_actions,
+                residual: cfg.gdm_residual,
             },
             vb(3),
         )?;
@@ -104,6 +105,18 @@ impl Agent {
         let rp = RewardPredictor::new(FRAMES, num_actions, vb(5))?;
         for v in &vars {
             seeded_init(v, rng)?;
+        }
+        if cfg.gdm_residual {
+            // A residual GDM starts as "the next frame is the last one".
+            let data = vars[3]
+                .data()
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("poisoned".into()))?;
+            for name in ["d0.weight", "d0.bias"] {
+                if let Some(v) = data.get(name) {
+                    v.set(&v.as_tensor().zeros_like()?)?;
+                }
+            }
         }
         let agent = Agent {
             dev: dev.clone(),

@@ -23,6 +23,11 @@ pub struct GdmConfig {
     pub frames: usize,
     /// Discrete actions.
     pub num_actions: usize,
+    /// Predict the change from the last frame (next = clamp(last + tanh output)) instead
+    /// of the frame itself. Not in the paper: it learns the static background at once,
+    /// which matters on a CPU budget.
+    #[serde(default)]
+    pub residual: bool,
 }
 
 fn groups(channels: usize) -> usize {
@@ -148,6 +153,10 @@ impl Gdm {
                 None => x = x.tanh()?,
             }
         }
+        if self.cfg.residual {
+            let last = frames.narrow(1, self.cfg.frames - 1, 1)?;
+            x = (last + x)?.clamp(-1f32, 1f32)?;
+        }
         Ok(x)
     }
 }
@@ -167,6 +176,7 @@ mod tests {
             ngf: 8,
             frames: 4,
             num_actions: 6,
+            residual: false,
         };
         let g = Gdm::new(cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev))?;
         let x = Tensor::rand(-1f32, 1.0, (2, 4, 84, 84), &dev)?;
@@ -188,6 +198,7 @@ mod tests {
                 ngf: 8,
                 frames: 4,
                 num_actions: 6,
+                residual: true,
             },
             VarBuilder::from_varmap(&vars, DType::F32, &dev),
         )?;

@@ -1,0 +1,275 @@
+//! The learning blocks on small real data: the GDM overfits a short Pong trajectory,
+//! the RP learns its rewards, and DQN solves a tiny deterministic corridor.
+
+use clap::Parser;
+use gats_schemas::EnvOptions;
+use gats_server::env::{AtariEnv, Rom};
+use gats_server::learn::nets::{Agent, FRAMES, SIDE};
+use gats_server::learn::replay::{Replay, Taken};
+use gats_server::learn::Config;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+
+#[derive(Parser)]
+struct Cli {
+    #[command(flatten)]
+    config: Config,
+}
+
+fn config(args: &[&str]) -> Config {
+    Cli::parse_from(std::iter::once("gats-train").chain(args.iter().copied())).config
+}
+
+/// Plays real Pong (no sticky actions) with runs of random actions into a replay buffer.
+fn pong_replay(steps: usize, seed: u64) -> Replay {
+    let rom = Rom::locate(None).expect("ROM: run scripts/setup");
+    let opts = EnvOptions {
+        repeat_action_probability: 0.0,
+        noop_max: 0,
+        ..EnvOptions::default()
+    };
+    let mut env = AtariEnv::new(&rom, opts).unwrap();
+    let mut rng = Pcg64::seed_from_u64(seed);
+    let mut replay = Replay::new(steps + 64, SIDE, FRAMES);
+    env.reset(Some(seed));
+    replay.push_start(env.newest_frame());
+    let mut a = 0;
+    for _ in 0..steps {
+        if rng.gen_bool(0.2) {
+            a = [0, 2, 3][rng.gen_range(0..3)];
+        }
+        let s = env.step(a).unwrap();
+        replay.push_step(
+            Taken {
+                action: a as u8,
+                reward: s.reward as f32,
+                terminal: s.terminated,
+            },
+            env.newest_frame(),
+        );
+        if s.terminated || s.truncated {
+            env.reset(None);
+            replay.push_start(env.newest_frame());
+        }
+    }
+    replay
+}
+
+/// Mean absolute error (pixel units) of 8-step self-fed rollouts from every start.
+fn rollout_l1(agent: &Agent, replay: &Replay, starts: &[u64], rng: &mut Pcg64) -> (f64, f64) {
+    let (mut model, mut copy, mut n) = (0.0, 0.0, 0.0);
+    for &t in starts {
+        let mut s = Vec::new();
+        replay.write_stack(t, &mut s);
+        for k in 0..8u64 {
+            let a = replay.taken(t + k).unwrap().action as usize;
+            s = agent.generate(&s, &[a], rng).unwrap();
+            let real = replay.frame(t + k + 1);
+            let gen = &s[(FRAMES - 1) * SIDE * SIDE..];
+            model += gen
+                .iter()
+                .zip(real)
+                .map(|(&x, &y)| (x as f64 - y as f64).abs())
+                .sum::<f64>();
+            copy += replay
+                .frame(t)
+                .iter()
+                .zip(real)
+                .map(|(&x, &y)| (x as f64 - y as f64).abs())
+                .sum::<f64>();
+            n += (SIDE * SIDE) as f64;
+        }
+    }
+    (model / n, copy / n)
+}
+
+#[test]
+#[ignore = "needs issue 4's fast CPU kernels: one model update takes ~2 s here, and 40 do not yet \
+            beat copy-the-last-frame; run with --ignored to measure progress"]
+fn gdm_overfits_a_short_trajectory_and_rp_learns_its_rewards() {
+    let replay = pong_replay(600, 1);
+    let cfg = config(&[
+        "--ngf",
+        "8",
+        "--gan-batch",
+        "8",
+        "--batch-size",
+        "4",
+        "--rollout-len",
+        "3",
+        "--self-feed-ramp",
+        "60",
+        "--gdm-residual",
+        "true",
+        "--model-lr",
+        "1e-3",
+        "--rp-nonzero-fraction",
+        "0.5",
+    ]);
+    let mut rng = Pcg64::seed_from_u64(2);
+    let agent = Agent::new(&cfg, 6, &candle_core::Device::Cpu, &mut rng).unwrap();
+    let mut opts = agent.optimisers(&cfg).unwrap();
+    let starts: Vec<u64> = (0..500)
+        .step_by(50)
+        .filter(|&t| replay.valid_sequence(t, 8))
+        .collect();
+    let (before, copy) = rollout_l1(&agent, &replay, &starts, &mut rng);
+    let mut last = None;
+    let t0 = std::time::Instant::now();
+    for u in 0..40 {
+        last = agent
+            .model_update(&mut opts, &replay, &cfg, u, &mut rng)
+            .unwrap();
+    }
+    let (after, _) = rollout_l1(&agent, &replay, &starts, &mut rng);
+    eprintln!("{:.1} s for 40 updates", t0.elapsed().as_secs_f64());
+    eprintln!("8-step L1: before {before:.2}, after {after:.2}, copy-last-frame {copy:.2}; last update {last:?}");
+    assert!(
+        after < before / 4.0,
+        "8-step L1 {after:.2} barely below its start {before:.2}"
+    );
+    assert!(
+        after < 2.0,
+        "8-step rollout error {after:.2} pixel levels is not low"
+    );
+
+    // RP accuracy on every nonzero-reward transition and as many zero ones.
+    let nonzero: Vec<u64> = (0..600)
+        .filter(|&t| replay.valid_sequence(t, 1) && replay.taken(t).unwrap().reward != 0.0)
+        .collect();
+    assert!(
+        nonzero.len() >= 3,
+        "the trajectory has {} points",
+        nonzero.len()
+    );
+    let zero: Vec<u64> = (0..600)
+        .filter(|&t| replay.valid_sequence(t, 1) && replay.taken(t).unwrap().reward == 0.0)
+        .step_by(7)
+        .take(nonzero.len() * 2)
+        .collect();
+    let correct = |ts: &[u64]| -> usize {
+        let mut s = Vec::new();
+        let mut next = Vec::new();
+        for &t in ts {
+            replay.write_stack(t, &mut s);
+            next.extend_from_slice(replay.frame(t + 1));
+        }
+        let dev = &agent.dev;
+        let n = ts.len();
+        let acts: Vec<usize> = ts
+            .iter()
+            .map(|&t| replay.taken(t).unwrap().action as usize)
+            .collect();
+        let (logits, _) = agent
+            .rp
+            .forward(
+                &gats_server::nets::signed_frames(&s, n, FRAMES, SIDE, dev).unwrap(),
+                &gats_server::nets::signed_frames(&next, n, 1, SIDE, dev).unwrap(),
+                &gats_server::nets::one_hot(&acts, 6, dev).unwrap(),
+            )
+            .unwrap();
+        let pred: Vec<u32> = logits.argmax(1).unwrap().to_vec1().unwrap();
+        pred.iter()
+            .zip(ts)
+            .filter(|(p, &t)| {
+                **p as usize == gats_server::nets::rp::reward_class(replay.taken(t).unwrap().reward)
+            })
+            .count()
+    };
+    let (c_nz, c_z) = (correct(&nonzero), correct(&zero));
+    eprintln!(
+        "RP: {c_nz}/{} nonzero, {c_z}/{} zero correct",
+        nonzero.len(),
+        zero.len()
+    );
+    assert!(
+        c_nz as f64 >= 0.75 * nonzero.len() as f64,
+        "RP got {c_nz}/{} rewards",
+        nonzero.len()
+    );
+    assert!(
+        c_z as f64 >= 0.9 * zero.len() as f64,
+        "RP got {c_z}/{} non-rewards",
+        zero.len()
+    );
+}
+
+/// A corridor of 5 cells drawn as an 84×84 frame (a bright block at the agent's cell);
+/// action 1 moves right, 0 left; reaching the right end pays +1 and ends the episode.
+fn corridor_frame(pos: usize) -> Vec<u8> {
+    let mut f = vec![0u8; SIDE * SIDE];
+    for y in 36..48 {
+        for x in 0..12 {
+            f[y * SIDE + 8 + pos * 16 + x] = 255;
+        }
+    }
+    f
+}
+
+#[test]
+fn dqn_solves_a_tiny_deterministic_corridor() {
+    let cfg = config(&[
+        "--optimizer",
+        "adam",
+        "--lr",
+        "5e-4",
+        "--batch-size",
+        "32",
+        "--gamma",
+        "0.9",
+    ]);
+    let mut rng = Pcg64::seed_from_u64(4);
+    let agent = Agent::new(&cfg, 2, &candle_core::Device::Cpu, &mut rng).unwrap();
+    let mut opts = agent.optimisers(&cfg).unwrap();
+    let mut replay = Replay::new(4000, SIDE, FRAMES);
+    // Random exploration, episodes of at most 12 steps from a random cell.
+    while replay.len() < 3000 {
+        let mut pos = rng.gen_range(0..4usize);
+        replay.push_start(&corridor_frame(pos));
+        for _ in 0..12 {
+            let a = rng.gen_range(0..2usize);
+            pos = if a == 1 {
+                pos + 1
+            } else {
+                pos.saturating_sub(1)
+            };
+            let done = pos == 4;
+            replay.push_step(
+                Taken {
+                    action: a as u8,
+                    reward: done as u8 as f32,
+                    terminal: done,
+                },
+                &corridor_frame(pos),
+            );
+            if done {
+                break;
+            }
+        }
+    }
+    for u in 0..300 {
+        agent
+            .q_update(&mut opts[0], &replay, &cfg, &mut rng)
+            .unwrap();
+        if u % 25 == 24 {
+            agent.sync_target().unwrap();
+        }
+    }
+    // Greedy policy goes right from every cell, and values rise toward the goal.
+    let mut v = Vec::new();
+    for pos in 0..4 {
+        let stack: Vec<u8> = (0..FRAMES).flat_map(|_| corridor_frame(pos)).collect();
+        let q = agent.q_values(&agent.q, &stack).unwrap().remove(0);
+        assert!(q[1] > q[0], "cell {pos}: Q = {q:?}, should prefer right");
+        v.push(q[1]);
+    }
+    assert!(
+        v.windows(2).all(|w| w[1] > w[0]),
+        "values {v:?} should rise toward the goal"
+    );
+    assert!(
+        (v[3] - 1.0).abs() < 0.25,
+        "Q(next to goal, right) = {} should be near 1",
+        v[3]
+    );
+}
