@@ -129,29 +129,9 @@ mod tests {
     use crate::plan::{ConstValue, FullTree, Uct};
     use rand::SeedableRng;
 
-    /// Reference: the best discounted return over all action sequences of length
-    /// `depth`, by plain recursion on the emulator (no batching, no tree arrays).
-    fn brute_force(emu: &mut Emulator, s: &OracleState, depth: usize, gamma: f32) -> f32 {
-        if depth == 0 || s.terminal {
-            return 0.0;
-        }
-        let mut rng = Pcg64::seed_from_u64(0);
-        (0..emu.num_actions())
-            .map(|a| {
-                let n = emu
-                    .next_states(std::slice::from_ref(s), &[a], &mut rng)
-                    .unwrap()
-                    .remove(0);
-                n.reward
-                    + if n.terminal {
-                        0.0
-                    } else {
-                        gamma * brute_force(emu, &n, depth - 1, gamma)
-                    }
-            })
-            .fold(f32::NEG_INFINITY, f32::max)
-    }
-
+    /// Reference values of each first action: its reward plus the best discounted return
+    /// over all continuations of length `depth - 1`, by plain recursion on the emulator
+    /// (no batching, no tree arrays).
     fn first_action_values(
         emu: &mut Emulator,
         s: &OracleState,
@@ -165,19 +145,21 @@ mod tests {
                     .next_states(std::slice::from_ref(s), &[a], &mut rng)
                     .unwrap()
                     .remove(0);
-                n.reward
-                    + if n.terminal {
-                        0.0
-                    } else {
-                        gamma * brute_force(emu, &n, depth - 1, gamma)
-                    }
+                let rest = if n.terminal || depth == 1 {
+                    0.0
+                } else {
+                    first_action_values(emu, &n, depth - 1, gamma)
+                        .into_iter()
+                        .fold(f32::NEG_INFINITY, f32::max)
+                };
+                n.reward + gamma * rest
             })
             .collect()
     }
 
-    /// Plays Pong with a fixed policy (paddle parked) until the agent is about to lose a
-    /// point, and returns states shortly before it: some actions there lose within the
-    /// horizon and others save the point.
+    /// Plays Pong with random actions until the agent loses a point, and returns the 39
+    /// states before it: among them are states where some actions lose the point within
+    /// the horizon and others save it.
     fn states_before_a_lost_point(emu: &mut Emulator) -> Vec<OracleState> {
         let env = emu.env_mut();
         env.reset(Some(0));
