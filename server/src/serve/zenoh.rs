@@ -4,7 +4,6 @@
 use super::handler::Service;
 use std::sync::Arc;
 use std::time::Duration;
-use zenoh::Wait;
 
 /// How the Zenoh peer is set up.
 #[derive(Debug, Clone)]
@@ -121,11 +120,11 @@ async fn answer(service: Arc<Service>, query: zenoh::query::Query) {
         ))
     });
     let sent = match result {
-        Ok(bytes) => query.reply(query.key_expr().clone(), bytes).wait(),
+        Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
         Err(body) => {
             tracing::debug!(%key, code = body.code.as_str(), message = %body.message, "error reply");
             match gats_schemas::encode(&body) {
-                Ok(bytes) => query.reply_err(bytes).wait(),
+                Ok(bytes) => query.reply_err(bytes).await,
                 Err(e) => {
                     tracing::error!("cannot encode error body: {e}");
                     return;
