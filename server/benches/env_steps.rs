@@ -7,18 +7,11 @@
 //! Prints one `ROUND rust_env <steps/s>` line per round and `MEDIAN rust_env <steps/s>`.
 //! `bench/env.py` interleaves single rounds of this with ale-py + Gymnasium.
 
+mod common;
+use common::arg;
 use gats_schemas::EnvOptions;
 use gats_server::env::{AtariEnv, Rom};
 use std::time::Instant;
-
-fn arg(name: &str, default: usize) -> usize {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
 
 fn main() {
     let rounds = arg("--rounds", 5);

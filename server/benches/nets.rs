@@ -6,8 +6,10 @@
 //! ```
 //! Prints `ROW <name> <median_ms>` lines; `bench/nets` (issue 4) adds the PyTorch column.
 
+mod common;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
+use common::arg;
 use gats_server::learn::optim::{Optim, OptimKind};
 use gats_server::nets::critic::Critic;
 use gats_server::nets::gdm::{Gdm, GdmConfig};
@@ -15,15 +17,6 @@ use gats_server::nets::q::QNet;
 use gats_server::nets::rp::RewardPredictor;
 use gats_server::nets::{one_hot, sn::SN_SUFFIX};
 use std::time::Instant;
-
-fn arg(name: &str, default: usize) -> usize {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
 
 fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     f(); // warm-up

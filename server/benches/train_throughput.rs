@@ -7,7 +7,9 @@
 //! ```
 //! Prints `ROW train_h<H>_steps_per_s <value>`.
 
+mod common;
 use clap::Parser;
+use common::arg;
 use gats_server::env::Rom;
 use gats_server::learn::train::Trainer;
 use gats_server::learn::Config;
@@ -19,18 +21,10 @@ struct Cli {
     config: Config,
 }
 
-fn arg(name: &str, default: &str) -> String {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .cloned()
-        .unwrap_or_else(|| default.to_string())
-}
-
 fn main() -> anyhow::Result<()> {
-    let steps: u64 = arg("--steps", "64").parse()?;
-    let (gan, ngf) = (arg("--gan-batch", "128"), arg("--ngf", "24"));
+    let steps: u64 = arg("--steps", 64);
+    let (gan, ngf): (String, String) =
+        (arg("--gan-batch", "128".into()), arg("--ngf", "24".into()));
     let rom = Rom::locate(None)?;
     let warm = 64u64;
     for depth in [0, 1, 2] {
