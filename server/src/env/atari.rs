@@ -75,20 +75,28 @@ pub fn validate_options(o: &EnvOptions) -> Result<(), EnvError> {
 
 #[derive(serde::Serialize, serde::Deserialize)]
 struct SavedEnv {
-    #[serde(with = "serde_bytes")]
-    ale: Vec<u8>,
-    buf: [Vec<u8>; 2],
-    stack: Vec<Vec<u8>>,
-    head: usize,
-    last_action: i32,
-    phase: u8,
-    elapsed_steps: u64,
-    episode_return: f64,
+    snapshot: EnvSnapshot,
     rng: Pcg64,
     seeded: bool,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Emulator states travel as ALE's own encoding.
+mod ale_bytes {
+    use super::super::ale::AleState;
+    use serde::{Deserialize, Deserializer, Serializer};
+    use std::sync::Arc;
+
+    pub fn serialize<S: Serializer>(state: &Arc<AleState>, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bytes(&state.encode())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Arc<AleState>, D::Error> {
+        let bytes = serde_bytes::ByteBuf::deserialize(d)?;
+        Ok(Arc::new(AleState::decode(&bytes)))
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 enum Phase {
     NeverReset,
     Running,
@@ -110,8 +118,9 @@ pub struct Step {
 /// buffers, stack, sticky-action memory, episode counters. Cheap to clone (the
 /// emulator state is shared). Does not include the RNG: restoring a snapshot replays
 /// the same frames only under the same draws (or with sticky actions off).
-#[derive(Clone)]
+#[derive(Clone, serde::Serialize, serde::Deserialize)]
 pub struct EnvSnapshot {
+    #[serde(with = "ale_bytes")]
     ale: std::sync::Arc<super::ale::AleState>,
     buf: [Vec<u8>; 2],
     stack: Vec<Vec<u8>>,
@@ -369,14 +378,7 @@ impl AtariEnv {
     /// restored env continues exactly as this one would.
     pub fn save_state(&mut self) -> Vec<u8> {
         let saved = SavedEnv {
-            ale: self.ale.clone_state().encode(),
-            buf: self.buf.clone(),
-            stack: self.stack.clone(),
-            head: self.head,
-            last_action: self.last_action,
-            phase: self.phase as u8,
-            elapsed_steps: self.elapsed_steps,
-            episode_return: self.episode_return,
+            snapshot: self.snapshot(),
             rng: self.rng.clone(),
             seeded: self.seeded,
         };
@@ -386,22 +388,11 @@ impl AtariEnv {
     /// Restores [`AtariEnv::save_state`] into an env made with the same options.
     pub fn load_state(&mut self, bytes: &[u8]) -> Result<(), String> {
         let s: SavedEnv = rmp_serde::from_slice(bytes).map_err(|e| format!("env state: {e}"))?;
-        if s.stack.len() != self.stack.len() || s.buf.iter().any(|b| b.len() != RAW) {
+        let snap = &s.snapshot;
+        if snap.stack.len() != self.stack.len() || snap.buf.iter().any(|b| b.len() != RAW) {
             return Err("env state does not match these options".into());
         }
-        self.ale
-            .restore_state(&super::ale::AleState::decode(&s.ale));
-        self.buf = s.buf;
-        self.stack = s.stack;
-        self.head = s.head;
-        self.last_action = s.last_action;
-        self.phase = match s.phase {
-            0 => Phase::NeverReset,
-            1 => Phase::Running,
-            _ => Phase::Ended,
-        };
-        self.elapsed_steps = s.elapsed_steps;
-        self.episode_return = s.episode_return;
+        self.restore(snap);
         self.rng = s.rng;
         self.seeded = s.seeded;
         Ok(())
