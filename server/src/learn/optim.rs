@@ -58,6 +58,9 @@ impl Optim {
         let t = self.step as i32;
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var) else { continue };
+            if self.fused(i, var, g, t)? {
+                continue;
+            }
             match self.kind {
                 OptimKind::Rmsprop => {
                     let (alpha, eps) = (0.95, 0.01);
@@ -80,6 +83,32 @@ impl Optim {
             }
         }
         Ok(())
+    }
+
+    /// The same update as the tensor code in [`Optim::step`], as one in-place pass on the
+    /// CPU (gats-kernels); `false` where it does not apply.
+    fn fused(&self, i: usize, var: &Var, g: &Tensor, t: i32) -> Result<bool> {
+        let lr = self.lr as f32;
+        let (p, m, v) = (var.as_tensor(), &self.m[i], &self.v[i]);
+        match self.kind {
+            OptimKind::Rmsprop => {
+                let (alpha, eps) = (0.95f32, 0.01f32);
+                gats_kernels::update_in_place(p, m, v, g, |p, _m, v, g| {
+                    *v = *v * alpha + g * g * (1.0 - alpha);
+                    *p -= lr * (g / (v.sqrt() + eps));
+                })
+            }
+            OptimKind::Adam => {
+                let (b1, b2, eps) = (0.9f32, 0.999f32, 1.5e-4f32);
+                let (c1, c2) = (1.0 - 0.9f64.powi(t), 1.0 - 0.999f64.powi(t));
+                let (c1, c2) = (c1 as f32, c2 as f32);
+                gats_kernels::update_in_place(p, m, v, g, |p, m, v, g| {
+                    *m = *m * b1 + g * (1.0 - b1);
+                    *v = *v * b2 + g * g * (1.0 - b2);
+                    *p -= lr * ((*m / c1) / ((*v / c2).sqrt() + eps));
+                })
+            }
+        }
     }
 
     /// Backward pass of `loss`, then a step.
@@ -145,6 +174,34 @@ mod tests {
             let (state, step) = opt.state("o");
             assert_eq!(step, 400);
             assert_eq!(state["o.v.x"].dtype(), DType::F32);
+        }
+        Ok(())
+    }
+
+    /// The fused in-place update (gats-kernels) and the tensor-op update take the same
+    /// steps. (The only test in this binary that switches the kernels off.)
+    #[test]
+    fn fused_update_matches_the_tensor_ops() -> Result<()> {
+        for kind in [OptimKind::Rmsprop, OptimKind::Adam] {
+            let run = |fast: bool| -> Result<Vec<f32>> {
+                let x = Var::from_tensor(&Tensor::new(&[3f32, -2.0, 0.5, 7.0], &Device::Cpu)?)?;
+                let vars: HashMap<String, Var> = [("x".to_string(), x.clone())].into();
+                let mut opt = Optim::new(kind, 0.05, &vars, |_| false)?;
+                gats_kernels::set_enabled(fast);
+                for _ in 0..50 {
+                    let loss = (x.as_tensor().sqr()?.sum_all()? + x.as_tensor().sum_all()?)?;
+                    opt.backward_step(&loss)?;
+                }
+                gats_kernels::set_enabled(true);
+                x.as_tensor().to_vec1()
+            };
+            let (a, b) = (run(true)?, run(false)?);
+            for (x, y) in a.iter().zip(&b) {
+                assert!(
+                    (x - y).abs() <= 1e-4 * y.abs().max(1.0),
+                    "{kind:?}: {a:?} vs {b:?}"
+                );
+            }
         }
         Ok(())
     }

@@ -9,10 +9,8 @@
 
 use super::tiled_actions;
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{
-    conv2d, conv_transpose2d, group_norm, Conv2d, Conv2dConfig, ConvTranspose2d,
-    ConvTranspose2dConfig, GroupNorm, VarBuilder,
-};
+use candle_nn::{Conv2dConfig, ConvTranspose2dConfig, VarBuilder};
+use gats_kernels::{Conv2d, ConvTranspose2d, GroupNorm};
 
 /// Sizes of a GDM.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -75,7 +73,7 @@ impl Gdm {
         let mut inp = cfg.frames + 1; // frames + one noise plane
         for (i, &(m, k, s, p)) in ENC.iter().enumerate() {
             let out = ngf * m;
-            let conv = conv2d(
+            let conv = Conv2d::new(
                 inp,
                 out,
                 k,
@@ -87,7 +85,7 @@ impl Gdm {
                 vb.pp(format!("e{i}")),
             )?;
             let norm = (i > 0)
-                .then(|| group_norm(groups(out), out, 1e-5, vb.pp(format!("e{i}n"))))
+                .then(|| GroupNorm::new(groups(out), out, 1e-5, vb.pp(format!("e{i}n"))))
                 .transpose()?;
             down.push(Down { conv, norm });
             inp = out;
@@ -111,9 +109,9 @@ impl Gdm {
                 ..Default::default()
             };
             let conv =
-                conv_transpose2d(prev + skip + a, out, k, cfg_t, vb.pp(format!("d{level}")))?;
+                ConvTranspose2d::new(prev + skip + a, out, k, cfg_t, vb.pp(format!("d{level}")))?;
             let norm = (level > 0)
-                .then(|| group_norm(groups(out), out, 1e-5, vb.pp(format!("d{level}n"))))
+                .then(|| GroupNorm::new(groups(out), out, 1e-5, vb.pp(format!("d{level}n"))))
                 .transpose()?;
             up.push(Up { conv, norm });
             prev = out;

@@ -104,6 +104,15 @@ impl SnConv2d {
     /// Forward; `train` runs the power iteration.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let w = self.sn.normalise(&self.weight, train)?;
+        if self.cfg.dilation == 1 && self.cfg.groups == 1 {
+            return gats_kernels::conv2d(
+                x,
+                &w,
+                Some(&self.bias),
+                self.cfg.padding,
+                self.cfg.stride,
+            );
+        }
         let y = x.conv2d(
             &w,
             self.cfg.padding,

@@ -1,0 +1,449 @@
+//! conv2d and conv_transpose2d as candle custom ops, forward and backward.
+//!
+//! Both are built from three primitives over a [`Geom`] and a weight matrix `W (m × rows)`:
+//! - `lift`: `out[n] = W · im2col(img[n])` (conv forward, conv-transpose input-gradient);
+//! - `sink`: `img[n] = col2im(Wᵀ · g[n])` (conv input-gradient, conv-transpose forward);
+//! - `weight_grad`: `Σₙ g[n] · im2col(img[n])ᵀ` (the weight gradient of both).
+//!
+//! Work is split over the batch when it has at least one image per thread (each thread
+//! with its own column buffer and single-threaded GEMM), otherwise the GEMM itself runs
+//! on every thread.
+
+use crate::geom::Geom;
+use crate::mat::{matmul, MatRef};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Prim {
+    Lift,
+    Sink,
+    WeightGrad,
+}
+
+fn threads() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
+fn gemm_par(t: usize) -> Parallelism {
+    if t > 1 {
+        Parallelism::Rayon(t)
+    } else {
+        Parallelism::None
+    }
+}
+
+/// `out (b × m × P) = W (m × K) · im2col(img[n]) [+ bias (m)]`.
+fn lift(g: &Geom, m: usize, img: &[f32], w: &[f32], bias: Option<&[f32]>, b: usize) -> Vec<f32> {
+    let (k, p) = (g.rows(), g.positions());
+    let wm = MatRef::new(w, m, k);
+    let mut out = vec![0.0f32; b * m * p];
+    if out.is_empty() {
+        return out;
+    }
+    let t = threads();
+    let one = |cols: &mut Vec<f32>, n: usize, o: &mut [f32], par| {
+        g.im2col(&img[n * g.image()..(n + 1) * g.image()], cols);
+        if let Some(bias) = bias {
+            for (row, &v) in o.chunks_mut(p).zip(bias) {
+                row.fill(v);
+            }
+        }
+        matmul(o, wm, MatRef::new(cols, k, p), bias.is_some(), par);
+    };
+    if b >= t && t > 1 {
+        out.par_chunks_mut(m * p).enumerate().for_each_init(
+            || vec![0.0f32; k * p],
+            |cols, (n, o)| one(cols, n, o, Parallelism::None),
+        );
+    } else {
+        let mut cols = vec![0.0f32; k * p];
+        for (n, o) in out.chunks_mut(m * p).enumerate() {
+            one(&mut cols, n, o, gemm_par(t));
+        }
+    }
+    out
+}
+
+/// `img[n] (b × image) = col2im(Wᵀ · gin[n]) [+ bias (c)]`, `gin (b × m × P)`.
+fn sink(g: &Geom, m: usize, gin: &[f32], w: &[f32], bias: Option<&[f32]>, b: usize) -> Vec<f32> {
+    let (k, p) = (g.rows(), g.positions());
+    let wt = MatRef::new(w, m, k).t();
+    let mut out = vec![0.0f32; b * g.image()];
+    if out.is_empty() {
+        return out;
+    }
+    let t = threads();
+    let one = |cols: &mut Vec<f32>, n: usize, o: &mut [f32], par| {
+        matmul(
+            cols,
+            wt,
+            MatRef::new(&gin[n * m * p..(n + 1) * m * p], m, p),
+            false,
+            par,
+        );
+        g.col2im(cols, o);
+        if let Some(bias) = bias {
+            for (plane, &v) in o.chunks_mut(g.h * g.w).zip(bias) {
+                plane.iter_mut().for_each(|x| *x += v);
+            }
+        }
+    };
+    if b >= t && t > 1 {
+        out.par_chunks_mut(g.image()).enumerate().for_each_init(
+            || vec![0.0f32; k * p],
+            |cols, (n, o)| one(cols, n, o, Parallelism::None),
+        );
+    } else {
+        let mut cols = vec![0.0f32; k * p];
+        for (n, o) in out.chunks_mut(g.image()).enumerate() {
+            one(&mut cols, n, o, gemm_par(t));
+        }
+    }
+    out
+}
+
+/// `Σₙ gin[n] (m × P) · im2col(img[n])ᵀ (P × K)`, an `m × K` matrix.
+fn weight_grad(g: &Geom, m: usize, img: &[f32], gin: &[f32], b: usize) -> Vec<f32> {
+    let (k, p) = (g.rows(), g.positions());
+    let t = threads();
+    let range = |n0: usize, n1: usize, par| {
+        let mut acc = vec![0.0f32; m * k];
+        let mut cols = vec![0.0f32; k * p];
+        for n in n0..n1 {
+            g.im2col(&img[n * g.image()..(n + 1) * g.image()], &mut cols);
+            let gm = MatRef::new(&gin[n * m * p..(n + 1) * m * p], m, p);
+            matmul(&mut acc, gm, MatRef::new(&cols, k, p).t(), n > n0, par);
+        }
+        acc
+    };
+    if b >= t && t > 1 {
+        let parts: Vec<Vec<f32>> = (0..t)
+            .into_par_iter()
+            .map(|i| range(i * b / t, (i + 1) * b / t, Parallelism::None))
+            .collect();
+        let mut it = parts.into_iter();
+        let mut acc = it.next().unwrap_or_else(|| vec![0.0; m * k]);
+        for part in it {
+            for (a, x) in acc.iter_mut().zip(&part) {
+                *a += x;
+            }
+        }
+        acc
+    } else {
+        range(0, b, gemm_par(t))
+    }
+}
+
+/// `Σ_{n, p} grad[n, c, p]` for each of the `c` channels of `grad (b × c × plane)`.
+fn channel_sums(grad: &[f32], c: usize, plane: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; c];
+    for img in grad.chunks(c * plane) {
+        for (o, row) in out.iter_mut().zip(img.chunks(plane)) {
+            *o += row.iter().sum::<f32>();
+        }
+    }
+    out
+}
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, len: usize, what: &str) -> Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((start, end)) if end - start == len => Ok(&data[start..end]),
+        Some((start, end)) => candle_core::bail!(
+            "gats-kernels: {what} has {} elements, expected {len}",
+            end - start
+        ),
+        None => candle_core::bail!("gats-kernels: {what} is not contiguous"),
+    }
+}
+
+/// One primitive with fixed geometry; no backward of its own (it only runs inside one).
+struct PrimOp {
+    prim: Prim,
+    g: Geom,
+    m: usize,
+    b: usize,
+}
+
+impl PrimOp {
+    fn run(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (g, m, b) = (&self.g, self.m, self.b);
+        let (k, p) = (g.rows(), g.positions());
+        let (data, shape) = match self.prim {
+            Prim::Lift => {
+                let img = contiguous(s1, l1, b * g.image(), "input")?;
+                let w = contiguous(s2, l2, m * k, "weight")?;
+                (lift(g, m, img, w, None, b), Shape::from((b, m, g.oh, g.ow)))
+            }
+            Prim::Sink => {
+                let gin = contiguous(s1, l1, b * m * p, "input")?;
+                let w = contiguous(s2, l2, m * k, "weight")?;
+                (sink(g, m, gin, w, None, b), Shape::from((b, g.c, g.h, g.w)))
+            }
+            Prim::WeightGrad => {
+                let img = contiguous(s1, l1, b * g.image(), "input")?;
+                let gin = contiguous(s2, l2, b * m * p, "gradient")?;
+                (
+                    weight_grad(g, m, img, gin, b),
+                    Shape::from((m, g.c, g.kh, g.kw)),
+                )
+            }
+        };
+        Ok((CpuStorage::F32(data), shape))
+    }
+}
+
+impl CustomOp2 for PrimOp {
+    fn name(&self) -> &'static str {
+        match self.prim {
+            Prim::Lift => "gats-conv-lift",
+            Prim::Sink => "gats-conv-sink",
+            Prim::WeightGrad => "gats-conv-weight-grad",
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.run(s1, l1, s2, l2)
+    }
+}
+
+/// conv2d (`transposed == false`) or conv_transpose2d with a fused bias, and a backward pass.
+struct ConvOp {
+    transposed: bool,
+    g: Geom,
+    m: usize,
+    b: usize,
+}
+
+impl ConvOp {
+    fn prim(&self, prim: Prim) -> PrimOp {
+        PrimOp {
+            prim,
+            g: self.g,
+            m: self.m,
+            b: self.b,
+        }
+    }
+
+    /// Output channels and their plane size.
+    fn out_channels(&self) -> (usize, usize) {
+        if self.transposed {
+            (self.g.c, self.g.h * self.g.w)
+        } else {
+            (self.m, self.g.positions())
+        }
+    }
+}
+
+impl CustomOp3 for ConvOp {
+    fn name(&self) -> &'static str {
+        if self.transposed {
+            "gats-conv-transpose2d"
+        } else {
+            "gats-conv2d"
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (g, m, b) = (&self.g, self.m, self.b);
+        let (k, p) = (g.rows(), g.positions());
+        let w = contiguous(s2, l2, m * k, "weight")?;
+        let (data, shape) = if self.transposed {
+            let x = contiguous(s1, l1, b * m * p, "input")?;
+            let bias = contiguous(s3, l3, g.c, "bias")?;
+            (
+                sink(g, m, x, w, Some(bias), b),
+                Shape::from((b, g.c, g.h, g.w)),
+            )
+        } else {
+            let x = contiguous(s1, l1, b * g.image(), "input")?;
+            let bias = contiguous(s3, l3, m, "bias")?;
+            (
+                lift(g, m, x, w, Some(bias), b),
+                Shape::from((b, m, g.oh, g.ow)),
+            )
+        };
+        Ok((CpuStorage::F32(data), shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        // Constants (the frames fed to a first layer, a zero bias) need no gradient.
+        let (need_x, need_w, need_b) = (x.track_op(), w.track_op(), bias.track_op());
+        let (gx, gw) = if self.transposed {
+            // out = sink(x, W): dx = lift(dout, W), dW = Σ x[n] · im2col(dout[n])ᵀ.
+            let gx = need_x.then(|| grad.apply_op2_no_bwd(w, &self.prim(Prim::Lift)));
+            let gw = need_w.then(|| grad.apply_op2_no_bwd(x, &self.prim(Prim::WeightGrad)));
+            (gx, gw)
+        } else {
+            // out = lift(x, W): dx = sink(dout, W), dW = Σ dout[n] · im2col(x[n])ᵀ.
+            let gx = need_x.then(|| grad.apply_op2_no_bwd(w, &self.prim(Prim::Sink)));
+            let gw = need_w.then(|| x.apply_op2_no_bwd(&grad, &self.prim(Prim::WeightGrad)));
+            (gx, gw)
+        };
+        let gb = need_b
+            .then(|| {
+                let (c, plane) = self.out_channels();
+                let sums = {
+                    let (storage, layout) = grad.storage_and_layout();
+                    let candle_core::Storage::Cpu(cpu) = &*storage else {
+                        candle_core::bail!("gats-kernels: gradient is not on the CPU");
+                    };
+                    channel_sums(
+                        contiguous(cpu, layout, self.b * c * plane, "gradient")?,
+                        c,
+                        plane,
+                    )
+                };
+                Tensor::from_vec(sums, c, grad.device())
+            })
+            .transpose()?;
+        Ok((gx.transpose()?, gw.transpose()?, gb))
+    }
+}
+
+fn add_bias(y: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    match bias {
+        Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
+        None => Ok(y),
+    }
+}
+
+/// The bias as a contiguous `(c,)` tensor; a constant zero one (no gradient) when absent.
+fn bias_or_zeros(bias: Option<&Tensor>, c: usize, x: &Tensor) -> Result<Tensor> {
+    match bias {
+        Some(b) if b.dims() == [c] => b.contiguous(),
+        Some(b) => candle_core::bail!("bias of shape {:?} for {c} output channels", b.dims()),
+        None => Tensor::zeros(c, x.dtype(), x.device()),
+    }
+}
+
+/// Whether the fast kernels handle this tensor (f32 on the CPU); everything else goes to
+/// candle's own ops.
+pub(crate) fn handled(x: &Tensor) -> bool {
+    crate::enabled() && x.device().is_cpu() && x.dtype() == candle_core::DType::F32
+}
+
+/// `x (b, c_in, h, w)` ⋆ `w (c_out, c_in, kh, kw)` `[+ bias (c_out)]`, like
+/// [`Tensor::conv2d`] with dilation 1 and one group.
+pub fn conv2d(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    padding: usize,
+    stride: usize,
+) -> Result<Tensor> {
+    if !handled(x) {
+        return add_bias(x.conv2d(w, padding, stride, 1, 1)?, bias);
+    }
+    let (b, ci, h, wd) = x.dims4()?;
+    let (co, ci_w, kh, kw) = w.dims4()?;
+    if ci != ci_w {
+        candle_core::bail!("conv2d: input has {ci} channels, the kernel expects {ci_w}");
+    }
+    if stride == 0 || h + 2 * padding < kh || wd + 2 * padding < kw {
+        candle_core::bail!("conv2d: a {kh}×{kw} kernel does not fit a {h}×{wd} input with padding {padding} (stride {stride})");
+    }
+    let g = Geom {
+        c: ci,
+        h,
+        w: wd,
+        kh,
+        kw,
+        stride,
+        pad: padding,
+        oh: (h + 2 * padding - kh) / stride + 1,
+        ow: (wd + 2 * padding - kw) / stride + 1,
+    };
+    let bias = bias_or_zeros(bias, co, x)?;
+    let op = ConvOp {
+        transposed: false,
+        g,
+        m: co,
+        b,
+    };
+    x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
+}
+
+/// `x (b, c_in, h, w)` transposed-convolved with `w (c_in, c_out, kh, kw)` `[+ bias (c_out)]`, like
+/// [`Tensor::conv_transpose2d`] with dilation 1.
+pub fn conv_transpose2d(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    padding: usize,
+    output_padding: usize,
+    stride: usize,
+) -> Result<Tensor> {
+    if !handled(x) {
+        let y = x.conv_transpose2d(w, padding, output_padding, stride, 1)?;
+        return add_bias(y, bias);
+    }
+    let (b, ci, h, wd) = x.dims4()?;
+    let (ci_w, co, kh, kw) = w.dims4()?;
+    if ci != ci_w {
+        candle_core::bail!("conv_transpose2d: input has {ci} channels, the kernel expects {ci_w}");
+    }
+    if stride == 0 || output_padding >= stride {
+        candle_core::bail!(
+            "conv_transpose2d: output padding {output_padding} must be below the stride {stride}"
+        );
+    }
+    let out = |n: usize, k: usize| ((n - 1) * stride + k + output_padding).checked_sub(2 * padding);
+    let (Some(oh), Some(ow)) = (out(h, kh), out(wd, kw)) else {
+        candle_core::bail!(
+            "conv_transpose2d: padding {padding} leaves no output for a {h}×{wd} input"
+        );
+    };
+    if h == 0 || wd == 0 || oh + 2 * padding < kh || ow + 2 * padding < kw {
+        candle_core::bail!("conv_transpose2d: a {kh}×{kw} kernel does not fit a {h}×{wd} input");
+    }
+    let g = Geom {
+        c: co,
+        h: oh,
+        w: ow,
+        kh,
+        kw,
+        stride,
+        pad: padding,
+        oh: h,
+        ow: wd,
+    };
+    let bias = bias_or_zeros(bias, co, x)?;
+    let op = ConvOp {
+        transposed: true,
+        g,
+        m: ci,
+        b,
+    };
+    x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
+}

@@ -1,0 +1,216 @@
+//! Convolution geometry and the two data movements every conv is built from: `im2col`
+//! (image → one row per (channel, ky, kx), one column per output position) and its
+//! adjoint `col2im` (scatter-add back).
+//!
+//! "Image" is always the large side: the input of a conv2d, the output of a
+//! conv_transpose2d. "Positions" are the small side's `oh × ow` grid.
+
+/// One image of `c × h × w` seen through a `kh × kw` window with stride and zero padding,
+/// giving `oh × ow` window positions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Geom {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub oh: usize,
+    pub ow: usize,
+}
+
+impl Geom {
+    /// Rows of the column matrix: `c · kh · kw`.
+    pub fn rows(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+
+    /// Columns of the column matrix: `oh · ow`.
+    pub fn positions(&self) -> usize {
+        self.oh * self.ow
+    }
+
+    /// Elements of one image.
+    pub fn image(&self) -> usize {
+        self.c * self.h * self.w
+    }
+
+    /// The positions `o` in `0..n_out` whose tap `k` lands inside `0..n_in`
+    /// (`0 ≤ o·stride + k − pad < n_in`), as a half-open range.
+    fn span(&self, k: usize, n_out: usize, n_in: usize) -> (usize, usize) {
+        let s = self.stride;
+        let lo = if self.pad > k {
+            (self.pad - k).div_ceil(s)
+        } else {
+            0
+        };
+        let hi = if n_in + self.pad > k {
+            (n_in + self.pad - k).div_ceil(s)
+        } else {
+            0
+        };
+        let lo = lo.min(n_out);
+        (lo, hi.clamp(lo, n_out))
+    }
+
+    /// Writes the column matrix (`rows × positions`, row-major) of `img`.
+    pub fn im2col(&self, img: &[f32], cols: &mut [f32]) {
+        let p = self.positions();
+        debug_assert_eq!(img.len(), self.image());
+        debug_assert_eq!(cols.len(), self.rows() * p);
+        for c in 0..self.c {
+            let plane = &img[c * self.h * self.w..(c + 1) * self.h * self.w];
+            for ky in 0..self.kh {
+                let (oy0, oy1) = self.span(ky, self.oh, self.h);
+                for kx in 0..self.kw {
+                    let (ox0, ox1) = self.span(kx, self.ow, self.w);
+                    let row = ((c * self.kh + ky) * self.kw + kx) * p;
+                    let dst = &mut cols[row..row + p];
+                    for oy in 0..self.oh {
+                        let d = &mut dst[oy * self.ow..(oy + 1) * self.ow];
+                        if oy < oy0 || oy >= oy1 || ox0 >= ox1 {
+                            d.fill(0.0);
+                            continue;
+                        }
+                        let iy = oy * self.stride + ky - self.pad;
+                        let src = &plane[iy * self.w..(iy + 1) * self.w];
+                        d[..ox0].fill(0.0);
+                        d[ox1..].fill(0.0);
+                        let ix0 = ox0 * self.stride + kx - self.pad;
+                        let d = &mut d[ox0..ox1];
+                        if self.stride == 1 {
+                            d.copy_from_slice(&src[ix0..ix0 + d.len()]);
+                        } else {
+                            for (j, v) in d.iter_mut().enumerate() {
+                                *v = src[ix0 + j * self.stride];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds the column matrix `cols` back onto `img` (the adjoint of [`Geom::im2col`]);
+    /// `img` is overwritten, not accumulated into.
+    pub fn col2im(&self, cols: &[f32], img: &mut [f32]) {
+        let p = self.positions();
+        debug_assert_eq!(img.len(), self.image());
+        debug_assert_eq!(cols.len(), self.rows() * p);
+        img.fill(0.0);
+        for c in 0..self.c {
+            let plane = &mut img[c * self.h * self.w..(c + 1) * self.h * self.w];
+            for ky in 0..self.kh {
+                let (oy0, oy1) = self.span(ky, self.oh, self.h);
+                for kx in 0..self.kw {
+                    let (ox0, ox1) = self.span(kx, self.ow, self.w);
+                    if ox0 >= ox1 {
+                        continue;
+                    }
+                    let row = ((c * self.kh + ky) * self.kw + kx) * p;
+                    let src = &cols[row..row + p];
+                    for oy in oy0..oy1 {
+                        let s = &src[oy * self.ow + ox0..oy * self.ow + ox1];
+                        let iy = oy * self.stride + ky - self.pad;
+                        let ix0 = ox0 * self.stride + kx - self.pad;
+                        let d = &mut plane[iy * self.w..(iy + 1) * self.w];
+                        if self.stride == 1 {
+                            for (v, x) in d[ix0..ix0 + s.len()].iter_mut().zip(s) {
+                                *v += x;
+                            }
+                        } else {
+                            for (j, x) in s.iter().enumerate() {
+                                d[ix0 + j * self.stride] += x;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive_im2col(g: &Geom, img: &[f32]) -> Vec<f32> {
+        let mut out = vec![0.0; g.rows() * g.positions()];
+        for c in 0..g.c {
+            for ky in 0..g.kh {
+                for kx in 0..g.kw {
+                    for oy in 0..g.oh {
+                        for ox in 0..g.ow {
+                            let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+                            let ix = (ox * g.stride + kx) as isize - g.pad as isize;
+                            let row = (c * g.kh + ky) * g.kw + kx;
+                            if iy >= 0 && ix >= 0 && (iy as usize) < g.h && (ix as usize) < g.w {
+                                out[row * g.positions() + oy * g.ow + ox] =
+                                    img[(c * g.h + iy as usize) * g.w + ix as usize];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn geoms() -> Vec<Geom> {
+        let mut v = Vec::new();
+        for (h, w) in [(7, 5), (8, 8), (1, 3)] {
+            for k in [1, 2, 3, 4] {
+                for stride in [1, 2, 3] {
+                    for pad in [0, 1, 2] {
+                        if h + 2 * pad < k || w + 2 * pad < k {
+                            continue;
+                        }
+                        let oh = (h + 2 * pad - k) / stride + 1;
+                        let ow = (w + 2 * pad - k) / stride + 1;
+                        v.push(Geom {
+                            c: 2,
+                            h,
+                            w,
+                            kh: k,
+                            kw: k,
+                            stride,
+                            pad,
+                            oh,
+                            ow,
+                        });
+                    }
+                }
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn im2col_matches_the_definition() {
+        for g in geoms() {
+            let img: Vec<f32> = (0..g.image()).map(|i| i as f32 + 1.0).collect();
+            let mut cols = vec![f32::NAN; g.rows() * g.positions()];
+            g.im2col(&img, &mut cols);
+            assert_eq!(cols, naive_im2col(&g, &img), "{g:?}");
+        }
+    }
+
+    #[test]
+    fn col2im_is_the_adjoint_of_im2col() {
+        // <im2col(x), y> == <x, col2im(y)> for all x, y.
+        for g in geoms() {
+            let x: Vec<f32> = (0..g.image()).map(|i| ((i * 7) % 11) as f32).collect();
+            let y: Vec<f32> = (0..g.rows() * g.positions())
+                .map(|i| ((i * 5) % 13) as f32)
+                .collect();
+            let mut cx = vec![0.0; y.len()];
+            g.im2col(&x, &mut cx);
+            let mut iy = vec![f32::NAN; x.len()];
+            g.col2im(&y, &mut iy);
+            let lhs: f32 = cx.iter().zip(&y).map(|(a, b)| a * b).sum();
+            let rhs: f32 = x.iter().zip(&iy).map(|(a, b)| a * b).sum();
+            assert_eq!(lhs, rhs, "{g:?}");
+        }
+    }
+}

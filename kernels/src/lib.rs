@@ -1,0 +1,48 @@
+//! Fast CPU convolutions for candle.
+//!
+//! candle 0.11's CPU `conv_transpose2d` is a direct loop and its conv2d backward is built
+//! from it, which makes the GATS nets several times slower than PyTorch on the same
+//! threads. This crate provides `conv2d` and `conv_transpose2d` as candle custom ops —
+//! im2col / col2im around the `gemm` crate's f32 GEMM, parallel over the batch — with
+//! their backward passes, and drop-in [`Conv2d`] / [`ConvTranspose2d`] modules that keep
+//! candle-nn's parameter names and initialisation (checkpoints are interchangeable).
+//!
+//! Anything the kernels do not cover (other devices, other dtypes, dilation, groups)
+//! goes to candle's own ops, so the same model code runs on CUDA. Set
+//! `GATS_KERNELS=candle` (or call [`set_enabled`]) to force candle's ops everywhere, e.g.
+//! to compare the two.
+
+mod conv;
+pub mod geom;
+mod mat;
+mod modules;
+mod norm;
+mod update;
+
+pub use conv::{conv2d, conv_transpose2d};
+pub use modules::{Conv2d, ConvTranspose2d};
+pub use norm::GroupNorm;
+pub use update::update_in_place;
+
+use std::sync::atomic::{AtomicU8, Ordering};
+
+/// 0: not yet read from the environment, 1: on, 2: off.
+static ENABLED: AtomicU8 = AtomicU8::new(0);
+
+/// Whether the fast kernels are used (default: yes, unless `GATS_KERNELS=candle`).
+pub fn enabled() -> bool {
+    match ENABLED.load(Ordering::Relaxed) {
+        1 => true,
+        2 => false,
+        _ => {
+            let on = std::env::var("GATS_KERNELS").map_or(true, |v| v != "candle");
+            ENABLED.store(if on { 1 } else { 2 }, Ordering::Relaxed);
+            on
+        }
+    }
+}
+
+/// Turns the fast kernels on or off for the whole process.
+pub fn set_enabled(on: bool) {
+    ENABLED.store(if on { 1 } else { 2 }, Ordering::Relaxed);
+}

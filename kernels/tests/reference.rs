@@ -1,0 +1,282 @@
+//! The fast kernels against candle's own ops: outputs and the gradients of input, weight
+//! and bias agree to 1e-4 (relative to the largest reference value) over a grid of shapes,
+//! strides, paddings and output paddings.
+
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::{Conv2dConfig, ConvTranspose2dConfig, VarBuilder, VarMap};
+use gats_kernels::{Conv2d, ConvTranspose2d, GroupNorm};
+
+/// The kernel switch is process-wide: one comparison at a time.
+static SWITCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn rand(shape: &[usize], seed: u64) -> Tensor {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+/// Fills every parameter with values fixed by its name and `seed`.
+fn randomise(vars: &VarMap, seed: u64) {
+    let data = vars.data().lock().unwrap();
+    for (name, v) in data.iter() {
+        let salt: u64 = name.bytes().map(u64::from).sum();
+        v.set(&rand(v.dims(), seed * 1000 + salt)).unwrap();
+    }
+}
+
+fn assert_close(what: &str, got: &Tensor, want: &Tensor) {
+    assert_eq!(got.dims(), want.dims(), "{what}: shapes differ");
+    let scale = want
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        .max(1e-6);
+    let err = (got - want)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(
+        err <= 1e-4 * scale,
+        "{what}: max error {err} vs scale {scale}"
+    );
+}
+
+/// Output and gradients (input, weight, bias) of `forward` under a random linear loss.
+fn run(
+    forward: impl Fn(&Tensor) -> Tensor,
+    x: &Var,
+    vars: &VarMap,
+    seed: u64,
+) -> Vec<(String, Tensor)> {
+    let y = forward(x.as_tensor());
+    let r = rand(y.dims(), seed);
+    let grads = (y.clone() * r)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let mut out = vec![("output".to_string(), y)];
+    out.push(("d input".to_string(), grads.get(x).unwrap().clone()));
+    let data = vars.data().lock().unwrap();
+    let mut names: Vec<_> = data.keys().cloned().collect();
+    names.sort();
+    for name in names {
+        let g = grads.get(data[&name].as_tensor()).unwrap().clone();
+        out.push((format!("d {name}"), g));
+    }
+    out
+}
+
+fn compare(label: &str, fast: Vec<(String, Tensor)>, slow: Vec<(String, Tensor)>) {
+    assert_eq!(fast.len(), slow.len());
+    for ((n, a), (_, b)) in fast.iter().zip(&slow) {
+        assert_close(&format!("{label} {n}"), a, b);
+    }
+}
+
+#[test]
+fn conv2d_matches_candle() {
+    let mut cases = 0;
+    for (b, ci, co) in [(1, 1, 1), (3, 4, 5), (4, 2, 8)] {
+        // Square: candle's own conv2d backward fails on some non-square inputs (its output
+        // padding is taken from the height only); those are covered by the adjoint test below.
+        for (h, w) in [(9, 9), (8, 8), (5, 5)] {
+            for k in [1, 2, 3, 4, 8] {
+                for stride in [1, 2, 3, 4] {
+                    for padding in [0, 1, 2] {
+                        if h + 2 * padding < k || w + 2 * padding < k {
+                            continue;
+                        }
+                        let label = format!("b{b} {ci}→{co} {h}×{w} k{k} s{stride} p{padding}");
+                        let cfg = Conv2dConfig {
+                            padding,
+                            stride,
+                            ..Default::default()
+                        };
+                        let seed = cases as u64;
+                        let results: Vec<_> = [true, false]
+                            .iter()
+                            .map(|&fast| {
+                                let vars = VarMap::new();
+                                let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+                                let conv = Conv2d::new(ci, co, k, cfg, vb).unwrap();
+                                // Same weights on both sides.
+                                randomise(&vars, seed);
+                                let x =
+                                    Var::from_tensor(&rand(&[b, ci, h, w], seed + 1000)).unwrap();
+                                let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+                                gats_kernels::set_enabled(fast);
+                                let out = run(|x| conv.forward(x).unwrap(), &x, &vars, seed + 2000);
+                                gats_kernels::set_enabled(true);
+                                out
+                            })
+                            .collect();
+                        let mut it = results.into_iter();
+                        compare(&label, it.next().unwrap(), it.next().unwrap());
+                        cases += 1;
+                    }
+                }
+            }
+        }
+    }
+    assert!(cases > 300, "only {cases} cases ran");
+}
+
+#[test]
+fn conv_transpose2d_matches_candle() {
+    let mut cases = 0;
+    for (b, ci, co) in [(1, 1, 1), (3, 5, 4), (2, 8, 3)] {
+        for (h, w) in [(5, 5), (3, 6), (1, 1)] {
+            for k in [1, 2, 3, 4] {
+                for stride in [1, 2, 3] {
+                    for padding in [0, 1, 2] {
+                        for output_padding in 0..stride {
+                            let oh = ((h - 1) * stride + k + output_padding) as isize
+                                - 2 * padding as isize;
+                            let ow = ((w - 1) * stride + k + output_padding) as isize
+                                - 2 * padding as isize;
+                            if oh <= 0 || ow <= 0 {
+                                continue;
+                            }
+                            let label = format!("b{b} {ci}→{co} {h}×{w} k{k} s{stride} p{padding} op{output_padding}");
+                            let cfg = ConvTranspose2dConfig {
+                                padding,
+                                output_padding,
+                                stride,
+                                dilation: 1,
+                            };
+                            let seed = cases as u64;
+                            let results: Vec<_> = [true, false]
+                                .iter()
+                                .map(|&fast| {
+                                    let vars = VarMap::new();
+                                    let vb =
+                                        VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+                                    let conv = ConvTranspose2d::new(ci, co, k, cfg, vb).unwrap();
+                                    randomise(&vars, seed);
+                                    let x = Var::from_tensor(&rand(&[b, ci, h, w], seed + 1000))
+                                        .unwrap();
+                                    let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+                                    gats_kernels::set_enabled(fast);
+                                    let out =
+                                        run(|x| conv.forward(x).unwrap(), &x, &vars, seed + 2000);
+                                    gats_kernels::set_enabled(true);
+                                    out
+                                })
+                                .collect();
+                            let mut it = results.into_iter();
+                            compare(&label, it.next().unwrap(), it.next().unwrap());
+                            cases += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    assert!(cases > 300, "only {cases} cases ran");
+}
+
+/// conv is linear in the input and in the weight, so for `y = conv(x, w)` and any `r`:
+/// `Σ y·r = Σ x·dx = Σ w·dw` — an exact check of both gradients on any shape.
+#[test]
+fn gradients_are_adjoint_on_non_square_inputs() {
+    let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+    gats_kernels::set_enabled(true);
+    let dot = |a: &Tensor, b: &Tensor| {
+        (a * b)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let mut cases = 0;
+    for (h, w) in [(10, 7), (5, 6), (7, 12)] {
+        for (k, stride, padding) in [(3, 2, 0), (4, 2, 1), (3, 1, 1), (2, 3, 2)] {
+            let x = Var::from_tensor(&rand(&[2, 3, h, w], 1)).unwrap();
+            let wt = Var::from_tensor(&rand(&[4, 3, k, k], 2)).unwrap();
+            let y =
+                gats_kernels::conv2d(x.as_tensor(), wt.as_tensor(), None, padding, stride).unwrap();
+            let want = x.conv2d(&wt, padding, stride, 1, 1).unwrap();
+            assert_close("non-square conv2d output", &y, &want);
+            let r = rand(y.dims(), 3);
+            let grads = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let (dx, dw) = (grads.get(&x).unwrap(), grads.get(&wt).unwrap());
+            let yr = dot(&y, &r);
+            for (what, v) in [("input", dot(&x, dx)), ("weight", dot(&wt, dw))] {
+                assert!(
+                    (v - yr).abs() <= 1e-4 * yr.abs().max(1.0),
+                    "{h}×{w} k{k} s{stride} p{padding}: <{what}, d{what}> = {v}, <y, r> = {yr}"
+                );
+            }
+            // And the transposed conv of the same geometry, back to the input's shape.
+            let op = (h + 2 * padding - k) % stride;
+            let z = gats_kernels::conv_transpose2d(&y, wt.as_tensor(), None, padding, op, stride)
+                .unwrap();
+            assert_eq!(z.dims()[2], h, "conv_transpose2d restores the height");
+            cases += 1;
+        }
+    }
+    assert_eq!(cases, 12);
+}
+
+#[test]
+fn mismatched_shapes_are_errors_not_panics() {
+    let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+    gats_kernels::set_enabled(true);
+    let x = rand(&[1, 3, 8, 8], 1);
+    assert!(gats_kernels::conv2d(&x, &rand(&[4, 2, 3, 3], 2), None, 0, 1).is_err());
+    assert!(gats_kernels::conv2d(&x, &rand(&[4, 3, 11, 11], 2), None, 1, 1).is_err());
+    assert!(gats_kernels::conv_transpose2d(&x, &rand(&[3, 4, 3, 3], 2), None, 0, 2, 2).is_err());
+    assert!(gats_kernels::conv_transpose2d(&x, &rand(&[3, 4, 1, 1], 2), None, 5, 0, 1).is_err());
+    let w = rand(&[4, 3, 3, 3], 2);
+    assert!(gats_kernels::conv2d(&x, &w, Some(&rand(&[5], 3)), 0, 1).is_err());
+}
+
+#[test]
+fn group_norm_matches_candle() {
+    let mut cases = 0;
+    for (b, c, groups, h, w) in [
+        (1, 8, 8, 5, 5),
+        (3, 24, 8, 10, 10),
+        (2, 6, 2, 3, 7),
+        (4, 4, 1, 1, 1),
+    ] {
+        let seed = cases as u64;
+        let results: Vec<_> = [true, false]
+            .iter()
+            .map(|&fast| {
+                let vars = VarMap::new();
+                let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+                let norm = GroupNorm::new(groups, c, 1e-5, vb).unwrap();
+                randomise(&vars, seed);
+                // Offset and scaled so the normalisation has something to do.
+                let x0 = ((rand(&[b, c, h, w], seed + 7) * 3.0).unwrap() + 0.5).unwrap();
+                let x = Var::from_tensor(&x0).unwrap();
+                let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+                gats_kernels::set_enabled(fast);
+                let out = run(|x| norm.forward(x).unwrap(), &x, &vars, seed + 9);
+                gats_kernels::set_enabled(true);
+                out
+            })
+            .collect();
+        let mut it = results.into_iter();
+        compare(
+            &format!("group norm b{b} c{c} g{groups} {h}×{w}"),
+            it.next().unwrap(),
+            it.next().unwrap(),
+        );
+        cases += 1;
+    }
+    assert_eq!(cases, 4);
+}
