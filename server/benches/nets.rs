@@ -33,6 +33,7 @@ fn optim(vars: &VarMap) -> Optim {
 type Job = Box<dyn FnMut()>;
 
 fn main() {
+    gats_server::keep_freed_memory();
     let widths: String = arg("--widths", "24,64".to_string());
     let widths: Vec<usize> = widths.split(',').filter_map(|w| w.parse().ok()).collect();
     let reps = arg("--reps", 5usize);

@@ -15,6 +15,9 @@ use gats_server::learn::train::Trainer;
 use gats_server::learn::Config;
 use std::time::Instant;
 
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 struct Cli {
     #[command(flatten)]
@@ -22,6 +25,7 @@ struct Cli {
 }
 
 fn main() -> anyhow::Result<()> {
+    gats_server::keep_freed_memory();
     let steps: u64 = arg("--steps", 64);
     let (gan, ngf): (String, String) =
         (arg("--gan-batch", "128".into()), arg("--ngf", "24".into()));

@@ -10,3 +10,20 @@ pub mod learn;
 pub mod nets;
 pub mod plan;
 pub mod serve;
+
+/// Keeps freed memory mapped instead of returning it to the OS within milliseconds
+/// (mimalloc's default purge delay): a training or serving step frees and reallocates the
+/// same multi-megabyte tensors every time, and re-faulting those pages (the kernel zeroes
+/// each one) cost up to half of a train step. Call first thing in `main` of a binary that
+/// uses mimalloc as its global allocator.
+pub fn keep_freed_memory() {
+    // mimalloc v2's `mi_option_purge_delay` (mimalloc.h); libmimalloc-sys names the
+    // options before and after it but not this one.
+    const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    // SAFETY: setting a mimalloc option is a plain store; -1 means "never purge".
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    debug_assert_eq!(
+        unsafe { libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) },
+        -1
+    );
+}

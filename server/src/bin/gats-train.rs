@@ -71,6 +71,7 @@ enum Cmd {
 }
 
 fn main() -> anyhow::Result<()> {
+    gats_server::keep_freed_memory();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .init();
