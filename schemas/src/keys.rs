@@ -45,6 +45,10 @@ pub enum Route {
     Render(u64),
     /// `gats/<ns>/env/<id>/close`
     Close(u64),
+    /// `gats/<ns>/env/<id>/resync`
+    Resync(u64),
+    /// `gats/<ns>/plan`
+    Plan,
 }
 
 impl Keys {
@@ -86,6 +90,14 @@ impl Keys {
     pub fn close(&self, env_id: u64) -> String {
         format!("{}/env/{env_id}/close", self.prefix)
     }
+    /// `gats/<ns>/env/<id>/resync`
+    pub fn resync(&self, env_id: u64) -> String {
+        format!("{}/env/{env_id}/resync", self.prefix)
+    }
+    /// `gats/<ns>/plan`
+    pub fn plan(&self) -> String {
+        format!("{}/plan", self.prefix)
+    }
 
     /// Parses a concrete key of this namespace into its route; `None` for keys that
     /// are not part of the protocol.
@@ -96,6 +108,7 @@ impl Keys {
             ["info"] => Some(Route::Info),
             ["env", "create"] => Some(Route::Create),
             ["env", "batch"] => Some(Route::Batch),
+            ["plan"] => Some(Route::Plan),
             ["env", id, op] => {
                 let id: u64 = id.parse().ok()?;
                 match *op {
@@ -103,6 +116,7 @@ impl Keys {
                     "step" => Some(Route::Step(id)),
                     "render" => Some(Route::Render(id)),
                     "close" => Some(Route::Close(id)),
+                    "resync" => Some(Route::Resync(id)),
                     _ => None,
                 }
             }
@@ -125,6 +139,8 @@ mod tests {
         assert_eq!(k.route(&k.step(u64::MAX)), Some(Route::Step(u64::MAX)));
         assert_eq!(k.route(&k.render(3)), Some(Route::Render(3)));
         assert_eq!(k.route(&k.close(0)), Some(Route::Close(0)));
+        assert_eq!(k.route(&k.resync(4)), Some(Route::Resync(4)));
+        assert_eq!(k.route(&k.plan()), Some(Route::Plan));
     }
 
     #[test]

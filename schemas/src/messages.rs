@@ -108,6 +108,33 @@ pub struct InfoReply {
     pub idle_timeout_s: f64,
     /// Largest request payload accepted, in bytes.
     pub max_payload_bytes: u64,
+    /// The learned model served (dream, paired and plan need one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<ModelInfo>,
+}
+
+/// What `info` says about the served model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelInfo {
+    /// Where it was loaded from.
+    pub path: String,
+    /// gats version that trained it.
+    pub gats_version: String,
+    /// Agent steps it was trained for.
+    pub train_steps: u64,
+    /// Model (GDM/RP) updates.
+    pub model_updates: u64,
+    /// Training wall time, seconds.
+    pub wall_s: f64,
+    /// Planning depth it was trained with.
+    pub train_depth: u32,
+    /// U-Net base width.
+    pub ngf: u32,
+    /// Deepest `plan` the server accepts.
+    pub max_plan_depth: u32,
+    /// Fidelity figures of `gats-train eval` (PSNR per step, RP mistakes, Q gap), if run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fidelity: Option<std::collections::BTreeMap<String, f64>>,
 }
 
 /// Options of a real Atari env. Names and defaults are those of ale-py's
@@ -134,6 +161,9 @@ pub struct EnvOptions {
     pub screen_size: u32,
     /// Number of stacked frames in an observation.
     pub stack_size: u32,
+    /// Dream and paired sessions: truncate the dreamed episode after this many steps.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub horizon: Option<u64>,
 }
 
 impl Default for EnvOptions {
@@ -147,6 +177,7 @@ impl Default for EnvOptions {
             max_num_frames_per_episode: Some(108_000),
             screen_size: 84,
             stack_size: 4,
+            horizon: None,
         }
     }
 }
@@ -231,6 +262,37 @@ pub struct StepInfo {
     pub elapsed_steps: u64,
     /// Sum of rewards since reset.
     pub episode_return: f64,
+    /// Dream steps: the reward model's probabilities of the clipped rewards -1, 0, +1
+    /// (the step's reward is drawn from them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward_probs: Option<[f32; 3]>,
+    /// Dream steps: predicted probability that the episode ends here (terminated when > 0.5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p_terminal: Option<f32>,
+    /// Paired sessions: the dream's side of the step and how far it is from the real one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paired: Option<PairedInfo>,
+}
+
+/// The dream half of a paired step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairedInfo {
+    /// The dream's observation (same shape as the real one).
+    pub dream_obs: Observation,
+    /// The dream's reward (drawn from `reward_probs`).
+    pub dream_reward: f64,
+    /// The dream predicted the end of the episode.
+    pub dream_terminated: bool,
+    /// The reward model's probabilities of -1, 0, +1.
+    pub reward_probs: [f32; 3],
+    /// Mean absolute difference of the newest frames, in [0, 1].
+    pub l1: f64,
+    /// PSNR of the dream's newest frame against the real one, dB (99 when equal).
+    pub psnr: f64,
+    /// The dream's reward equals the sign of the real one.
+    pub reward_agree: bool,
+    /// Dream steps since the last reset or resync.
+    pub steps_since_sync: u64,
 }
 
 /// Reply to `env/<id>/reset`.
@@ -331,4 +393,70 @@ pub struct BatchResult {
 pub struct BatchReply {
     /// One result per op.
     pub results: Vec<BatchResult>,
+}
+
+/// `env/<id>/resync` request (no fields): a paired session's dream restarts from the
+/// real env's current frames.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResyncRequest {}
+
+/// `plan` request: the planner's choice for one state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanRequest {
+    /// A frame stack, shape `[4, 84, 84]`, dtype `uint8`. Exactly one of `obs` and `env_id`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obs: Option<Observation>,
+    /// Plan from this session's current observation (real obs for real and paired
+    /// sessions, the dream's for dream sessions).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub env_id: Option<u64>,
+    /// Planning depth H (0 = the Q values alone); at most the server's `max_plan_depth`.
+    #[serde(default = "default_depth")]
+    pub depth: u32,
+    /// Discount.
+    #[serde(default = "default_gamma")]
+    pub gamma: f64,
+    /// `"tree"` (full tree, the paper's) or `"uct"`.
+    #[serde(default = "default_planner")]
+    pub planner: String,
+    /// UCT simulations (ignored by the full tree).
+    #[serde(default = "default_simulations")]
+    pub simulations: u32,
+    /// Seeds the GAN noise of the rollouts; absent: 0 (plans are deterministic).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+}
+
+fn default_depth() -> u32 {
+    1
+}
+fn default_gamma() -> f64 {
+    0.99
+}
+fn default_planner() -> String {
+    "tree".into()
+}
+fn default_simulations() -> u32 {
+    64
+}
+
+/// Reply to `plan`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanReply {
+    /// The chosen action.
+    pub action: u32,
+    /// Planned value of each first action.
+    pub values: Vec<f32>,
+    /// Leaves valued by Q.
+    pub leaves: u64,
+    /// Batched model calls made.
+    pub model_calls: u64,
+    /// Server-side planning time, milliseconds.
+    pub time_ms: f64,
+    /// Depth planned.
+    pub depth: u32,
+    /// Planner used.
+    pub planner: String,
 }

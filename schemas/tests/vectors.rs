@@ -50,6 +50,7 @@ fn info() -> StepInfo {
         frame_number: 99_999,
         elapsed_steps: 300,
         episode_return: -3.0,
+        ..Default::default()
     }
 }
 
@@ -75,6 +76,7 @@ fn golden_vectors_match() {
                 max_sessions: 64,
                 idle_timeout_s: 300.0,
                 max_payload_bytes: 1 << 20,
+                model: None,
             },
         ),
         check(

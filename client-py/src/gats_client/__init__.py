@@ -1,7 +1,7 @@
 """gats_client: Gymnasium environments served by a gats server over Zenoh.
 
-``import gats_client`` registers ``gats/RealPong-v0`` (single env, and a vector entry point
-for ``gymnasium.make_vec``). Without the import, ``gymnasium.make("gats_client:gats/RealPong-v0")``
+``import gats_client`` registers ``gats/RealPong-v0``, ``gats/DreamPong-v0`` (single env, and
+a vector entry point for ``gymnasium.make_vec``) and ``gats/PairedPong-v0``. Without the import, ``gymnasium.make("gats_client:gats/RealPong-v0")``
 imports it for you.
 """
 
@@ -10,7 +10,7 @@ from __future__ import annotations
 import gymnasium as gym
 
 from .connection import Connection
-from .env import RealPongEnv
+from .env import DreamPongEnv, PairedPongEnv, RealPongEnv
 from .errors import (
     BadRequest,
     GatsError,
@@ -27,17 +27,20 @@ from .errors import (
     Unsupported,
 )
 from .protocol import DEFAULT_ENDPOINT, PROTOCOL_VERSION
-from .vector import RealPongVectorEnv
+from .vector import DreamPongVectorEnv, RealPongVectorEnv
 
 __all__ = [
     "DEFAULT_ENDPOINT",
     "PROTOCOL_VERSION",
     "BadRequest",
     "Connection",
+    "DreamPongEnv",
+    "DreamPongVectorEnv",
     "GatsError",
     "InvalidAction",
     "InvalidArgument",
     "NeedsReset",
+    "PairedPongEnv",
     "PayloadTooLarge",
     "ProtocolVersionMismatch",
     "RealPongEnv",
@@ -56,3 +59,12 @@ if "gats/RealPong-v0" not in gym.registry:
         entry_point="gats_client.env:RealPongEnv",
         vector_entry_point="gats_client.vector:RealPongVectorEnv",
     )
+
+if "gats/DreamPong-v0" not in gym.registry:
+    gym.register(
+        id="gats/DreamPong-v0",
+        entry_point="gats_client.env:DreamPongEnv",
+        vector_entry_point="gats_client.vector:DreamPongVectorEnv",
+    )
+if "gats/PairedPong-v0" not in gym.registry:
+    gym.register(id="gats/PairedPong-v0", entry_point="gats_client.env:PairedPongEnv")

@@ -111,6 +111,27 @@ class Connection:
             "is gats-serve running with that --namespace?"
         )
 
+    def plan(
+        self,
+        obs: Any = None,
+        *,
+        env_id: int | None = None,
+        depth: int = 1,
+        gamma: float = 0.99,
+        planner: str = "tree",
+        simulations: int = 64,
+        seed: int | None = None,
+    ) -> dict[str, Any]:
+        """The server's planner on a ``(4, 84, 84)`` uint8 frame stack (or a session's
+        current observation): ``{"action", "values", "leaves", "model_calls", "time_ms",
+        "depth", "planner"}``."""
+        import numpy as np
+
+        stack = None if obs is None else np.asarray(obs, dtype=np.uint8)
+        body = protocol.plan_request(stack, env_id, depth, gamma, planner, simulations, seed)
+        reply: dict[str, Any] = self.request(self.keys.plan(), body)
+        return reply
+
     def request(self, key: str, body: dict[str, Any] | None) -> Any:
         """Encodes ``body`` (None: empty payload), sends it, returns the decoded reply."""
         return self.request_raw(key, None if body is None else protocol.encode(body))

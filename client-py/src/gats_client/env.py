@@ -92,6 +92,10 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
             dict(r["info"]),
         )
 
+    def plan(self, depth: int = 1, **kwargs: Any) -> dict[str, Any]:
+        """The server's planner from this env's current observation (see ``Connection.plan``)."""
+        return self.conn.plan(env_id=self.env_id, depth=depth, **kwargs)
+
     def render(self) -> Obs | None:
         if self.render_mode != "rgb_array":
             return None
@@ -106,3 +110,41 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
             self.conn.request(self.conn.keys.env(self.env_id, "close"), {})
         except GatsError as e:  # closing must not raise: the session may have expired
             log.debug("close of env %s: %s", self.env_id, e)
+
+
+class DreamPongEnv(RealPongEnv):
+    """Imagined Pong: the server's learned model (GDM + reward predictor) stepped as an
+    environment. Reset starts from a real reset (same ``seed`` semantics as
+    ``gats/RealPong-v0``); each step generates the next frame and draws the reward from
+    the predicted distribution (``info["reward_probs"]`` over -1, 0, +1) with an RNG seeded
+    by ``reset(seed)``, so a seed fixes the whole dream. The episode terminates when the
+    model predicts it (``info["p_terminal"] > 0.5``) and is truncated after ``horizon``
+    steps if that keyword is given. ``render()`` gives the dreamed 84×84 frame as RGB.
+    """
+
+    kind = "dream"
+
+
+class PairedPongEnv(RealPongEnv):
+    """Real Pong with the dream stepped beside it on the same actions (as SimPLe's
+    side-by-side player). Observations, rewards and flags are the real env's, so any agent
+    runs unchanged; ``info`` adds ``dream_obs`` (the dream's frame stack), ``dream_reward``,
+    ``dream_terminated``, ``reward_probs``, ``l1`` and ``psnr`` of the newest frames,
+    ``reward_agree`` and ``steps_since_sync``. ``resync()`` restarts the dream from the
+    current real frames.
+    """
+
+    kind = "paired"
+
+    def step(self, action: Any) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = super().step(action)
+        paired = info.pop("paired", None)
+        if paired is not None:
+            info.update(paired)
+            info["dream_obs"] = protocol.to_array(paired["dream_obs"])
+        return obs, reward, terminated, truncated, info
+
+    def resync(self) -> Obs:
+        """The dream restarts from the real env's current frames; returns them."""
+        r = self.conn.request(self.conn.keys.env(self.env_id, "resync"), {})
+        return protocol.to_array(r["obs"])

@@ -27,6 +27,7 @@ ENV_OPTION_DEFAULTS: dict[str, Any] = {
     "max_num_frames_per_episode": 108_000,
     "screen_size": 84,
     "stack_size": 4,
+    "horizon": None,
 }
 
 
@@ -47,6 +48,9 @@ class Keys:
 
     def env(self, env_id: int, op: str) -> str:
         return f"{self.prefix}/env/{env_id}/{op}"
+
+    def plan(self) -> str:
+        return f"{self.prefix}/plan"
 
 
 def encode(body: dict[str, Any]) -> bytes:
@@ -109,6 +113,34 @@ def batch_op(
     if seed is not None:
         op["seed"] = int(seed)
     return op
+
+
+def observation(array: npt.NDArray[np.uint8]) -> dict[str, Any]:
+    """A uint8 numpy array as an ``Observation`` body."""
+    a = np.ascontiguousarray(array)
+    if a.dtype != np.uint8:
+        raise ValueError(f"observations are uint8, got {a.dtype}")
+    return {"shape": [int(s) for s in a.shape], "dtype": "uint8", "data": a.tobytes()}
+
+
+def plan_request(
+    obs: npt.NDArray[np.uint8] | None = None,
+    env_id: int | None = None,
+    depth: int = 1,
+    gamma: float = 0.99,
+    planner: str = "tree",
+    simulations: int = 64,
+    seed: int | None = None,
+) -> dict[str, Any]:
+    body: dict[str, Any] = {}
+    if obs is not None:
+        body["obs"] = observation(obs)
+    if env_id is not None:
+        body["env_id"] = int(env_id)
+    body.update(depth=int(depth), gamma=float(gamma), planner=str(planner), simulations=int(simulations))
+    if seed is not None:
+        body["seed"] = int(seed)
+    return body
 
 
 def to_array(obs: dict[str, Any]) -> npt.NDArray[np.uint8]:

@@ -131,3 +131,10 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
             with contextlib.suppress(GatsError):  # closing never raises; sessions may have expired
                 self.conn.request(self.conn.keys.env(e, "close"), {})
         self.env_ids = []
+
+
+class DreamPongVectorEnv(RealPongVectorEnv):
+    """``num_envs`` dream sessions stepped by one batched request; the server runs their
+    model steps as one batched GDM + RP call."""
+
+    kind = "dream"

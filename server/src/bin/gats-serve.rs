@@ -40,6 +40,27 @@ struct Args {
     /// Largest request payload accepted, in bytes.
     #[arg(long, default_value_t = 1 << 20)]
     max_payload_bytes: usize,
+    /// The learned model (a `gats-train export` directory or a training run) for dream
+    /// and paired sessions and plan queries [default: $GATS_MODEL, else the shipped
+    /// models/pong].
+    #[arg(long, conflicts_with = "no_model")]
+    model: Option<PathBuf>,
+    /// Serve real envs only, without a learned model.
+    #[arg(long)]
+    no_model: bool,
+    /// Deepest plan query accepted.
+    #[arg(long, default_value_t = serve::handler::DEFAULT_MAX_PLAN_DEPTH)]
+    max_plan_depth: u32,
+}
+
+/// The shipped model: `models/pong` under the working directory, else in the source tree.
+fn default_model() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("GATS_MODEL") {
+        return Some(PathBuf::from(p));
+    }
+    let local = PathBuf::from("models/pong");
+    let source = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/pong"));
+    [local, source].into_iter().find(|p| p.join("meta.json").exists())
 }
 
 #[global_allocator]
@@ -71,6 +92,31 @@ async fn main() -> anyhow::Result<()> {
         listen: (!args.listen.is_empty()).then_some(args.listen),
         connect: args.connect,
     })?;
-    let service = Arc::new(Service::new(&args.namespace, rom, limits));
+    let mut service = Service::new(&args.namespace, rom, limits);
+    let model = match (&args.model, args.no_model) {
+        (_, true) => None,
+        (Some(p), false) => Some(p.clone()),
+        (None, false) => {
+            let found = default_model();
+            if found.is_none() {
+                tracing::warn!("no model found (models/pong, $GATS_MODEL): serving real envs only");
+            }
+            found
+        }
+    };
+    if let Some(path) = model {
+        let t = std::time::Instant::now();
+        let m = gats_server::serve::model::ServedModel::load(&path)
+            .map_err(|e| anyhow::anyhow!("cannot load the model: {e}"))?;
+        tracing::info!(
+            "model {} loaded in {:.1} s: trained {} steps, ngf {}",
+            path.display(),
+            t.elapsed().as_secs_f64(),
+            m.meta.step,
+            m.meta.config.ngf
+        );
+        service = service.with_model(m, args.max_plan_depth)?;
+    }
+    let service = Arc::new(service);
     serve::serve(service, config, serve::shutdown_signal()).await
 }

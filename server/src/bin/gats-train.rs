@@ -68,6 +68,19 @@ enum Cmd {
         #[arg(long, default_value_t = 1_000_003)]
         seed: u64,
     },
+    /// Writes the nets gats-serve needs (Q, Q′, GDM, RP) as f16 safetensors with the
+    /// metadata and the run's curves, CSVs and frame strips: a servable model directory.
+    Export {
+        /// A run or checkpoint directory.
+        #[arg(long)]
+        model: PathBuf,
+        /// The model directory to write.
+        #[arg(long, default_value = "models/pong")]
+        out: PathBuf,
+        /// Keep f32 weights (twice the size).
+        #[arg(long)]
+        f32: bool,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -166,6 +179,45 @@ fn main() -> anyhow::Result<()> {
             meta["fidelity"] = json.clone();
             std::fs::write(&meta_path, serde_json::to_vec_pretty(&meta)?)?;
             println!("{}", serde_json::to_string_pretty(&json)?);
+        }
+        Cmd::Export { model, out, f32 } => {
+            use gats_server::serve::model::SERVED_NETS;
+            let ck = Checkpoint::load(&model, &SERVED_NETS, &[])?;
+            std::fs::create_dir_all(&out)?;
+            let dtype = if f32 {
+                candle_core::DType::F32
+            } else {
+                candle_core::DType::F16
+            };
+            let mut total = 0u64;
+            for name in SERVED_NETS {
+                let tensors = ck.tensors[name]
+                    .iter()
+                    .map(|(k, t)| Ok((k.clone(), t.to_dtype(dtype)?)))
+                    .collect::<candle_core::Result<std::collections::HashMap<_, _>>>()?;
+                let p = out.join(format!("{name}.safetensors"));
+                candle_core::safetensors::save(&tensors, &p)?;
+                total += std::fs::metadata(&p)?.len();
+            }
+            let dir = if model.join("meta.json").exists() {
+                model.clone()
+            } else {
+                gats_server::ckpt::dir_of(&model)
+            };
+            std::fs::copy(dir.join("meta.json"), out.join("meta.json"))?;
+            let run = dir.parent().map(PathBuf::from).unwrap_or_else(|| dir.clone());
+            for f in ["curves.png", "frames.png", "eval.png", "eval.csv", "metrics.csv", "episodes.csv"] {
+                if run.join(f).exists() {
+                    std::fs::copy(run.join(f), out.join(f))?;
+                }
+            }
+            println!(
+                "exported {} (step {}, {:.1} MB of weights) to {}",
+                model.display(),
+                ck.meta.step,
+                total as f64 / 1e6,
+                out.display()
+            );
         }
     }
     Ok(())

@@ -340,6 +340,7 @@ impl AtariEnv {
             frame_number: self.ale.frame_number(),
             elapsed_steps: self.elapsed_steps,
             episode_return: self.episode_return,
+            ..Default::default()
         }
     }
 

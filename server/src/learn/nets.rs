@@ -20,7 +20,8 @@ use rand_pcg::Pcg64;
 pub const FRAMES: usize = 4;
 /// Frame side.
 pub const SIDE: usize = 84;
-const PIX: usize = SIDE * SIDE;
+/// Pixels of one frame.
+pub const PIX: usize = SIDE * SIDE;
 
 /// Names of the var maps, also their checkpoint file stems.
 pub const NET_NAMES: [&str; 6] = ["q", "q_target", "q_prime", "gdm", "critic", "rp"];

@@ -1,6 +1,8 @@
 //! The service: sessions, transport-free request handling, and the Zenoh queryable.
 
+pub mod dream;
 pub mod handler;
+pub mod model;
 pub mod sessions;
 pub mod zenoh;
 

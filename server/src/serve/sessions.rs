@@ -1,20 +1,31 @@
 //! The table of open env sessions: ids, the session limit, idle expiry.
 
+use super::dream::Dream;
 use crate::env::AtariEnv;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+/// What a session runs.
+pub enum SessionEnv {
+    /// The emulator.
+    Real(AtariEnv),
+    /// The learned model, started from real resets.
+    Dream(Dream),
+    /// The emulator and the model stepped together.
+    Paired(Dream),
+}
+
 /// One open session. Its env is behind its own lock, so different sessions step in
 /// parallel while requests to one session run one at a time, in arrival order.
 pub struct Session {
-    env: Mutex<AtariEnv>,
+    env: Mutex<SessionEnv>,
     last_used: Mutex<Instant>,
 }
 
 impl Session {
     /// Locks the env for one request and marks the session as used.
-    pub fn lock(&self) -> MutexGuard<'_, AtariEnv> {
+    pub fn lock(&self) -> MutexGuard<'_, SessionEnv> {
         *self.last_used.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
         // A panic while stepping would poison the lock; the env is still consistent
         // enough to reset, so keep serving it rather than failing every later call.
@@ -67,7 +78,7 @@ impl Sessions {
     }
 
     /// Adds a session; ids are never reused within one server run.
-    pub fn insert(&self, env: AtariEnv) -> Result<u64, Full> {
+    pub fn insert(&self, env: SessionEnv) -> Result<u64, Full> {
         let mut map = self.map();
         if map.len() >= self.max {
             return Err(Full(self.max));

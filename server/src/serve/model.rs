@@ -1,0 +1,356 @@
+//! The learned model as the server hosts it: loaded from a checkpoint or an exported
+//! model directory, run by one worker thread that micro-batches every request in flight
+//! (dream steps and planner levels from all clients) into shared model calls.
+
+use crate::blocks::{BlockError, BlockResult, Dynamics, RewardModel, RewardPrediction, ValueFn};
+use crate::ckpt::{self, Checkpoint, CkptError, Meta};
+use crate::learn::nets::{Agent, FRAMES, PIX, SIDE};
+use crate::nets::{one_hot, signed_frames, standard_normal, to_u8_frames};
+use candle_core::{Device, Tensor, D};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use std::cell::RefCell;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
+use std::time::Duration;
+
+/// The nets a served model needs (a shipped model holds only these).
+pub const SERVED_NETS: [&str; 4] = ["q", "q_prime", "gdm", "rp"];
+
+/// A trained model: the agent's nets and the checkpoint's metadata.
+pub struct ServedModel {
+    /// The nets (critic and target net stay at their initial values: unused here).
+    pub agent: Agent,
+    /// Training metadata.
+    pub meta: Meta,
+    /// Where it was loaded from.
+    pub path: PathBuf,
+}
+
+fn invalid(path: &Path, message: impl Into<String>) -> CkptError {
+    CkptError::Invalid {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+impl ServedModel {
+    /// Loads a model directory (exported by `gats-train export`) or a training run.
+    /// Weights stored as f16 are widened to f32.
+    pub fn load(dir: &Path) -> Result<Self, CkptError> {
+        let ck = Checkpoint::load(dir, &SERVED_NETS, &[])?;
+        let meta = ck.meta;
+        let mut rng = Pcg64::seed_from_u64(0);
+        let agent = Agent::new(&meta.config, meta.num_actions, &Device::Cpu, &mut rng)
+            .map_err(|e| invalid(dir, format!("cannot build the nets of its config: {e}")))?;
+        for name in SERVED_NETS {
+            let tensors = ck.tensors[name]
+                .iter()
+                .map(|(k, t)| Ok((k.clone(), t.to_dtype(candle_core::DType::F32)?)))
+                .collect::<candle_core::Result<_>>()
+                .map_err(|e| invalid(dir, e.to_string()))?;
+            let vars = agent
+                .var_map(name)
+                .ok_or_else(|| invalid(dir, format!("no net {name}")))?;
+            ckpt::load_into(vars, &tensors, name)?;
+        }
+        Ok(ServedModel {
+            agent,
+            meta,
+            path: dir.to_path_buf(),
+        })
+    }
+
+    /// Actions of the nets.
+    pub fn num_actions(&self) -> usize {
+        self.agent.num_actions
+    }
+
+    /// One GDM + RP step for each `(states[i], actions[i])` with the given noise planes:
+    /// the generated frames (`n × PIX`) and the reward model's predictions on them.
+    pub fn dream(
+        &self,
+        states: &[u8],
+        actions: &[usize],
+        noise: Vec<f32>,
+    ) -> candle_core::Result<(Vec<u8>, Vec<RewardPrediction>)> {
+        let a = &self.agent;
+        let n = actions.len();
+        let dev = &a.dev;
+        let x = signed_frames(states, n, FRAMES, SIDE, dev)?;
+        let z = Tensor::from_vec(noise, (n, 1, SIDE, SIDE), dev)?;
+        let act = one_hot(actions, a.num_actions, dev)?;
+        let frames = to_u8_frames(&a.gdm.forward(&x, &act, &z)?)?;
+        // The reward model sees the frame as the client will (quantised), as in planning.
+        let next = signed_frames(&frames, n, 1, SIDE, dev)?;
+        let (logits, done) = a.rp.forward(&x, &next, &act)?;
+        let probs: Vec<Vec<f32>> = candle_nn::ops::softmax(&logits, D::Minus1)?.to_vec2()?;
+        let pt: Vec<f32> = candle_nn::ops::sigmoid(&done)?.to_vec1()?;
+        let preds = probs
+            .iter()
+            .zip(pt)
+            .map(|(p, t)| RewardPrediction {
+                probs: [p[0], p[1], p[2]],
+                p_terminal: t,
+            })
+            .collect();
+        Ok((frames, preds))
+    }
+}
+
+/// Noise planes for `n` dream steps, drawn from `rng` (so a seed fixes a dream).
+pub fn draw_noise(rng: &mut Pcg64, n: usize) -> Vec<f32> {
+    (0..n * PIX).map(|_| standard_normal(rng)).collect()
+}
+
+/// Input of dream steps: frame stacks, actions, noise planes.
+pub struct DreamIn {
+    /// `n × FRAMES × PIX` bytes.
+    pub states: Vec<u8>,
+    /// `n` actions.
+    pub actions: Vec<usize>,
+    /// `n × PIX` standard normals.
+    pub noise: Vec<f32>,
+}
+
+/// Output of dream steps.
+pub struct DreamOut {
+    /// `n × PIX` generated frames.
+    pub frames: Vec<u8>,
+    /// `n` reward predictions.
+    pub preds: Vec<RewardPrediction>,
+}
+
+enum Job {
+    Dream(DreamIn, Sender<Result<DreamOut, String>>),
+    Values(Vec<u8>, bool, Sender<Result<Vec<Vec<f32>>, String>>),
+}
+
+/// Most states put into one batched call.
+const MAX_BATCH: usize = 256;
+
+/// A handle on the model worker; cheap to share between request threads.
+pub struct ModelHandle {
+    tx: Sender<Job>,
+    num_actions: usize,
+}
+
+impl ModelHandle {
+    /// Starts the worker thread that owns `model`.
+    pub fn spawn(model: ServedModel) -> std::io::Result<Self> {
+        let (tx, rx) = mpsc::channel();
+        let num_actions = model.num_actions();
+        std::thread::Builder::new()
+            .name("gats-model".into())
+            .spawn(move || worker(&model, &rx))?;
+        Ok(ModelHandle { tx, num_actions })
+    }
+
+    /// Actions of the model.
+    pub fn num_actions(&self) -> usize {
+        self.num_actions
+    }
+
+    /// Dream steps, batched with whatever else is in flight.
+    pub fn dream(&self, input: DreamIn) -> Result<DreamOut, String> {
+        let (tx, rx) = mpsc::channel();
+        self.tx
+            .send(Job::Dream(input, tx))
+            .map_err(|_| "model worker stopped".to_string())?;
+        rx.recv().map_err(|_| "model worker stopped".to_string())?
+    }
+
+    /// Q (or Q′) values of frame stacks, batched with whatever else is in flight.
+    pub fn values(&self, states: Vec<u8>, q_prime: bool) -> Result<Vec<Vec<f32>>, String> {
+        let (tx, rx) = mpsc::channel();
+        self.tx
+            .send(Job::Values(states, q_prime, tx))
+            .map_err(|_| "model worker stopped".to_string())?;
+        rx.recv().map_err(|_| "model worker stopped".to_string())?
+    }
+}
+
+fn job_states(j: &Job) -> usize {
+    match j {
+        Job::Dream(d, _) => d.actions.len(),
+        Job::Values(s, _, _) => s.len() / (FRAMES * PIX),
+    }
+}
+
+/// Takes every job in flight (up to [`MAX_BATCH`] states), runs the dream jobs as one
+/// GDM+RP call and the value jobs as one call per net, and answers each.
+fn worker(model: &ServedModel, rx: &Receiver<Job>) {
+    while let Ok(first) = rx.recv() {
+        let mut n = job_states(&first);
+        let mut jobs = vec![first];
+        // Drain what is queued; when others are arriving, give stragglers a moment.
+        let mut linger = Duration::ZERO;
+        while n < MAX_BATCH {
+            match rx.recv_timeout(linger) {
+                Ok(j) => {
+                    n += job_states(&j);
+                    jobs.push(j);
+                    linger = Duration::from_micros(100);
+                }
+                Err(RecvTimeoutError::Timeout) => break,
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        // A panic inside candle drops this batch's reply channels (those callers get an
+        // error) but must not stop the worker for everyone else.
+        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_batch(model, jobs)));
+    }
+}
+
+fn run_batch(model: &ServedModel, jobs: Vec<Job>) {
+    let mut dreams = Vec::new();
+    let mut values: [Vec<(Vec<u8>, Sender<Result<Vec<Vec<f32>>, String>>)>; 2] = [vec![], vec![]];
+    for j in jobs {
+        match j {
+            Job::Dream(d, tx) => dreams.push((d, tx)),
+            Job::Values(s, qp, tx) => values[usize::from(qp)].push((s, tx)),
+        }
+    }
+    if !dreams.is_empty() {
+        let mut states = Vec::new();
+        let mut actions = Vec::new();
+        let mut noise = Vec::new();
+        for (d, _) in &dreams {
+            states.extend_from_slice(&d.states);
+            actions.extend_from_slice(&d.actions);
+            noise.extend_from_slice(&d.noise);
+        }
+        match model.dream(&states, &actions, noise) {
+            Ok((frames, preds)) => {
+                let mut at = 0;
+                for (d, tx) in dreams {
+                    let k = d.actions.len();
+                    let _ = tx.send(Ok(DreamOut {
+                        frames: frames[at * PIX..(at + k) * PIX].to_vec(),
+                        preds: preds[at..at + k].to_vec(),
+                    }));
+                    at += k;
+                }
+            }
+            Err(e) => {
+                for (_, tx) in dreams {
+                    let _ = tx.send(Err(format!("model: {e}")));
+                }
+            }
+        }
+    }
+    for (qp, group) in values.into_iter().enumerate() {
+        if group.is_empty() {
+            continue;
+        }
+        let a = &model.agent;
+        let net = if qp == 1 { &a.q_prime } else { &a.q };
+        let states: Vec<u8> = group.iter().flat_map(|(s, _)| s.iter().copied()).collect();
+        match a.q_values(net, &states) {
+            Ok(all) => {
+                let mut at = 0;
+                for (s, tx) in group {
+                    let k = s.len() / (FRAMES * PIX);
+                    let _ = tx.send(Ok(all[at..at + k].to_vec()));
+                    at += k;
+                }
+            }
+            Err(e) => {
+                for (_, tx) in group {
+                    let _ = tx.send(Err(format!("model: {e}")));
+                }
+            }
+        }
+    }
+}
+
+/// The served model as planning blocks over `FRAMES × PIX` stacks, every call going
+/// through the worker. `next_states` computes the rewards too; `predict` hands them out.
+pub struct Remote<'a> {
+    handle: &'a ModelHandle,
+    cache: RefCell<Option<(Vec<Vec<u8>>, Vec<RewardPrediction>)>>,
+    q_prime: bool,
+}
+
+impl<'a> Remote<'a> {
+    /// Blocks on `handle`; leaves valued by Q′ when `q_prime`.
+    pub fn new(handle: &'a ModelHandle, q_prime: bool) -> Self {
+        Remote {
+            handle,
+            cache: RefCell::new(None),
+            q_prime,
+        }
+    }
+
+    /// The reward half, sharing this dynamics' cache.
+    pub fn rewards(&self) -> RemoteRewards<'_, 'a> {
+        RemoteRewards(self)
+    }
+}
+
+fn model_err(e: String) -> BlockError {
+    BlockError::Shape(e)
+}
+
+impl Dynamics for &Remote<'_> {
+    type State = Vec<u8>;
+
+    fn num_actions(&self) -> usize {
+        self.handle.num_actions()
+    }
+
+    fn next_states(
+        &mut self,
+        states: &[Vec<u8>],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> BlockResult<Vec<Vec<u8>>> {
+        let n = states.len();
+        let out = self
+            .handle
+            .dream(DreamIn {
+                states: states.concat(),
+                actions: actions.to_vec(),
+                noise: draw_noise(rng, n),
+            })
+            .map_err(model_err)?;
+        let next: Vec<Vec<u8>> = states
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let mut v = s[PIX..].to_vec();
+                v.extend_from_slice(&out.frames[i * PIX..(i + 1) * PIX]);
+                v
+            })
+            .collect();
+        *self.cache.borrow_mut() = Some((next.clone(), out.preds));
+        Ok(next)
+    }
+}
+
+/// The reward half of [`Remote`].
+pub struct RemoteRewards<'r, 'a>(&'r Remote<'a>);
+
+impl RewardModel<Vec<u8>> for RemoteRewards<'_, '_> {
+    fn predict(
+        &mut self,
+        _states: &[Vec<u8>],
+        _actions: &[usize],
+        next: &[Vec<u8>],
+    ) -> BlockResult<Vec<RewardPrediction>> {
+        match self.0.cache.borrow_mut().take() {
+            Some((cached, preds)) if cached.as_slice() == next => Ok(preds),
+            _ => Err(BlockError::Shape(
+                "rewards are predicted with the dynamics step that made the states".into(),
+            )),
+        }
+    }
+}
+
+impl ValueFn<Vec<u8>> for &Remote<'_> {
+    fn values(&mut self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
+        self.handle
+            .values(states.concat(), self.q_prime)
+            .map_err(model_err)
+    }
+}
