@@ -64,10 +64,10 @@ class Gdm(nn.Module):
     def forward(self, frames: torch.Tensor, onehot: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         x = torch.cat([frames, noise], 1)
         skips = []
-        for conv, norm in zip(self.down, self.dnorm):
+        for conv, norm in zip(self.down, self.dnorm, strict=True):
             x = nn.functional.leaky_relu(norm(conv(x)), 0.2)
             skips.append(x)
-        for j, (conv, norm) in enumerate(zip(self.up, self.unorm)):
+        for j, (conv, norm) in enumerate(zip(self.up, self.unorm, strict=True)):
             b, _, h, w = x.shape
             act = onehot.view(b, A, 1, 1).expand(b, A, h, w)
             x = torch.cat([x, act] if j == 0 else [x, skips[5 - j], act], 1)
@@ -106,7 +106,9 @@ class RewardPredictor(nn.Module):
         self.reward = nn.Linear(512, 3)
         self.done = nn.Linear(512, 1)
 
-    def forward(self, frames: torch.Tensor, nxt: torch.Tensor, onehot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, frames: torch.Tensor, nxt: torch.Tensor, onehot: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         x = torch.cat([frames, nxt], 1)
         x = torch.relu(self.c3(torch.relu(self.c2(torch.relu(self.c1(x))))))
         h = torch.relu(self.fc(torch.cat([x.flatten(1), onehot], 1)))
@@ -155,7 +157,9 @@ def rows(widths: list[int]) -> list[tuple[str, Callable[[], None]]]:
             out.append((f"unet_fwd_b{b}_w{ngf}", infer(lambda g=g, f=f, z=z, a=a: g(f, a, z))))
         for b in (16, 32):
             f, z, a = x(b, 4), x(b, 1), onehot(b, 1)
-            out.append((f"unet_train_b{b}_w{ngf}", train(g, lambda g=g, f=f, z=z, a=a: g(f, a, z).abs().mean())))
+            out.append(
+                (f"unet_train_b{b}_w{ngf}", train(g, lambda g=g, f=f, z=z, a=a: g(f, a, z).abs().mean()))
+            )
         c = Critic(ngf)
         f, n, a = x(16, 4), x(16, 1), onehot(16, 2)
         out.append((f"critic_train_b16_w{ngf}", train(c, lambda c=c, f=f, n=n, a=a: c(f, n, a).mean())))

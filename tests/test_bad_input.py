@@ -168,8 +168,19 @@ def test_oversized_payload(raw: Raw) -> None:
     expect_error(raw, "env/1/step", huge, "payload_too_large", "limit")
 
 
-def test_dream_without_model_is_unsupported(raw: Raw) -> None:
-    expect_error(raw, "env/create", msgpack.packb({"kind": "dream"}), "unsupported", "dream")
+def test_dream_without_model_is_unsupported() -> None:
+    bare = start_server("--no-model", namespace="bare")
+    try:
+        conf = {"mode": "client", "connect": {"endpoints": [bare.endpoint]}}
+        session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+        raw = (session, "gats/bare")
+        for kind in ("dream", "paired"):
+            expect_error(raw, "env/create", msgpack.packb({"kind": kind}), "unsupported", kind, "--model")
+        expect_error(raw, "plan", msgpack.packb({"depth": 1}), "unsupported", "model")
+        assert ask(raw, "info", None)[1]["env_kinds"] == ["real"]
+        session.close()
+    finally:
+        stop_server(bare)
 
 
 def test_batch_errors_are_per_op(raw: Raw) -> None:

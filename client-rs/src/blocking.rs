@@ -66,9 +66,24 @@ impl Client {
         self.rt.block_on(self.inner.close(env_id))
     }
 
+    /// Restarts a paired session's dream from the real env's current frames.
+    pub fn resync(&self, env_id: u64) -> Result<ResetReply> {
+        self.rt.block_on(self.inner.resync(env_id))
+    }
+
+    /// The server's planner (see [`crate::plan_request`]).
+    pub fn plan(&self, req: &PlanRequest) -> Result<PlanReply> {
+        self.rt.block_on(self.inner.plan(req))
+    }
+
     /// Opens a real env session as an [`Env`]; it closes itself when dropped.
     pub fn make_real(&self, options: Option<EnvOptions>) -> Result<RemoteEnv<'_>> {
-        let created = self.create(EnvKind::Real, options)?;
+        self.make(EnvKind::Real, options)
+    }
+
+    /// Opens a session of any kind (real, dream, paired) as an [`Env`].
+    pub fn make(&self, kind: EnvKind, options: Option<EnvOptions>) -> Result<RemoteEnv<'_>> {
+        let created = self.create(kind, options)?;
         Ok(RemoteEnv {
             client: self,
             created,

@@ -226,6 +226,31 @@ impl Client {
         self.call(&self.keys.close(env_id), Some(&CloseRequest {}))
             .await
     }
+
+    /// Restarts a paired session's dream from the real env's current frames.
+    pub async fn resync(&self, env_id: u64) -> Result<ResetReply> {
+        self.call(&self.keys.resync(env_id), Some(&ResyncRequest {}))
+            .await
+    }
+
+    /// The server's planner on a frame stack or a session's current observation.
+    pub async fn plan(&self, req: &PlanRequest) -> Result<PlanReply> {
+        self.call(&self.keys.plan(), Some(req)).await
+    }
+}
+
+/// A plan request with the defaults (full tree, γ 0.99, seed 0) for a frame stack
+/// (`[4, 84, 84]` uint8) or a session.
+pub fn plan_request(obs: Option<Observation>, env_id: Option<u64>, depth: u32) -> PlanRequest {
+    PlanRequest {
+        obs,
+        env_id,
+        depth,
+        gamma: 0.99,
+        planner: "tree".into(),
+        simulations: 64,
+        seed: None,
+    }
 }
 
 fn placeholder_info() -> InfoReply {
@@ -239,6 +264,7 @@ fn placeholder_info() -> InfoReply {
         max_sessions: 0,
         idle_timeout_s: 0.0,
         max_payload_bytes: 0,
+        model: None,
     }
 }
 

@@ -53,7 +53,11 @@ impl Drop for Server {
 fn blocking_client_plays_a_full_episode() {
     let server = Server::start("rs1");
     let client = blocking::Client::connect(server.opts("rs1")).unwrap();
-    assert_eq!(client.server_info().env_kinds, vec![EnvKind::Real]);
+    assert_eq!(
+        client.server_info().env_kinds,
+        vec![EnvKind::Real, EnvKind::Dream, EnvKind::Paired],
+        "the shipped model is served by default"
+    );
     let mut env = client.make_real(None).unwrap();
     assert_eq!(env.observation_shape(), [4, 84, 84]);
     assert_eq!(env.num_actions(), 6);
@@ -153,8 +157,13 @@ async fn async_client_batches_and_gets_typed_errors() {
     assert_eq!(err.code(), Some(ErrorCode::InvalidAction), "{err}");
     let err = client.step(999, 0).await.unwrap_err();
     assert_eq!(err.code(), Some(ErrorCode::UnknownEnv), "{err}");
-    let err = client.create(EnvKind::Dream, None).await.unwrap_err();
-    assert_eq!(err.code(), Some(ErrorCode::Unsupported), "{err}");
+    let full = EnvOptions {
+        full_action_space: true,
+        ..EnvOptions::default()
+    };
+    // The model was trained on the minimal action set.
+    let err = client.create(EnvKind::Dream, Some(full)).await.unwrap_err();
+    assert_eq!(err.code(), Some(ErrorCode::InvalidArgument), "{err}");
     let bad = EnvOptions {
         frameskip: 0,
         ..EnvOptions::default()
@@ -183,4 +192,76 @@ async fn unreachable_server_and_unknown_namespace_are_errors() {
         .err()
         .expect("connected to nobody");
     assert!(matches!(err, ClientError::Unreachable(_)), "{err}");
+}
+
+/// The shipped model through the Rust client: a dream episode that a seed fixes, a
+/// paired step with both observations, plan answers, and typed errors for bad plans.
+#[test]
+fn rust_client_dreams_pairs_and_plans_on_the_shipped_model() {
+    let server = Server::start("rsmodel");
+    let client = blocking::Client::connect(server.opts("rsmodel")).unwrap();
+    let model = client
+        .server_info()
+        .model
+        .clone()
+        .expect("the shipped model is served");
+    assert!(model.train_steps > 0 && model.max_plan_depth >= 2);
+
+    let opts = EnvOptions {
+        horizon: Some(12),
+        ..EnvOptions::default()
+    };
+    let run = |seed| {
+        let mut env = client.make(EnvKind::Dream, Some(opts.clone())).unwrap();
+        let (first, _) = env.reset(Some(seed)).unwrap();
+        let mut frames = vec![first.data];
+        let mut last = None;
+        for t in 0..12 {
+            let s = env.step((t % 6) as i64).unwrap();
+            assert_eq!(s.obs.shape, [4, 84, 84]);
+            let probs = s
+                .info
+                .reward_probs
+                .expect("dream steps carry reward probabilities");
+            assert!((probs.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+            frames.push(s.obs.data.clone());
+            let end = s.terminated || s.truncated;
+            last = Some(s);
+            if end {
+                break;
+            }
+        }
+        (frames, last.unwrap())
+    };
+    let (a, last) = run(4);
+    let (b, _) = run(4);
+    assert_eq!(a, b, "the same seed dreams the same episode");
+    assert!(last.terminated || (last.truncated && last.info.elapsed_steps == 12));
+
+    let mut paired = client.make(EnvKind::Paired, None).unwrap();
+    paired.reset(Some(1)).unwrap();
+    let s = paired.step(2).unwrap();
+    let p = s.info.paired.expect("paired steps carry the dream");
+    assert_eq!(p.dream_obs.data.len(), s.obs.data.len());
+    assert_eq!(p.steps_since_sync, 1);
+    assert!(p.l1 >= 0.0 && p.psnr > 0.0);
+    client.resync(paired.env_id()).unwrap();
+
+    let obs = s.obs.clone();
+    let plan = client
+        .plan(&gats_client::plan_request(Some(obs.clone()), None, 2))
+        .unwrap();
+    assert_eq!((plan.values.len(), plan.leaves), (6, 36));
+    let by_env = client
+        .plan(&gats_client::plan_request(None, Some(paired.env_id()), 2))
+        .unwrap();
+    assert_eq!(
+        plan.values, by_env.values,
+        "the session's observation is the same state"
+    );
+    let too_deep = client.plan(&gats_client::plan_request(Some(obs), None, 99));
+    match too_deep {
+        Err(ClientError::Server(e)) => assert_eq!(e.code, ErrorCode::InvalidArgument),
+        other => panic!("expected invalid_argument, got {other:?}"),
+    }
 }

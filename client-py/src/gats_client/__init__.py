@@ -1,8 +1,8 @@
 """gats_client: Gymnasium environments served by a gats server over Zenoh.
 
 ``import gats_client`` registers ``gats/RealPong-v0``, ``gats/DreamPong-v0`` (single env, and
-a vector entry point for ``gymnasium.make_vec``) and ``gats/PairedPong-v0``. Without the import, ``gymnasium.make("gats_client:gats/RealPong-v0")``
-imports it for you.
+a vector entry point for ``gymnasium.make_vec``) and ``gats/PairedPong-v0``. Without the
+import, ``gymnasium.make("gats_client:gats/RealPong-v0")`` imports it for you.
 """
 
 from __future__ import annotations

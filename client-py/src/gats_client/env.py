@@ -119,7 +119,7 @@ class DreamPongEnv(RealPongEnv):
     the predicted distribution (``info["reward_probs"]`` over -1, 0, +1) with an RNG seeded
     by ``reset(seed)``, so a seed fixes the whole dream. The episode terminates when the
     model predicts it (``info["p_terminal"] > 0.5``) and is truncated after ``horizon``
-    steps if that keyword is given. ``render()`` gives the dreamed 84×84 frame as RGB.
+    steps if that keyword is given. ``render()`` gives the dreamed 84x84 frame as RGB.
     """
 
     kind = "dream"

@@ -60,7 +60,9 @@ fn default_model() -> Option<PathBuf> {
     }
     let local = PathBuf::from("models/pong");
     let source = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/pong"));
-    [local, source].into_iter().find(|p| p.join("meta.json").exists())
+    [local, source]
+        .into_iter()
+        .find(|p| p.join("meta.json").exists())
 }
 
 #[global_allocator]

@@ -205,8 +205,18 @@ fn main() -> anyhow::Result<()> {
                 gats_server::ckpt::dir_of(&model)
             };
             std::fs::copy(dir.join("meta.json"), out.join("meta.json"))?;
-            let run = dir.parent().map(PathBuf::from).unwrap_or_else(|| dir.clone());
-            for f in ["curves.png", "frames.png", "eval.png", "eval.csv", "metrics.csv", "episodes.csv"] {
+            let run = dir
+                .parent()
+                .map(PathBuf::from)
+                .unwrap_or_else(|| dir.clone());
+            for f in [
+                "curves.png",
+                "frames.png",
+                "eval.png",
+                "eval.csv",
+                "metrics.csv",
+                "episodes.csv",
+            ] {
                 if run.join(f).exists() {
                     std::fs::copy(run.join(f), out.join(f))?;
                 }

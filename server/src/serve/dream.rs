@@ -119,7 +119,12 @@ impl Dream {
 
     /// One dreamed step. `strict`: refuse to step an ended dream (dream sessions); paired
     /// sessions keep dreaming while the real episode runs.
-    pub fn step(&mut self, action: i64, model: &ModelHandle, strict: bool) -> Result<DreamStep, DreamError> {
+    pub fn step(
+        &mut self,
+        action: i64,
+        model: &ModelHandle,
+        strict: bool,
+    ) -> Result<DreamStep, DreamError> {
         match self.phase {
             0 => return Err(EnvError::NeedsReset("the env was never reset").into()),
             2 if strict => {
@@ -176,7 +181,12 @@ impl Dream {
     }
 
     /// The dream half of a paired step, compared with the real env's current frames.
-    pub fn paired_info(&self, step: &DreamStep, real_reward: f64, obs_shape: Vec<u32>) -> PairedInfo {
+    pub fn paired_info(
+        &self,
+        step: &DreamStep,
+        real_reward: f64,
+        obs_shape: Vec<u32>,
+    ) -> PairedInfo {
         let real = self.real.observation();
         let k = real.len() - PIX;
         let (r, d) = (&real[k..], &self.stack[self.stack.len() - PIX..]);
@@ -197,7 +207,11 @@ impl Dream {
             dream_terminated: step.terminated,
             reward_probs: step.probs,
             l1: abs / PIX as f64,
-            psnr: if mse > 0.0 { (10.0 * (1.0 / mse).log10()).min(99.0) } else { 99.0 },
+            psnr: if mse > 0.0 {
+                (10.0 * (1.0 / mse).log10()).min(99.0)
+            } else {
+                99.0
+            },
             reward_agree: step.reward == clipped(real_reward),
             steps_since_sync: self.since_sync,
         }

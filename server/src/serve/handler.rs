@@ -8,8 +8,8 @@ use crate::blocks::{Planner, World};
 use crate::env::{AtariEnv, EnvError, Rom};
 use crate::learn::nets::{FRAMES, PIX, SIDE};
 use crate::plan::{FullTree, Uct};
-use rand::SeedableRng;
 use gats_schemas::*;
+use rand::SeedableRng;
 use serde::de::DeserializeOwned;
 use std::time::Duration;
 
@@ -280,7 +280,11 @@ impl Service {
                 ));
             }
             // The nets were trained on this preprocessing; anything else would be garbage in.
-            if options.frameskip != 4 || options.screen_size != SIDE as u32 || options.stack_size != FRAMES as u32 || options.full_action_space {
+            if options.frameskip != 4
+                || options.screen_size != SIDE as u32
+                || options.stack_size != FRAMES as u32
+                || options.full_action_space
+            {
                 return Err(err(
                     ErrorCode::InvalidArgument,
                     "the model was trained on frameskip 4, screen_size 84, stack_size 4 and the minimal action set",
@@ -325,9 +329,12 @@ impl Service {
     }
 
     fn handle_model(&self) -> Result<&ModelHandle, ErrorBody> {
-        self.model
-            .as_ref()
-            .ok_or_else(|| err(ErrorCode::Unsupported, "this server runs without a learned model"))
+        self.model.as_ref().ok_or_else(|| {
+            err(
+                ErrorCode::Unsupported,
+                "this server runs without a learned model",
+            )
+        })
     }
 
     fn reset(&self, id: u64, seed: Option<u64>) -> Result<ResetReply, ErrorBody> {
@@ -373,7 +380,9 @@ impl Service {
                 })
             }
             SessionEnv::Dream(d) => {
-                let s = d.step(action, self.handle_model()?, true).map_err(dream_error)?;
+                let s = d
+                    .step(action, self.handle_model()?, true)
+                    .map_err(dream_error)?;
                 Ok(StepReply {
                     obs: dream_obs(d),
                     reward: s.reward,
@@ -387,14 +396,18 @@ impl Service {
                 // Validate before moving either side, so a bad action changes nothing.
                 let n = d.real.num_actions() as i64;
                 if !(0..n).contains(&action) {
-                    return Err(env_error(EnvError::InvalidAction { action, n: n as usize }));
+                    return Err(env_error(EnvError::InvalidAction {
+                        action,
+                        n: n as usize,
+                    }));
                 }
                 let real = d.real.step(action).map_err(env_error)?;
                 let s = d.step(action, model, false).map_err(dream_error)?;
                 let mut info = d.real.info();
                 info.reward_probs = Some(s.probs);
                 info.p_terminal = Some(s.p_terminal);
-                info.paired = Some(d.paired_info(&s, real.reward, d.real.observation_shape().to_vec()));
+                info.paired =
+                    Some(d.paired_info(&s, real.reward, d.real.observation_shape().to_vec()));
                 Ok(StepReply {
                     obs: obs_of(&d.real),
                     reward: real.reward,
@@ -435,7 +448,10 @@ impl Service {
             ));
         }
         if !(0.0..=1.0).contains(&req.gamma) {
-            return Err(err(ErrorCode::InvalidArgument, format!("gamma {} is not in [0, 1]", req.gamma)));
+            return Err(err(
+                ErrorCode::InvalidArgument,
+                format!("gamma {} is not in [0, 1]", req.gamma),
+            ));
         }
         let root = match (&req.obs, req.env_id) {
             (Some(obs), None) => {

@@ -121,10 +121,15 @@ pub struct DreamOut {
     pub preds: Vec<RewardPrediction>,
 }
 
+type ValuesTx = Sender<Result<Vec<Vec<f32>>, String>>;
+
 enum Job {
     Dream(DreamIn, Sender<Result<DreamOut, String>>),
-    Values(Vec<u8>, bool, Sender<Result<Vec<Vec<f32>>, String>>),
+    Values(Vec<u8>, bool, ValuesTx),
 }
+
+/// Transitions a dynamics step made, with their reward predictions.
+type StepCache = Option<(Vec<Vec<u8>>, Vec<RewardPrediction>)>;
 
 /// Most states put into one batched call.
 const MAX_BATCH: usize = 256;
@@ -204,7 +209,7 @@ fn worker(model: &ServedModel, rx: &Receiver<Job>) {
 
 fn run_batch(model: &ServedModel, jobs: Vec<Job>) {
     let mut dreams = Vec::new();
-    let mut values: [Vec<(Vec<u8>, Sender<Result<Vec<Vec<f32>>, String>>)>; 2] = [vec![], vec![]];
+    let mut values: [Vec<(Vec<u8>, ValuesTx)>; 2] = [vec![], vec![]];
     for j in jobs {
         match j {
             Job::Dream(d, tx) => dreams.push((d, tx)),
@@ -268,7 +273,7 @@ fn run_batch(model: &ServedModel, jobs: Vec<Job>) {
 /// through the worker. `next_states` computes the rewards too; `predict` hands them out.
 pub struct Remote<'a> {
     handle: &'a ModelHandle,
-    cache: RefCell<Option<(Vec<Vec<u8>>, Vec<RewardPrediction>)>>,
+    cache: RefCell<StepCache>,
     q_prime: bool,
 }
 

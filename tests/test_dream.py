@@ -1,0 +1,248 @@
+"""Dream and paired sessions and plan queries against a server with the shipped model."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from gymnasium.utils.env_checker import check_env
+
+import gats_client
+from conftest import ROOT, Server, server_binary
+from gats_client import errors
+
+MODEL = ROOT / "models" / "pong"
+
+
+def test_info_describes_the_model(server: Server, env_kwargs: dict[str, str]) -> None:
+    info = gats_client.Connection(**env_kwargs).server_info
+    assert info["env_kinds"] == ["real", "dream", "paired"]
+    model = info["model"]
+    assert model["train_steps"] > 0
+    assert model["ngf"] == 24
+    assert model["max_plan_depth"] >= 2
+    assert Path(model["path"]).resolve() == MODEL.resolve()
+
+
+def test_dream_env_passes_check_env(env_kwargs: dict[str, str]) -> None:
+    env = gym.make("gats/DreamPong-v0", render_mode="rgb_array", horizon=30, **env_kwargs)
+    check_env(env.unwrapped)
+    env.reset(seed=0)
+    frame = env.render()
+    assert isinstance(frame, np.ndarray) and frame.shape == (84, 84, 3)
+    env.close()
+
+
+def rollout(
+    env: gym.Env[Any, Any], seed: int, actions: list[int]
+) -> tuple[list[np.ndarray], list[float], dict[str, Any]]:
+    obs, info = env.reset(seed=seed)
+    frames, rewards = [obs], []
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        frames.append(obs)
+        rewards.append(float(r))
+        if term or trunc:
+            break
+    return frames, rewards, info
+
+
+def test_dream_is_determined_by_the_seed(env_kwargs: dict[str, str]) -> None:
+    env = gats_client.DreamPongEnv(**env_kwargs)
+    actions = [2, 3, 0, 1, 4, 5] * 5
+    a_frames, a_rewards, a_info = rollout(env, 11, actions)
+    b_frames, b_rewards, _ = rollout(env, 11, actions)
+    c_frames, _, _ = rollout(env, 12, actions)
+    assert all(np.array_equal(x, y) for x, y in zip(a_frames, b_frames, strict=True))
+    assert a_rewards == b_rewards
+    assert not all(np.array_equal(x, y) for x, y in zip(a_frames, c_frames, strict=False))
+    # The dream starts from the real reset of the same seed.
+    real = gats_client.RealPongEnv(**env_kwargs)
+    assert np.array_equal(real.reset(seed=11)[0], a_frames[0])
+    # The newest frame changes (the model generates), older frames shift down the stack.
+    assert np.array_equal(a_frames[1][:3], a_frames[0][1:])
+    probs = a_info["reward_probs"]
+    assert len(probs) == 3 and abs(sum(probs) - 1) < 1e-4
+    assert 0.0 <= a_info["p_terminal"] <= 1.0
+    env.close()
+    real.close()
+
+
+def test_horizon_truncates_and_then_needs_reset(env_kwargs: dict[str, str]) -> None:
+    env = gats_client.DreamPongEnv(horizon=7, **env_kwargs)
+    env.reset(seed=1)
+    flags = []
+    for _ in range(7):
+        _, _, term, trunc, info = env.step(0)
+        flags.append((term, trunc))
+        if term:
+            pytest.skip("the model predicted the end before the horizon")
+    assert flags[-1] == (False, True) and not any(t for _, t in flags[:-1])
+    assert info["elapsed_steps"] == 7
+    with pytest.raises(errors.NeedsReset):
+        env.step(0)
+    env.close()
+
+
+def test_paired_env_steps_real_and_dream_together(env_kwargs: dict[str, str]) -> None:
+    opts = {"repeat_action_probability": 0.0, "noop_max": 0}
+    paired = gym.make("gats/PairedPong-v0", **opts, **env_kwargs).unwrapped
+    real = gats_client.RealPongEnv(**opts, **env_kwargs)
+    assert isinstance(paired, gats_client.PairedPongEnv)
+    p_obs, _ = paired.reset(seed=5)
+    r_obs, _ = real.reset(seed=5)
+    assert np.array_equal(p_obs, r_obs)
+    for t in range(40):
+        a = [2, 3][t // 10 % 2]
+        p_obs, p_r, p_term, _, info = paired.step(a)
+        r_obs, r_r, r_term, _, _ = real.step(a)
+        # Observations and rewards are the real env's: existing agents run unchanged.
+        assert np.array_equal(p_obs, r_obs) and p_r == r_r and p_term == r_term
+        assert info["dream_obs"].shape == (4, 84, 84)
+        assert info["steps_since_sync"] == t + 1
+        assert 0.0 <= info["l1"] <= 1.0 and info["psnr"] > 0
+        assert isinstance(info["reward_agree"], bool)
+    # A perfect copy of the real frames after a resync: the stacks agree.
+    synced = paired.resync()
+    assert np.array_equal(synced, p_obs)
+    _, _, _, _, info = paired.step(0)
+    assert info["steps_since_sync"] == 1
+    assert np.array_equal(info["dream_obs"][:3], p_obs[1:])
+    paired.close()
+    real.close()
+
+
+def test_plan_answers_for_an_obs_and_for_an_env(env_kwargs: dict[str, str]) -> None:
+    env = gats_client.RealPongEnv(**env_kwargs)
+    obs, _ = env.reset(seed=2)
+    conn = env.conn
+    for depth, leaves in [(0, 1), (1, 6), (2, 36)]:
+        p = conn.plan(obs, depth=depth)
+        assert len(p["values"]) == 6 and p["leaves"] == leaves and p["depth"] == depth
+        assert p["action"] == int(np.argmax(p["values"]))
+        assert p["time_ms"] > 0
+    # Same state through the session, same answer (noise seeded by the request).
+    a, b = env.plan(depth=1, seed=4), conn.plan(obs, depth=1, seed=4)
+    assert a["values"] == b["values"] and a["action"] == b["action"]
+    u = conn.plan(obs, depth=2, planner="uct", simulations=20)
+    # Each of the 20 simulations expands one node's six children in one model call.
+    assert u["planner"] == "uct" and len(u["values"]) == 6
+    assert 0 < u["model_calls"] <= 20 and u["leaves"] <= 1 + 6 * 20
+    # H = 0 is plain DQN: the values are Q' of the root.
+    q0 = conn.plan(obs, depth=0)["values"]
+    assert conn.plan(obs, depth=0)["values"] == q0
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def raw(server: Server) -> Iterator[tuple[zenoh.Session, str]]:
+    conf = {"mode": "client", "connect": {"endpoints": [server.endpoint]}}
+    session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    yield session, f"gats/{server.namespace}"
+    session.close()
+
+
+def ask(raw: tuple[zenoh.Session, str], key: str, body: dict[str, Any]) -> dict[str, Any]:
+    session, prefix = raw
+    replies = list(session.get(f"{prefix}/{key}", payload=msgpack.packb(body), timeout=10))
+    assert len(replies) == 1
+    r = replies[0]
+    if r.ok is not None:
+        return {"ok": msgpack.unpackb(r.ok.payload.to_bytes())}
+    assert r.err is not None
+    return dict(msgpack.unpackb(r.err.payload.to_bytes()))
+
+
+def obs_body(shape: list[int], dtype: str = "uint8", n: int | None = None) -> dict[str, Any]:
+    size = int(np.prod(shape)) if n is None else n
+    return {"shape": shape, "dtype": dtype, "data": bytes(size)}
+
+
+@pytest.mark.parametrize(
+    ("key", "body", "code", "word"),
+    [
+        ("plan", {"obs": obs_body([4, 84, 83])}, "invalid_argument", "shape"),
+        ("plan", {"obs": obs_body([4, 84, 84], "float32")}, "invalid_argument", "uint8"),
+        ("plan", {"obs": obs_body([4, 84, 84], n=100)}, "invalid_argument", "bytes"),
+        ("plan", {"obs": obs_body([4, 84, 84]), "depth": 99}, "invalid_argument", "maximum"),
+        ("plan", {"obs": obs_body([4, 84, 84]), "planner": "mcts"}, "invalid_argument", "planner"),
+        ("plan", {"obs": obs_body([4, 84, 84]), "gamma": 2.0}, "invalid_argument", "gamma"),
+        ("plan", {"depth": 1}, "invalid_argument", "exactly one"),
+        ("plan", {"env_id": 999999}, "unknown_env", "999999"),
+        ("plan", {"obs": obs_body([4, 84, 84]), "depth": -1}, "bad_request", ""),
+        ("env/create", {"kind": "dream", "options": {"frameskip": 3}}, "invalid_argument", "frameskip"),
+        ("env/create", {"kind": "real", "options": {"horizon": 5}}, "invalid_argument", "horizon"),
+    ],
+)
+def test_bad_model_requests_get_typed_errors(
+    raw: tuple[zenoh.Session, str],
+    env_kwargs: dict[str, str],
+    key: str,
+    body: dict[str, Any],
+    code: str,
+    word: str,
+) -> None:
+    bystander = gats_client.DreamPongEnv(**env_kwargs)
+    bystander.reset(seed=0)
+    reply = ask(raw, key, body)
+    assert reply.get("code") == code, reply
+    assert word in reply["message"]
+    # The server keeps serving: a dream session goes on stepping.
+    obs, *_ = bystander.step(1)
+    assert obs.shape == (4, 84, 84)
+    bystander.close()
+
+
+def test_dream_step_before_reset_and_resync_on_real_are_refused(raw: tuple[zenoh.Session, str]) -> None:
+    dream = ask(raw, "env/create", {"kind": "dream"})["ok"]["env_id"]
+    reply = ask(raw, f"env/{dream}/step", {"action": 0})
+    assert reply["code"] == "needs_reset"
+    reply = ask(raw, f"env/{dream}/resync", {})
+    assert reply["code"] == "invalid_argument" and "paired" in reply["message"]
+    ask(raw, f"env/{dream}/reset", {"seed": 1})
+    assert ask(raw, f"env/{dream}/step", {"action": 6})["code"] == "invalid_action"
+    assert "ok" in ask(raw, f"env/{dream}/step", {"action": 5})
+    ask(raw, f"env/{dream}/close", {})
+
+
+def test_vector_dream_env_steps_in_one_batch(env_kwargs: dict[str, str]) -> None:
+    envs = gym.make_vec("gats/DreamPong-v0", num_envs=4, horizon=20, **env_kwargs)
+    obs, _ = envs.reset(seed=3)
+    assert obs.shape == (4, 4, 84, 84)
+    for _ in range(5):
+        obs, rewards, _, _, _ = envs.step(envs.action_space.sample())
+        assert obs.shape == (4, 4, 84, 84) and rewards.shape == (4,)
+    envs.close()
+
+
+@pytest.mark.parametrize("damage", ["missing", "truncated", "not-a-model"])
+def test_bad_model_is_a_clear_startup_error(tmp_path: Path, damage: str) -> None:
+    model = tmp_path / "m"
+    if damage != "missing":
+        model.mkdir()
+        for f in MODEL.iterdir():
+            (model / f.name).write_bytes(f.read_bytes())
+        if damage == "truncated":
+            gdm = model / "gdm.safetensors"
+            gdm.write_bytes(gdm.read_bytes()[:1000])
+        else:
+            (model / "meta.json").write_text("{}")
+    proc = subprocess.run(
+        [str(server_binary()), "--listen", "tcp/127.0.0.1:0", "--model", str(model)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    assert proc.returncode != 0
+    assert "cannot load the model" in proc.stderr, proc.stderr
+    word = {"missing": "meta.json", "truncated": "gdm.safetensors", "not-a-model": "metadata"}[damage]
+    assert word in proc.stderr, proc.stderr
