@@ -88,6 +88,17 @@ impl Drop for AleState {
     }
 }
 
+/// ALE 0.6 builds and tears down emulators through shared state (settings, ROM
+/// detection, the system registry) that is not thread-safe: concurrent seeded resets (a
+/// batched vector reset reloads every ROM at once) corrupted the C++ heap. Creating,
+/// loading and deleting emulators is serialised here; stepping distinct emulators stays
+/// parallel.
+static ALE_GLOBAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn global_lock() -> std::sync::MutexGuard<'static, ()> {
+    ALE_GLOBAL.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 fn cstr(s: &str) -> CString {
     CString::new(s).expect("ALE keys are static strings without NUL")
 }
@@ -98,7 +109,10 @@ impl Ale {
         // SAFETY: setLoggerMode only sets a global; Once makes it race-free.
         QUIET.call_once(|| unsafe { ale_sys::setLoggerMode(2) });
         // SAFETY: ALE_new returns a fresh object, freed in Drop.
-        let ptr = unsafe { ale_sys::ALE_new() };
+        let ptr = {
+            let _global = global_lock();
+            unsafe { ale_sys::ALE_new() }
+        };
         let mut ale = Ale { ptr };
         ale.load(rom, seed);
         ale
@@ -106,6 +120,7 @@ impl Ale {
 
     /// (Re)loads the ROM with ALE's RNG seeded by `seed`, as ale-py does on a seeded reset.
     pub fn load(&mut self, rom: &Rom, seed: i32) {
+        let _global = global_lock();
         let path = cstr(&rom.path().to_string_lossy());
         // SAFETY: valid object and NUL-terminated strings; the ROM was md5-checked, so
         // loadROM cannot hit ALE's abort paths.
@@ -207,6 +222,7 @@ impl Ale {
 
 impl Drop for Ale {
     fn drop(&mut self) {
+        let _global = global_lock();
         // SAFETY: ptr came from ALE_new and is freed once.
         unsafe { ale_sys::ALE_del(self.ptr) }
     }

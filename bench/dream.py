@@ -1,0 +1,87 @@
+"""The served model's speed as a client sees it, in one run with rounds interleaved:
+
+- dream step latency at batch 1 (``gats/DreamPong-v0``), p50 and p99 (goal <= 5 ms);
+- dream frames/s with the vector env (one batched request, one batched model call per
+  step) at 8, 16 and 32 envs (goal >= 1000 frames/s);
+- plan latency of the full tree at depth 1, 2, 3, client round trip and server time
+  (goal: depth 2 <= 20 ms).
+
+    .venv/bin/python bench/dream.py --endpoint tcp/127.0.0.1:7447 [--rounds 3] [--steps 200]
+
+Needs a running release server with a model (``bench/run`` starts one). Prints
+``ROW <name> <value> <goal> <value/goal>`` lines (ms rows: below 1 meets the goal;
+frames/s rows: above 1 does).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import gats_client
+
+
+def pct(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--endpoint", default=None)
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--plan-reps", type=int, default=5)
+    args = p.parse_args()
+    kw = {"endpoint": args.endpoint} if args.endpoint else {}
+    single = gats_client.DreamPongEnv(**kw)
+    vecs = {n: gym.make_vec("gats/DreamPong-v0", num_envs=n, **kw) for n in (8, 16, 32)}
+    lat: list[float] = []
+    fps: dict[int, list[float]] = {n: [] for n in vecs}
+    plan_rt: dict[int, list[float]] = {d: [] for d in (1, 2, 3)}
+    plan_srv: dict[int, list[float]] = {d: [] for d in (1, 2, 3)}
+    rng = np.random.default_rng(0)
+    obs, _ = single.reset(seed=0)
+    for r in range(args.rounds):
+        single.reset(seed=r)
+        for _ in range(args.steps):
+            t = time.perf_counter()
+            _, _, term, trunc, _ = single.step(int(rng.integers(6)))
+            lat.append((time.perf_counter() - t) * 1e3)
+            if term or trunc:
+                single.reset()
+        for n, v in vecs.items():
+            v.reset(seed=r)
+            steps = max(5, args.steps // n)
+            t = time.perf_counter()
+            for _ in range(steps):
+                v.step(v.action_space.sample())
+            fps[n].append(n * steps / (time.perf_counter() - t))
+        for d in plan_rt:
+            for _ in range(args.plan_reps):
+                t = time.perf_counter()
+                reply = single.conn.plan(obs, depth=d)
+                plan_rt[d].append((time.perf_counter() - t) * 1e3)
+                plan_srv[d].append(float(reply["time_ms"]))
+    print(f"# rounds {args.rounds}, model {single.conn.server_info['model']['path']}")
+    print(f"ROW dream_step_p50_ms {pct(lat, 0.5):.2f} 5 {pct(lat, 0.5) / 5:.2f}")
+    print(f"ROW dream_step_p99_ms {pct(lat, 0.99):.2f} 5 {pct(lat, 0.99) / 5:.2f}")
+    for n, xs in fps.items():
+        m = statistics.median(xs)
+        print(f"ROW dream_vector{n}_frames_per_s {m:.0f} 1000 {m / 1000:.2f}")
+    for d in plan_rt:
+        goal = 20.0 if d == 2 else float("nan")
+        rt, srv = statistics.median(plan_rt[d]), statistics.median(plan_srv[d])
+        print(f"ROW plan_depth{d}_ms {rt:.1f} {goal:g} {rt / goal:.2f}")
+        print(f"# plan depth {d}: server time {srv:.1f} ms")
+    single.close()
+    for v in vecs.values():
+        v.close()
+
+
+if __name__ == "__main__":
+    main()
