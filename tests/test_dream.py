@@ -246,3 +246,14 @@ def test_bad_model_is_a_clear_startup_error(tmp_path: Path, damage: str) -> None
     assert "cannot load the model" in proc.stderr, proc.stderr
     word = {"missing": "meta.json", "truncated": "gdm.safetensors", "not-a-model": "metadata"}[damage]
     assert word in proc.stderr, proc.stderr
+
+
+def test_concurrent_resets_keep_the_server_up(server: Server, env_kwargs: dict[str, str]) -> None:
+    # A batched reset of many dream sessions reloads every emulator's ROM at once, each on
+    # its own thread; ALE's loader is not thread-safe (this crashed the server once).
+    envs = gym.make_vec("gats/DreamPong-v0", num_envs=32, **env_kwargs)
+    for seed in range(3):
+        obs, _ = envs.reset(seed=seed)
+        assert obs.shape == (32, 4, 84, 84)
+    envs.close()
+    assert server.alive()
