@@ -18,7 +18,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let seed: u64 = args.next().map(|s| s.parse()).transpose()?.unwrap_or(0);
     let client = blocking::Client::connect(opts)?;
     let Some(model) = client.server_info().model.clone() else {
-        return Err("this server runs without a model (start gats-serve without --no-model)".into());
+        return Err(
+            "this server runs without a model (start gats-serve without --no-model)".into(),
+        );
     };
     println!(
         "model {}: {} training steps, ngf {}, plans up to depth {}",
@@ -65,7 +67,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .iter()
         .map(|v| format!("{:.1}", v.iter().sum::<f64>() / v.len().max(1) as f64))
         .collect();
-    println!("paired: mean PSNR (dB) 1..8 steps after a sync: {}", means.join(" "));
+    println!(
+        "paired: mean PSNR (dB) 1..8 steps after a sync: {}",
+        means.join(" ")
+    );
 
     for depth in 0..=2 {
         let p = client.plan(&plan_request(None, Some(paired.env_id()), depth))?;

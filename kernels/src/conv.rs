@@ -147,7 +147,13 @@ fn channel_sums(grad: &[f32], c: usize, plane: usize) -> Vec<f32> {
     out
 }
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, len: usize, what: &str) -> Result<&'a [f32]> {
+/// The f32 elements of a contiguous storage, checked to be `len` of them.
+pub(crate) fn contiguous<'a>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    len: usize,
+    what: &str,
+) -> Result<&'a [f32]> {
     let data = s.as_slice::<f32>()?;
     match l.contiguous_offsets() {
         Some((start, end)) if end - start == len => Ok(&data[start..end]),

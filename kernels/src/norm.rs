@@ -1,6 +1,7 @@
 //! GroupNorm as one custom op, forward and backward: candle-nn builds it from reductions
 //! and broadcasts whose backward passes are single-threaded strided sums.
 
+use crate::conv::contiguous;
 use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
@@ -19,16 +20,6 @@ fn stats(x: &[f32], eps: f32) -> (f32, f32) {
     let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
     let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
     (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
-}
-
-fn slice<'a>(s: &'a CpuStorage, l: &Layout, len: usize, what: &str) -> Result<&'a [f32]> {
-    let data = s.as_slice::<f32>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) if b - a == len => Ok(&data[a..b]),
-        _ => candle_core::bail!(
-            "gats-kernels group norm: {what} must be contiguous with {len} elements"
-        ),
-    }
 }
 
 impl GroupNormOp {
@@ -51,9 +42,9 @@ impl CustomOp3 for GroupNormOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s1, l1, self.b * self.c * self.plane, "input")?;
-        let gamma = slice(s2, l2, self.c, "weight")?;
-        let beta = slice(s3, l3, self.c, "bias")?;
+        let x = contiguous(s1, l1, self.b * self.c * self.plane, "input")?;
+        let gamma = contiguous(s2, l2, self.c, "weight")?;
+        let beta = contiguous(s3, l3, self.c, "bias")?;
         let (gl, cpg, plane) = (self.group_len(), self.c / self.groups, self.plane);
         let mut y = vec![0.0f32; x.len()];
         y.par_chunks_mut(gl)
@@ -99,9 +90,9 @@ impl CustomOp3 for GroupNormOp {
             candle_core::bail!("gats-kernels group norm: tensors must be on the CPU");
         };
         let n = self.b * self.c * self.plane;
-        let x = slice(xs, xl, n, "input")?;
-        let gamma = slice(gs, gl_, self.c, "weight")?;
-        let dy = slice(ds, dl, n, "gradient")?;
+        let x = contiguous(xs, xl, n, "input")?;
+        let gamma = contiguous(gs, gl_, self.c, "weight")?;
+        let dy = contiguous(ds, dl, n, "gradient")?;
         let (gl, cpg, plane) = (self.group_len(), self.c / self.groups, self.plane);
         let mut dx = vec![0.0f32; n];
         // Per (image, channel): Σ dy and Σ dy·x̂, for the affine gradients.

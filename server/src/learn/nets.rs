@@ -470,17 +470,22 @@ impl RewardModel<Vec<u8>> for Learned<'_> {
         let nx = signed_frames(&last, n, 1, SIDE, &a.dev)?;
         let (logits, done) =
             a.rp.forward(&s, &nx, &one_hot(actions, a.num_actions, &a.dev)?)?;
-        let probs: Vec<Vec<f32>> = candle_nn::ops::softmax(&logits, D::Minus1)?.to_vec2()?;
-        let pt: Vec<f32> = candle_nn::ops::sigmoid(&done)?.to_vec1()?;
-        Ok(probs
-            .iter()
-            .zip(pt)
-            .map(|(p, t)| RewardPrediction {
-                probs: [p[0], p[1], p[2]],
-                p_terminal: t,
-            })
-            .collect())
+        Ok(predictions(&logits, &done)?)
     }
+}
+
+/// The RP's outputs (reward logits `(B, 3)`, termination logits `(B,)`) as predictions.
+pub fn predictions(logits: &Tensor, done: &Tensor) -> Result<Vec<RewardPrediction>> {
+    let probs: Vec<Vec<f32>> = candle_nn::ops::softmax(logits, D::Minus1)?.to_vec2()?;
+    let pt: Vec<f32> = candle_nn::ops::sigmoid(done)?.to_vec1()?;
+    Ok(probs
+        .iter()
+        .zip(pt)
+        .map(|(p, t)| RewardPrediction {
+            probs: [p[0], p[1], p[2]],
+            p_terminal: t,
+        })
+        .collect())
 }
 
 impl ValueFn<Vec<u8>> for Learned<'_> {

@@ -6,7 +6,7 @@ use crate::blocks::{BlockError, BlockResult, Dynamics, RewardModel, RewardPredic
 use crate::ckpt::{self, Checkpoint, CkptError, Meta};
 use crate::learn::nets::{Agent, FRAMES, PIX, SIDE};
 use crate::nets::{one_hot, signed_frames, standard_normal, to_u8_frames};
-use candle_core::{Device, Tensor, D};
+use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use std::cell::RefCell;
@@ -84,16 +84,7 @@ impl ServedModel {
         // The reward model sees the frame as the client will (quantised), as in planning.
         let next = signed_frames(&frames, n, 1, SIDE, dev)?;
         let (logits, done) = a.rp.forward(&x, &next, &act)?;
-        let probs: Vec<Vec<f32>> = candle_nn::ops::softmax(&logits, D::Minus1)?.to_vec2()?;
-        let pt: Vec<f32> = candle_nn::ops::sigmoid(&done)?.to_vec1()?;
-        let preds = probs
-            .iter()
-            .zip(pt)
-            .map(|(p, t)| RewardPrediction {
-                probs: [p[0], p[1], p[2]],
-                p_terminal: t,
-            })
-            .collect();
+        let preds = crate::learn::nets::predictions(&logits, &done)?;
         Ok((frames, preds))
     }
 }
