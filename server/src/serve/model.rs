@@ -35,6 +35,11 @@ fn invalid(path: &Path, message: impl Into<String>) -> CkptError {
 }
 
 impl ServedModel {
+    /// A model from nets in memory (tests, benchmarks).
+    pub fn new(agent: Agent, meta: Meta, path: PathBuf) -> Self {
+        ServedModel { agent, meta, path }
+    }
+
     /// Loads a model directory (exported by `gats-train export`) or a training run.
     /// Weights stored as f16 are widened to f32.
     pub fn load(dir: &Path) -> Result<Self, CkptError> {
@@ -129,6 +134,7 @@ const MAX_BATCH: usize = 256;
 pub struct ModelHandle {
     tx: Sender<Job>,
     num_actions: usize,
+    batches: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl ModelHandle {
@@ -136,10 +142,21 @@ impl ModelHandle {
     pub fn spawn(model: ServedModel) -> std::io::Result<Self> {
         let (tx, rx) = mpsc::channel();
         let num_actions = model.num_actions();
+        let batches = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let counter = batches.clone();
         std::thread::Builder::new()
             .name("gats-model".into())
-            .spawn(move || worker(&model, &rx))?;
-        Ok(ModelHandle { tx, num_actions })
+            .spawn(move || worker(&model, &rx, &counter))?;
+        Ok(ModelHandle {
+            tx,
+            num_actions,
+            batches,
+        })
+    }
+
+    /// Batched model calls made so far (one per group of jobs served together).
+    pub fn batches(&self) -> u64 {
+        self.batches.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Actions of the model.
@@ -175,7 +192,7 @@ fn job_states(j: &Job) -> usize {
 
 /// Takes every job in flight (up to [`MAX_BATCH`] states), runs the dream jobs as one
 /// GDM+RP call and the value jobs as one call per net, and answers each.
-fn worker(model: &ServedModel, rx: &Receiver<Job>) {
+fn worker(model: &ServedModel, rx: &Receiver<Job>, batches: &std::sync::atomic::AtomicU64) {
     while let Ok(first) = rx.recv() {
         let mut n = job_states(&first);
         let mut jobs = vec![first];
@@ -192,6 +209,7 @@ fn worker(model: &ServedModel, rx: &Receiver<Job>) {
                 Err(RecvTimeoutError::Disconnected) => break,
             }
         }
+        batches.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         // A panic inside candle drops this batch's reply channels (those callers get an
         // error) but must not stop the worker for everyone else.
         let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_batch(model, jobs)));
@@ -348,5 +366,94 @@ impl ValueFn<Vec<u8>> for &Remote<'_> {
         self.handle
             .values(states.concat(), self.q_prime)
             .map_err(model_err)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::Config;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        config: Config,
+    }
+
+    fn small_model() -> ServedModel {
+        let config = Cli::parse_from(["t", "--ngf", "8"]).config;
+        let mut rng = Pcg64::seed_from_u64(5);
+        let agent = Agent::new(&config, 6, &Device::Cpu, &mut rng).unwrap();
+        let meta = Meta {
+            format: ckpt::FORMAT,
+            gats_version: "test".into(),
+            config,
+            num_actions: 6,
+            step: 0,
+            episodes: 0,
+            model_updates: 0,
+            episode_return: 0.0,
+            episode_len: 0,
+            rng,
+            optim_steps: vec![],
+            wall_s: 0.0,
+            fidelity: None,
+        };
+        ServedModel::new(agent, meta, PathBuf::from("memory"))
+    }
+
+    fn input(i: usize) -> DreamIn {
+        let mut rng = Pcg64::seed_from_u64(i as u64);
+        DreamIn {
+            states: (0..FRAMES * PIX)
+                .map(|j| ((i * 31 + j * 7) % 256) as u8)
+                .collect(),
+            actions: vec![i % 6],
+            noise: draw_noise(&mut rng, 1),
+        }
+    }
+
+    /// Concurrent requests share model calls, and sharing changes no answer: each
+    /// request's frame and reward prediction are those it gets alone.
+    #[test]
+    fn concurrent_dream_steps_are_batched_without_changing_results() {
+        let handle = ModelHandle::spawn(small_model()).unwrap();
+        let alone: Vec<DreamOut> = (0..12).map(|i| handle.dream(input(i)).unwrap()).collect();
+        assert_eq!(handle.batches(), 12);
+        let barrier = std::sync::Barrier::new(12);
+        let together: Vec<DreamOut> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..12)
+                .map(|i| {
+                    let (h, b) = (&handle, &barrier);
+                    s.spawn(move || {
+                        b.wait();
+                        h.dream(input(i)).unwrap()
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let shared = handle.batches() - 12;
+        assert!(
+            shared < 12,
+            "12 concurrent requests took {shared} model calls"
+        );
+        for (a, b) in alone.iter().zip(&together) {
+            // Batched GEMMs may round differently; frames are u8, so allow one level.
+            let off = a
+                .frames
+                .iter()
+                .zip(&b.frames)
+                .filter(|(x, y)| x.abs_diff(**y) > 1)
+                .count();
+            assert_eq!(off, 0, "frames differ by more than one level");
+            for (p, q) in a.preds[0].probs.iter().zip(b.preds[0].probs) {
+                assert!((p - q).abs() < 1e-3, "{:?} vs {:?}", a.preds, b.preds);
+            }
+        }
+        // Values go through the same worker.
+        let v = handle.values(input(0).states, true).unwrap();
+        assert_eq!((v.len(), v[0].len()), (1, 6));
     }
 }
