@@ -12,6 +12,7 @@
 //! `GATS_KERNELS=candle` (or call [`set_enabled`]) to force candle's ops everywhere, e.g.
 //! to compare the two.
 
+mod act;
 mod conv;
 pub mod geom;
 mod mat;
@@ -19,6 +20,7 @@ mod modules;
 mod norm;
 mod update;
 
+pub use act::{leaky_relu, relu};
 pub use conv::{conv2d, conv_transpose2d};
 pub use modules::{Conv2d, ConvTranspose2d};
 pub use norm::GroupNorm;

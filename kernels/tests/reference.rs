@@ -280,3 +280,28 @@ fn group_norm_matches_candle() {
     }
     assert_eq!(cases, 4);
 }
+
+#[test]
+fn leaky_relu_matches_candle() {
+    let x0 = rand(&[3, 5, 7, 9], 21);
+    let results: Vec<_> = [true, false]
+        .iter()
+        .map(|&fast| {
+            let x = Var::from_tensor(&x0).unwrap();
+            let vars = VarMap::new();
+            let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+            gats_kernels::set_enabled(fast);
+            let out = run(|x| gats_kernels::leaky_relu(x, 0.2).unwrap(), &x, &vars, 22);
+            gats_kernels::set_enabled(true);
+            out
+        })
+        .collect();
+    let mut it = results.into_iter();
+    compare("leaky relu", it.next().unwrap(), it.next().unwrap());
+    // ReLU is the slope-0 case; candle's own relu is the reference.
+    let x = Var::from_tensor(&x0).unwrap();
+    let vars = VarMap::new();
+    let fast = run(|x| gats_kernels::relu(x).unwrap(), &x, &vars, 23);
+    let slow = run(|x| x.relu().unwrap(), &x, &vars, 23);
+    compare("relu", fast, slow);
+}

@@ -48,10 +48,10 @@ impl Critic {
     ) -> Result<Tensor> {
         let mut x = Tensor::cat(&[frames, next], 1)?;
         for c in &self.convs {
-            x = candle_nn::ops::leaky_relu(&c.forward_t(&x, train)?, 0.2)?;
+            x = gats_kernels::leaky_relu(&c.forward_t(&x, train)?, 0.2)?;
         }
         let x = Tensor::cat(&[&x.flatten_from(1)?, onehot], 1)?;
-        let x = candle_nn::ops::leaky_relu(&self.fc.forward_t(&x, train)?, 0.2)?;
+        let x = gats_kernels::leaky_relu(&self.fc.forward_t(&x, train)?, 0.2)?;
         self.out.forward_t(&x, train)?.squeeze(1)
     }
 }

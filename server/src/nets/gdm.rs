@@ -134,7 +134,7 @@ impl Gdm {
             if let Some(n) = &d.norm {
                 x = n.forward(&x)?;
             }
-            x = candle_nn::ops::leaky_relu(&x, 0.2)?;
+            x = gats_kernels::leaky_relu(&x, 0.2)?;
             skips.push(x.clone());
         }
         for (j, u) in self.up.iter().enumerate() {
@@ -147,7 +147,7 @@ impl Gdm {
             };
             x = u.conv.forward(&inp)?;
             match &u.norm {
-                Some(n) => x = n.forward(&x)?.relu()?,
+                Some(n) => x = gats_kernels::relu(&n.forward(&x)?)?,
                 None => x = x.tanh()?,
             }
         }
