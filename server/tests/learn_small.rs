@@ -84,8 +84,8 @@ fn rollout_l1(agent: &Agent, replay: &Replay, starts: &[u64], rng: &mut Pcg64) -
 }
 
 #[test]
-#[ignore = "needs issue 4's fast CPU kernels: one model update takes ~2 s here, and 40 do not yet \
-            beat copy-the-last-frame; run with --ignored to measure progress"]
+#[ignore = "the GDM does not learn motion yet: with gats-kernels an update takes ~0.5 s, and 400 \
+            of them end exactly at the copy-the-last-frame error; run with --ignored to measure"]
 fn gdm_overfits_a_short_trajectory_and_rp_learns_its_rewards() {
     let replay = pong_replay(600, 1);
     let cfg = config(&[
