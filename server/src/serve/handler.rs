@@ -46,8 +46,9 @@ pub struct Service {
     model_info: Option<ModelInfo>,
 }
 
-/// Deepest plan served by default: 6^4 = 1296 leaves.
-pub const DEFAULT_MAX_PLAN_DEPTH: u32 = 4;
+/// Deepest plan served by default: 6^3 = 216 leaves, about a second on 2 CPU cores
+/// (depth 4 is six times that, past a client's default 10 s timeout once queued).
+pub const DEFAULT_MAX_PLAN_DEPTH: u32 = 3;
 
 type Reply = Result<Vec<u8>, ErrorBody>;
 
