@@ -55,26 +55,27 @@ impl Geom {
     }
 
     /// Writes the column matrix (`rows × positions`, row-major) of `img`.
+    ///
+    /// For strided convs each image row is first split into its `stride` phases (elements
+    /// `r, r + s, r + 2s, …`), so that every tap is a contiguous copy instead of a strided
+    /// gather; at stride 1 that split is the image itself.
     pub fn im2col(&self, img: &[f32], cols: &mut [f32]) {
-        if self.stride > 1 {
-            return self.im2col_phased(img, cols);
-        }
-        self.im2col_direct(img, cols);
-    }
-
-    /// Strided convs: each image row is first split into its `stride` phases (elements
-    /// `r, r + s, r + 2s, …`), so that every tap becomes a contiguous copy instead of a
-    /// strided gather.
-    fn im2col_phased(&self, img: &[f32], cols: &mut [f32]) {
         let (s, p) = (self.stride, self.positions());
+        debug_assert_eq!(img.len(), self.image());
+        debug_assert_eq!(cols.len(), self.rows() * p);
         let len = self.w.div_ceil(s);
         // phased[((c · h + iy) · s + r) · len + j] = img[c, iy, j · s + r]
-        let mut phased = vec![0.0f32; self.c * self.h * s * len];
-        for (row, out) in img.chunks(self.w).zip(phased.chunks_mut(s * len)) {
-            for (ix, &v) in row.iter().enumerate() {
-                out[(ix % s) * len + ix / s] = v;
+        let phased: std::borrow::Cow<[f32]> = if s == 1 {
+            std::borrow::Cow::Borrowed(img)
+        } else {
+            let mut phased = vec![0.0f32; self.c * self.h * s * len];
+            for (row, out) in img.chunks(self.w).zip(phased.chunks_mut(s * len)) {
+                for (ix, &v) in row.iter().enumerate() {
+                    out[(ix % s) * len + ix / s] = v;
+                }
             }
-        }
+            std::borrow::Cow::Owned(phased)
+        };
         for c in 0..self.c {
             for ky in 0..self.kh {
                 let (oy0, oy1) = self.span(ky, self.oh, self.h);
@@ -94,43 +95,6 @@ impl Geom {
                         d[..ox0].fill(0.0);
                         d[ox1..].fill(0.0);
                         d[ox0..ox1].copy_from_slice(&phased[base..base + (ox1 - ox0)]);
-                    }
-                }
-            }
-        }
-    }
-
-    fn im2col_direct(&self, img: &[f32], cols: &mut [f32]) {
-        let p = self.positions();
-        debug_assert_eq!(img.len(), self.image());
-        debug_assert_eq!(cols.len(), self.rows() * p);
-        for c in 0..self.c {
-            let plane = &img[c * self.h * self.w..(c + 1) * self.h * self.w];
-            for ky in 0..self.kh {
-                let (oy0, oy1) = self.span(ky, self.oh, self.h);
-                for kx in 0..self.kw {
-                    let (ox0, ox1) = self.span(kx, self.ow, self.w);
-                    let row = ((c * self.kh + ky) * self.kw + kx) * p;
-                    let dst = &mut cols[row..row + p];
-                    for oy in 0..self.oh {
-                        let d = &mut dst[oy * self.ow..(oy + 1) * self.ow];
-                        if oy < oy0 || oy >= oy1 || ox0 >= ox1 {
-                            d.fill(0.0);
-                            continue;
-                        }
-                        let iy = oy * self.stride + ky - self.pad;
-                        let src = &plane[iy * self.w..(iy + 1) * self.w];
-                        d[..ox0].fill(0.0);
-                        d[ox1..].fill(0.0);
-                        let ix0 = ox0 * self.stride + kx - self.pad;
-                        let d = &mut d[ox0..ox1];
-                        if self.stride == 1 {
-                            d.copy_from_slice(&src[ix0..ix0 + d.len()]);
-                        } else {
-                            for (j, v) in d.iter_mut().enumerate() {
-                                *v = src[ix0 + j * self.stride];
-                            }
-                        }
                     }
                 }
             }
