@@ -84,6 +84,33 @@ fn compare(label: &str, fast: Vec<(String, Tensor)>, slow: Vec<(String, Tensor)>
     }
 }
 
+/// Builds the layer twice with the same parameters (from `seed`), runs it on `x0` with
+/// the fast kernels and with candle's ops, and compares output and every gradient.
+fn check_against_candle<M: Module>(
+    label: &str,
+    x0: &Tensor,
+    seed: u64,
+    r_seed: u64,
+    build: impl Fn(VarBuilder) -> M,
+) {
+    let results: Vec<_> = [true, false]
+        .iter()
+        .map(|&fast| {
+            let vars = VarMap::new();
+            let layer = build(VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu));
+            randomise(&vars, seed);
+            let x = Var::from_tensor(x0).unwrap();
+            let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+            gats_kernels::set_enabled(fast);
+            let out = run(|x| layer.forward(x).unwrap(), &x, &vars, r_seed);
+            gats_kernels::set_enabled(true);
+            out
+        })
+        .collect();
+    let mut it = results.into_iter();
+    compare(label, it.next().unwrap(), it.next().unwrap());
+}
+
 #[test]
 fn conv2d_matches_candle() {
     let mut cases = 0;
@@ -104,25 +131,10 @@ fn conv2d_matches_candle() {
                             ..Default::default()
                         };
                         let seed = cases as u64;
-                        let results: Vec<_> = [true, false]
-                            .iter()
-                            .map(|&fast| {
-                                let vars = VarMap::new();
-                                let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
-                                let conv = Conv2d::new(ci, co, k, cfg, vb).unwrap();
-                                // Same weights on both sides.
-                                randomise(&vars, seed);
-                                let x =
-                                    Var::from_tensor(&rand(&[b, ci, h, w], seed + 1000)).unwrap();
-                                let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
-                                gats_kernels::set_enabled(fast);
-                                let out = run(|x| conv.forward(x).unwrap(), &x, &vars, seed + 2000);
-                                gats_kernels::set_enabled(true);
-                                out
-                            })
-                            .collect();
-                        let mut it = results.into_iter();
-                        compare(&label, it.next().unwrap(), it.next().unwrap());
+                        let x0 = rand(&[b, ci, h, w], seed + 1000);
+                        check_against_candle(&label, &x0, seed, seed + 2000, |vb| {
+                            Conv2d::new(ci, co, k, cfg, vb).unwrap()
+                        });
                         cases += 1;
                     }
                 }
@@ -156,26 +168,10 @@ fn conv_transpose2d_matches_candle() {
                                 dilation: 1,
                             };
                             let seed = cases as u64;
-                            let results: Vec<_> = [true, false]
-                                .iter()
-                                .map(|&fast| {
-                                    let vars = VarMap::new();
-                                    let vb =
-                                        VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
-                                    let conv = ConvTranspose2d::new(ci, co, k, cfg, vb).unwrap();
-                                    randomise(&vars, seed);
-                                    let x = Var::from_tensor(&rand(&[b, ci, h, w], seed + 1000))
-                                        .unwrap();
-                                    let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
-                                    gats_kernels::set_enabled(fast);
-                                    let out =
-                                        run(|x| conv.forward(x).unwrap(), &x, &vars, seed + 2000);
-                                    gats_kernels::set_enabled(true);
-                                    out
-                                })
-                                .collect();
-                            let mut it = results.into_iter();
-                            compare(&label, it.next().unwrap(), it.next().unwrap());
+                            let x0 = rand(&[b, ci, h, w], seed + 1000);
+                            check_against_candle(&label, &x0, seed, seed + 2000, |vb| {
+                                ConvTranspose2d::new(ci, co, k, cfg, vb).unwrap()
+                            });
                             cases += 1;
                         }
                     }
@@ -253,28 +249,14 @@ fn group_norm_matches_candle() {
         (4, 4, 1, 1, 1),
     ] {
         let seed = cases as u64;
-        let results: Vec<_> = [true, false]
-            .iter()
-            .map(|&fast| {
-                let vars = VarMap::new();
-                let vb = VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
-                let norm = GroupNorm::new(groups, c, 1e-5, vb).unwrap();
-                randomise(&vars, seed);
-                // Offset and scaled so the normalisation has something to do.
-                let x0 = ((rand(&[b, c, h, w], seed + 7) * 3.0).unwrap() + 0.5).unwrap();
-                let x = Var::from_tensor(&x0).unwrap();
-                let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
-                gats_kernels::set_enabled(fast);
-                let out = run(|x| norm.forward(x).unwrap(), &x, &vars, seed + 9);
-                gats_kernels::set_enabled(true);
-                out
-            })
-            .collect();
-        let mut it = results.into_iter();
-        compare(
+        // Offset and scaled so the normalisation has something to do.
+        let x0 = ((rand(&[b, c, h, w], seed + 7) * 3.0).unwrap() + 0.5).unwrap();
+        check_against_candle(
             &format!("group norm b{b} c{c} g{groups} {h}×{w}"),
-            it.next().unwrap(),
-            it.next().unwrap(),
+            &x0,
+            seed,
+            seed + 9,
+            |vb| GroupNorm::new(groups, c, 1e-5, vb).unwrap(),
         );
         cases += 1;
     }
@@ -284,20 +266,9 @@ fn group_norm_matches_candle() {
 #[test]
 fn leaky_relu_matches_candle() {
     let x0 = rand(&[3, 5, 7, 9], 21);
-    let results: Vec<_> = [true, false]
-        .iter()
-        .map(|&fast| {
-            let x = Var::from_tensor(&x0).unwrap();
-            let vars = VarMap::new();
-            let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
-            gats_kernels::set_enabled(fast);
-            let out = run(|x| gats_kernels::leaky_relu(x, 0.2).unwrap(), &x, &vars, 22);
-            gats_kernels::set_enabled(true);
-            out
-        })
-        .collect();
-    let mut it = results.into_iter();
-    compare("leaky relu", it.next().unwrap(), it.next().unwrap());
+    check_against_candle("leaky relu", &x0, 0, 22, |_| {
+        candle_nn::func(|x| gats_kernels::leaky_relu(x, 0.2))
+    });
     // ReLU is the slope-0 case; candle's own relu is the reference.
     let x = Var::from_tensor(&x0).unwrap();
     let vars = VarMap::new();
