@@ -166,20 +166,20 @@ impl ModelHandle {
 
     /// Dream steps, batched with whatever else is in flight.
     pub fn dream(&self, input: DreamIn) -> Result<DreamOut, String> {
+        self.ask(|tx| Job::Dream(input, tx))
+    }
+
+    /// Queues the job `make` builds around a reply channel, and waits for the reply.
+    fn ask<T>(&self, make: impl FnOnce(Sender<Result<T, String>>) -> Job) -> Result<T, String> {
+        const STOPPED: &str = "model worker stopped";
         let (tx, rx) = mpsc::channel();
-        self.tx
-            .send(Job::Dream(input, tx))
-            .map_err(|_| "model worker stopped".to_string())?;
-        rx.recv().map_err(|_| "model worker stopped".to_string())?
+        self.tx.send(make(tx)).map_err(|_| STOPPED.to_string())?;
+        rx.recv().map_err(|_| STOPPED.to_string())?
     }
 
     /// Q (or Q′) values of frame stacks, batched with whatever else is in flight.
     pub fn values(&self, states: Vec<u8>, q_prime: bool) -> Result<Vec<Vec<f32>>, String> {
-        let (tx, rx) = mpsc::channel();
-        self.tx
-            .send(Job::Values(states, q_prime, tx))
-            .map_err(|_| "model worker stopped".to_string())?;
-        rx.recv().map_err(|_| "model worker stopped".to_string())?
+        self.ask(|tx| Job::Values(states, q_prime, tx))
     }
 }
 
