@@ -187,9 +187,10 @@ impl Dream {
         real_reward: f64,
         obs_shape: Vec<u32>,
     ) -> PairedInfo {
-        let real = self.real.observation();
-        let k = real.len() - PIX;
-        let (r, d) = (&real[k..], &self.stack[self.stack.len() - PIX..]);
+        let (r, d) = (
+            self.real.newest_frame(),
+            &self.stack[self.stack.len() - PIX..],
+        );
         let (mut abs, mut sq) = (0.0f64, 0.0f64);
         for (&x, &y) in r.iter().zip(d) {
             let e = (x as f64 - y as f64) / 255.0;
