@@ -9,6 +9,17 @@ const CHUNK: usize = 1 << 14;
 
 struct Leaky(f32);
 
+/// `out = v · (x > 0 ? 1 : slope)`, elementwise over equal lengths: a select, not a
+/// branch, with the slope in a register, so that it vectorises.
+#[inline]
+fn scale_where(out: &mut [f32], v: &[f32], x: &[f32], slope: f32) {
+    let n = out.len().min(v.len()).min(x.len());
+    let (out, v, x) = (&mut out[..n], &v[..n], &x[..n]);
+    for i in 0..n {
+        out[i] = v[i] * if x[i] > 0.0 { 1.0 } else { slope };
+    }
+}
+
 impl CustomOp1 for Leaky {
     fn name(&self) -> &'static str {
         "gats-leaky-relu"
@@ -20,11 +31,7 @@ impl CustomOp1 for Leaky {
         let mut y = vec![0.0f32; x.len()];
         y.par_chunks_mut(CHUNK)
             .zip(x.par_chunks(CHUNK))
-            .for_each(|(y, x)| {
-                for (o, &v) in y.iter_mut().zip(x) {
-                    *o = if v > 0.0 { v } else { v * slope };
-                }
-            });
+            .for_each(move |(y, x)| scale_where(y, x, x, slope));
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 
@@ -57,11 +64,7 @@ impl CustomOp2 for LeakyGrad {
         let mut dx = vec![0.0f32; n];
         dx.par_chunks_mut(CHUNK)
             .zip(dy.par_chunks(CHUNK).zip(x.par_chunks(CHUNK)))
-            .for_each(|(dx, (dy, x))| {
-                for ((o, &g), &v) in dx.iter_mut().zip(dy).zip(x) {
-                    *o = if v > 0.0 { g } else { g * slope };
-                }
-            });
+            .for_each(move |(dx, (dy, x))| scale_where(dx, dy, x, slope));
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }

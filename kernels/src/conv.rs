@@ -34,91 +34,177 @@ fn gemm_par(t: usize) -> Parallelism {
     }
 }
 
+/// Small images are put side by side until one GEMM has at least this many columns:
+/// below that, gemm's packing and dispatch cost more than the product (the DQN's 9×9 and
+/// 7×7 layers, the U-Net's bottleneck).
+const MIN_COLS: usize = 1024;
+
+/// Images per GEMM for `p` positions each: enough for [`MIN_COLS`] columns, at most an
+/// even share of the batch per thread when the batch is split over the threads.
+fn group(p: usize, b: usize, t: usize) -> usize {
+    let share = if split(b, t) { b.div_ceil(t) } else { b };
+    MIN_COLS.div_ceil(p.max(1)).clamp(1, share.max(1))
+}
+
+/// Whether the batch is split over the threads (else each GEMM uses all of them).
+fn split(b: usize, t: usize) -> bool {
+    b >= t && t > 1
+}
+
+/// Per-thread buffers: the (grouped) column matrix and a gathered `m × group·P` matrix.
+struct Scratch {
+    cols: Vec<f32>,
+    tmp: Vec<f32>,
+}
+
+/// Runs `f(scratch, first image, out chunk, parallelism)` for each group of `gs` images,
+/// whose outputs are consecutive `per`-element chunks of `out`: in parallel over groups
+/// with single-threaded GEMMs when the batch covers the threads, else one group at a time
+/// with the GEMM on every thread.
+fn each_group(
+    out: &mut [f32],
+    per: usize,
+    gs: usize,
+    scratch: impl Fn() -> Scratch + Sync,
+    f: impl Fn(&mut Scratch, usize, &mut [f32], Parallelism) + Sync,
+) {
+    let t = threads();
+    let b = out.len() / per;
+    if split(b, t) {
+        out.par_chunks_mut(gs * per)
+            .enumerate()
+            .for_each_init(&scratch, |s, (i, o)| f(s, i * gs, o, Parallelism::None));
+    } else {
+        let mut s = scratch();
+        for (i, o) in out.chunks_mut(gs * per).enumerate() {
+            f(&mut s, i * gs, o, gemm_par(t));
+        }
+    }
+}
+
+/// Copies images `n0..n0 + gn` of `x (b × m × P)` side by side into `dst (m × gn·P)`.
+fn gather(x: &[f32], m: usize, p: usize, n0: usize, gn: usize, dst: &mut [f32]) {
+    let ld = gn * p;
+    for i in 0..gn {
+        let img = &x[(n0 + i) * m * p..(n0 + i + 1) * m * p];
+        for (mi, src) in img.chunks(p).enumerate() {
+            dst[mi * ld + i * p..mi * ld + (i + 1) * p].copy_from_slice(src);
+        }
+    }
+}
+
 /// `out (b × m × P) = W (m × K) · im2col(img[n]) [+ bias (m)]`.
 fn lift(g: &Geom, m: usize, img: &[f32], w: &[f32], bias: Option<&[f32]>, b: usize) -> Vec<f32> {
-    let (k, p) = (g.rows(), g.positions());
+    let (k, p, im) = (g.rows(), g.positions(), g.image());
     let wm = MatRef::new(w, m, k);
     let mut out = vec![0.0f32; b * m * p];
     if out.is_empty() {
         return out;
     }
-    let t = threads();
-    let one = |cols: &mut Vec<f32>, n: usize, o: &mut [f32], par| {
-        g.im2col(&img[n * g.image()..(n + 1) * g.image()], cols);
+    let gs = group(p, b, threads());
+    let scratch = || Scratch {
+        cols: vec![0.0; k * gs * p],
+        tmp: vec![0.0; if gs > 1 { m * gs * p } else { 0 }],
+    };
+    each_group(&mut out, m * p, gs, scratch, |s, n0, o, par| {
+        let gn = o.len() / (m * p);
+        let ld = gn * p;
+        for i in 0..gn {
+            g.im2col_at(
+                &img[(n0 + i) * im..(n0 + i + 1) * im],
+                &mut s.cols,
+                ld,
+                i * p,
+            );
+        }
+        let cols = MatRef::new(&s.cols[..k * ld], k, ld);
+        // One image writes straight into its output; a group goes through `tmp`.
+        let dst = if gn == 1 {
+            &mut *o
+        } else {
+            &mut s.tmp[..m * ld]
+        };
         if let Some(bias) = bias {
-            for (row, &v) in o.chunks_mut(p).zip(bias) {
+            for (row, &v) in dst.chunks_mut(ld).zip(bias) {
                 row.fill(v);
             }
         }
-        matmul(o, wm, MatRef::new(cols, k, p), bias.is_some(), par);
-    };
-    if b >= t && t > 1 {
-        out.par_chunks_mut(m * p).enumerate().for_each_init(
-            || vec![0.0f32; k * p],
-            |cols, (n, o)| one(cols, n, o, Parallelism::None),
-        );
-    } else {
-        let mut cols = vec![0.0f32; k * p];
-        for (n, o) in out.chunks_mut(m * p).enumerate() {
-            one(&mut cols, n, o, gemm_par(t));
+        matmul(dst, wm, cols, bias.is_some(), par);
+        if gn > 1 {
+            for (i, oi) in o.chunks_mut(m * p).enumerate() {
+                for (mi, row) in oi.chunks_mut(p).enumerate() {
+                    row.copy_from_slice(&s.tmp[mi * ld + i * p..mi * ld + (i + 1) * p]);
+                }
+            }
         }
-    }
+    });
     out
 }
 
 /// `img[n] (b × image) = col2im(Wᵀ · gin[n]) [+ bias (c)]`, `gin (b × m × P)`.
 fn sink(g: &Geom, m: usize, gin: &[f32], w: &[f32], bias: Option<&[f32]>, b: usize) -> Vec<f32> {
-    let (k, p) = (g.rows(), g.positions());
+    let (k, p, im) = (g.rows(), g.positions(), g.image());
     let wt = MatRef::new(w, m, k).t();
-    let mut out = vec![0.0f32; b * g.image()];
+    let mut out = vec![0.0f32; b * im];
     if out.is_empty() {
         return out;
     }
-    let t = threads();
-    let one = |cols: &mut Vec<f32>, n: usize, o: &mut [f32], par| {
-        matmul(
-            cols,
-            wt,
-            MatRef::new(&gin[n * m * p..(n + 1) * m * p], m, p),
-            false,
-            par,
-        );
-        g.col2im(cols, o);
-        if let Some(bias) = bias {
-            for (plane, &v) in o.chunks_mut(g.h * g.w).zip(bias) {
-                plane.iter_mut().for_each(|x| *x += v);
+    let gs = group(p, b, threads());
+    let scratch = || Scratch {
+        cols: vec![0.0; k * gs * p],
+        tmp: vec![0.0; if gs > 1 { m * gs * p } else { 0 }],
+    };
+    each_group(&mut out, im, gs, scratch, |s, n0, o, par| {
+        let gn = o.len() / im;
+        let ld = gn * p;
+        let src = if gn == 1 {
+            &gin[n0 * m * p..(n0 + 1) * m * p]
+        } else {
+            gather(gin, m, p, n0, gn, &mut s.tmp);
+            &s.tmp[..m * ld]
+        };
+        let cols = &mut s.cols[..k * ld];
+        matmul(cols, wt, MatRef::new(src, m, ld), false, par);
+        for (i, oi) in o.chunks_mut(im).enumerate() {
+            g.col2im_at(cols, ld, i * p, oi);
+            if let Some(bias) = bias {
+                for (plane, &v) in oi.chunks_mut(g.h * g.w).zip(bias) {
+                    plane.iter_mut().for_each(|x| *x += v);
+                }
             }
         }
-    };
-    if b >= t && t > 1 {
-        out.par_chunks_mut(g.image()).enumerate().for_each_init(
-            || vec![0.0f32; k * p],
-            |cols, (n, o)| one(cols, n, o, Parallelism::None),
-        );
-    } else {
-        let mut cols = vec![0.0f32; k * p];
-        for (n, o) in out.chunks_mut(g.image()).enumerate() {
-            one(&mut cols, n, o, gemm_par(t));
-        }
-    }
+    });
     out
 }
 
 /// `Σₙ gin[n] (m × P) · im2col(img[n])ᵀ (P × K)`, an `m × K` matrix.
 fn weight_grad(g: &Geom, m: usize, img: &[f32], gin: &[f32], b: usize) -> Vec<f32> {
-    let (k, p) = (g.rows(), g.positions());
+    let (k, p, im) = (g.rows(), g.positions(), g.image());
     let t = threads();
+    let gs = group(p, b, t);
     let range = |n0: usize, n1: usize, par| {
         let mut acc = vec![0.0f32; m * k];
-        let mut cols = vec![0.0f32; k * p];
-        for n in n0..n1 {
-            g.im2col(&img[n * g.image()..(n + 1) * g.image()], &mut cols);
-            let gm = MatRef::new(&gin[n * m * p..(n + 1) * m * p], m, p);
-            matmul(&mut acc, gm, MatRef::new(&cols, k, p).t(), n > n0, par);
+        let mut cols = vec![0.0f32; k * gs * p];
+        let mut tmp = vec![0.0f32; if gs > 1 { m * gs * p } else { 0 }];
+        for first in (n0..n1).step_by(gs) {
+            let gn = gs.min(n1 - first);
+            let ld = gn * p;
+            for i in 0..gn {
+                let n = first + i;
+                g.im2col_at(&img[n * im..(n + 1) * im], &mut cols, ld, i * p);
+            }
+            let src = if gn == 1 {
+                &gin[first * m * p..(first + 1) * m * p]
+            } else {
+                gather(gin, m, p, first, gn, &mut tmp);
+                &tmp[..m * ld]
+            };
+            let cm = MatRef::new(&cols[..k * ld], k, ld).t();
+            matmul(&mut acc, MatRef::new(src, m, ld), cm, first > n0, par);
         }
         acc
     };
-    if b >= t && t > 1 {
+    if split(b, t) {
         let parts: Vec<Vec<f32>> = (0..t)
             .into_par_iter()
             .map(|i| range(i * b / t, (i + 1) * b / t, Parallelism::None))

@@ -60,9 +60,15 @@ impl Geom {
     /// `r, r + s, r + 2s, …`), so that every tap is a contiguous copy instead of a strided
     /// gather; at stride 1 that split is the image itself.
     pub fn im2col(&self, img: &[f32], cols: &mut [f32]) {
+        self.im2col_at(img, cols, self.positions(), 0);
+    }
+
+    /// [`Geom::im2col`] into columns `off..off + positions` of a wider row-major matrix
+    /// with rows of `ld` elements (several images side by side, one GEMM for all).
+    pub fn im2col_at(&self, img: &[f32], cols: &mut [f32], ld: usize, off: usize) {
         let (s, p) = (self.stride, self.positions());
         debug_assert_eq!(img.len(), self.image());
-        debug_assert_eq!(cols.len(), self.rows() * p);
+        debug_assert!(off + p <= ld && cols.len() >= (self.rows() - 1) * ld + off + p);
         let len = self.w.div_ceil(s);
         // phased[((c · h + iy) · s + r) · len + j] = img[c, iy, j · s + r]
         let phased: std::borrow::Cow<[f32]> = if s == 1 {
@@ -70,8 +76,10 @@ impl Geom {
         } else {
             let mut phased = vec![0.0f32; self.c * self.h * s * len];
             for (row, out) in img.chunks(self.w).zip(phased.chunks_mut(s * len)) {
-                for (ix, &v) in row.iter().enumerate() {
-                    out[(ix % s) * len + ix / s] = v;
+                for (r, phase) in out.chunks_mut(len).enumerate() {
+                    for (o, &v) in phase.iter_mut().zip(row.iter().skip(r).step_by(s)) {
+                        *o = v;
+                    }
                 }
             }
             std::borrow::Cow::Owned(phased)
@@ -81,7 +89,7 @@ impl Geom {
                 let (oy0, oy1) = self.span(ky, self.oh, self.h);
                 for kx in 0..self.kw {
                     let (ox0, ox1) = self.span(kx, self.ow, self.w);
-                    let row = ((c * self.kh + ky) * self.kw + kx) * p;
+                    let row = ((c * self.kh + ky) * self.kw + kx) * ld + off;
                     let dst = &mut cols[row..row + p];
                     for oy in 0..self.oh {
                         let d = &mut dst[oy * self.ow..(oy + 1) * self.ow];
@@ -104,9 +112,14 @@ impl Geom {
     /// Adds the column matrix `cols` back onto `img` (the adjoint of [`Geom::im2col`]);
     /// `img` is overwritten, not accumulated into.
     pub fn col2im(&self, cols: &[f32], img: &mut [f32]) {
+        self.col2im_at(cols, self.positions(), 0, img);
+    }
+
+    /// [`Geom::col2im`] from columns `off..off + positions` of a matrix with rows of `ld`.
+    pub fn col2im_at(&self, cols: &[f32], ld: usize, off: usize, img: &mut [f32]) {
         let p = self.positions();
         debug_assert_eq!(img.len(), self.image());
-        debug_assert_eq!(cols.len(), self.rows() * p);
+        debug_assert!(off + p <= ld && cols.len() >= (self.rows() - 1) * ld + off + p);
         img.fill(0.0);
         for c in 0..self.c {
             let plane = &mut img[c * self.h * self.w..(c + 1) * self.h * self.w];
@@ -117,7 +130,7 @@ impl Geom {
                     if ox0 >= ox1 {
                         continue;
                     }
-                    let row = ((c * self.kh + ky) * self.kw + kx) * p;
+                    let row = ((c * self.kh + ky) * self.kw + kx) * ld + off;
                     let src = &cols[row..row + p];
                     for oy in oy0..oy1 {
                         let s = &src[oy * self.ow + ox0..oy * self.ow + ox1];
@@ -202,6 +215,35 @@ mod tests {
             let mut cols = vec![f32::NAN; g.rows() * g.positions()];
             g.im2col(&img, &mut cols);
             assert_eq!(cols, naive_im2col(&g, &img), "{g:?}");
+        }
+    }
+
+    #[test]
+    fn images_side_by_side_fill_and_read_their_own_columns() {
+        // Two images in one matrix with rows of 2·P: each lands in its own half, and
+        // col2im_at reads back exactly what col2im reads from that image's own matrix.
+        for g in geoms() {
+            let p = g.positions();
+            let a: Vec<f32> = (0..g.image()).map(|i| i as f32 + 1.0).collect();
+            let b: Vec<f32> = (0..g.image()).map(|i| -(i as f32) - 1.0).collect();
+            let mut wide = vec![f32::NAN; g.rows() * 2 * p];
+            g.im2col_at(&a, &mut wide, 2 * p, 0);
+            g.im2col_at(&b, &mut wide, 2 * p, p);
+            let (mut ca, mut cb) = (vec![0.0; g.rows() * p], vec![0.0; g.rows() * p]);
+            g.im2col(&a, &mut ca);
+            g.im2col(&b, &mut cb);
+            for r in 0..g.rows() {
+                assert_eq!(
+                    wide[r * 2 * p..r * 2 * p + p],
+                    ca[r * p..(r + 1) * p],
+                    "{g:?}"
+                );
+                assert_eq!(wide[r * 2 * p + p..(r + 1) * 2 * p], cb[r * p..(r + 1) * p]);
+            }
+            let (mut back, mut want) = (vec![0.0; g.image()], vec![0.0; g.image()]);
+            g.col2im_at(&wide, 2 * p, p, &mut back);
+            g.col2im(&cb, &mut want);
+            assert_eq!(back, want, "{g:?}");
         }
     }
 
