@@ -15,6 +15,7 @@
 mod act;
 mod conv;
 pub mod geom;
+mod linear;
 mod mat;
 mod modules;
 mod norm;
@@ -22,7 +23,8 @@ mod update;
 
 pub use act::{leaky_relu, relu};
 pub use conv::{conv2d, conv_transpose2d};
-pub use modules::{Conv2d, ConvTranspose2d};
+pub use linear::linear;
+pub use modules::{Conv2d, ConvTranspose2d, Linear};
 pub use norm::GroupNorm;
 pub use update::update_in_place;
 

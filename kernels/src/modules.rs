@@ -3,6 +3,36 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Conv2dConfig, ConvTranspose2dConfig, VarBuilder};
 
+/// A dense layer; same parameters (`weight` `out × in`, `bias`) and initialisation as
+/// [`candle_nn::linear`].
+#[derive(Clone, Debug)]
+pub struct Linear {
+    inner: candle_nn::Linear,
+}
+
+impl Linear {
+    /// Like [`candle_nn::linear`].
+    pub fn new(inp: usize, out: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Linear {
+            inner: candle_nn::linear(inp, out, vb)?,
+        })
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        self.inner.weight()
+    }
+
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.inner.bias()
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        crate::linear(x, self.inner.weight(), self.inner.bias())
+    }
+}
+
 /// A 2-D convolution layer; same parameters (`weight`, `bias`) and initialisation as
 /// [`candle_nn::conv2d`].
 #[derive(Clone, Debug)]

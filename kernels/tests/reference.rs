@@ -276,3 +276,35 @@ fn leaky_relu_matches_candle() {
     let slow = run(|x| x.relu().unwrap(), &x, &vars, 23);
     compare("relu", fast, slow);
 }
+
+#[test]
+fn linear_matches_candle() {
+    let mut cases = 0;
+    // Small products run on one thread, large ones split over output columns / rows
+    // (including splits that leave a thread one column, and the DQN's own layer).
+    for (b, i, o) in [
+        (1, 1, 1),
+        (3, 7, 5),
+        (1, 300, 64),
+        (36, 300, 3),
+        (5, 513, 2),
+        (32, 3136, 512),
+    ] {
+        let seed = cases as u64;
+        let x0 = rand(&[b, i], seed + 30);
+        check_against_candle(
+            &format!("linear b{b} {i}→{o}"),
+            &x0,
+            seed,
+            seed + 31,
+            |vb| gats_kernels::Linear::new(i, o, vb).unwrap(),
+        );
+        cases += 1;
+    }
+    assert_eq!(cases, 6);
+    let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+    gats_kernels::set_enabled(true);
+    let x = rand(&[2, 4], 1);
+    assert!(gats_kernels::linear(&x, &rand(&[3, 5], 2), None).is_err());
+    assert!(gats_kernels::linear(&x, &rand(&[3, 4], 2), Some(&rand(&[4], 3))).is_err());
+}

@@ -1,8 +1,8 @@
 //! Q network: the Nature-DQN torso (Mnih et al. 2015), used for Q, its target, and Q′.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{linear, Conv2dConfig, Linear, VarBuilder};
-use gats_kernels::Conv2d;
+use candle_nn::{Conv2dConfig, VarBuilder};
+use gats_kernels::{Conv2d, Linear};
 
 /// Conv 32 8×8/4, 64 4×4/2, 64 3×3/1, fc 512, fc A; ReLU between.
 #[derive(Debug, Clone)]
@@ -25,8 +25,8 @@ impl QNet {
             c1: Conv2d::new(frames, 32, 8, s(4), vb.pp("c1"))?,
             c2: Conv2d::new(32, 64, 4, s(2), vb.pp("c2"))?,
             c3: Conv2d::new(64, 64, 3, s(1), vb.pp("c3"))?,
-            fc: linear(64 * 7 * 7, 512, vb.pp("fc"))?,
-            out: linear(512, num_actions, vb.pp("out"))?,
+            fc: Linear::new(64 * 7 * 7, 512, vb.pp("fc"))?,
+            out: Linear::new(512, num_actions, vb.pp("out"))?,
         })
     }
 

@@ -3,8 +3,8 @@
 //! termination logit.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{linear, Conv2dConfig, Linear, VarBuilder};
-use gats_kernels::Conv2d;
+use candle_nn::{Conv2dConfig, VarBuilder};
+use gats_kernels::{Conv2d, Linear};
 
 /// Reward classes, in logit order.
 pub const REWARD_CLASSES: [f32; 3] = [-1.0, 0.0, 1.0];
@@ -42,9 +42,9 @@ impl RewardPredictor {
             c1: Conv2d::new(frames + 1, 32, 8, s(4), vb.pp("c1"))?,
             c2: Conv2d::new(32, 64, 4, s(2), vb.pp("c2"))?,
             c3: Conv2d::new(64, 128, 3, s(1), vb.pp("c3"))?,
-            fc: linear(128 * 7 * 7 + num_actions, 512, vb.pp("fc"))?,
-            reward: linear(512, 3, vb.pp("reward"))?,
-            done: linear(512, 1, vb.pp("done"))?,
+            fc: Linear::new(128 * 7 * 7 + num_actions, 512, vb.pp("fc"))?,
+            reward: Linear::new(512, 3, vb.pp("reward"))?,
+            done: Linear::new(512, 1, vb.pp("done"))?,
         })
     }
 

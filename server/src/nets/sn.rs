@@ -3,7 +3,7 @@
 //! The estimate's left vector `sn_u` is a variable of the var map (saved with the
 //! checkpoint, so the estimate persists) but never given to an optimiser.
 
-use candle_core::{Module, Result, Tensor, Var};
+use candle_core::{Result, Tensor, Var};
 use candle_nn::{Conv2dConfig, Init, VarBuilder};
 
 /// Names of spectral-norm state variables end with this; optimisers skip them.
@@ -153,7 +153,7 @@ impl SnLinear {
     /// Forward; `train` runs the power iteration.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let w = self.sn.normalise(&self.weight, train)?;
-        candle_nn::Linear::new(w, Some(self.bias.clone())).forward(x)
+        gats_kernels::linear(x, &w, Some(&self.bias))
     }
 }
 

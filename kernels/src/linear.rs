@@ -1,0 +1,210 @@
+//! `y = x · Wᵀ + b` as one custom op, forward and backward.
+//!
+//! candle's CPU matmul hands `x · Wᵀ` (W stored `out × in`, as candle-nn keeps it) to
+//! `gemm` with a transposed right-hand side and gemm's own thread split; at the DQN's
+//! `36 × 3136 · 3136 × 512` that runs at a third of what the same GEMM reaches with each
+//! thread owning a band of output features (W's rows, contiguous) and no thread split
+//! inside gemm. Every product here is split that way: the forward and the input
+//! gradient over output columns, the weight gradient over its rows.
+
+use crate::conv::contiguous;
+use crate::mat::{matmul, MatRef};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Module, Result, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// Below this many multiply-adds a product runs on one thread.
+const MIN_PARALLEL: usize = 1 << 16;
+
+fn parts(work: usize, len: usize) -> usize {
+    if work < MIN_PARALLEL {
+        1
+    } else {
+        rayon::current_num_threads().clamp(1, len.max(1))
+    }
+}
+
+/// `dst (m × n, row-major) = a (m × k) · B` where `band(j0, j1)` is the `k × (j1 − j0)`
+/// view of B's columns `j0..j1`: each thread computes one band of columns.
+fn by_columns<'a>(
+    dst: &mut [f32],
+    a: MatRef<'_>,
+    (m, k, n): (usize, usize, usize),
+    band: impl Fn(usize, usize) -> MatRef<'a> + Sync,
+) {
+    let t = parts(m * k * n, n);
+    if t == 1 {
+        matmul(dst, a, band(0, n), false, Parallelism::None);
+        return;
+    }
+    let bands: Vec<(usize, Vec<f32>)> = (0..t)
+        .into_par_iter()
+        .map(|i| {
+            let (j0, j1) = (i * n / t, (i + 1) * n / t);
+            let mut out = vec![0.0f32; m * (j1 - j0)];
+            matmul(&mut out, a, band(j0, j1), false, Parallelism::None);
+            (j0, out)
+        })
+        .collect();
+    for (j0, out) in bands {
+        let w = out.len() / m.max(1);
+        for (r, row) in out.chunks(w.max(1)).enumerate().take(m) {
+            dst[r * n + j0..r * n + j0 + w].copy_from_slice(row);
+        }
+    }
+}
+
+/// `y (b × out) = x (b × in) · Wᵀ [+ bias]`, W `out × in`.
+fn forward(x: &[f32], w: &[f32], bias: &[f32], (b, i, o): (usize, usize, usize)) -> Vec<f32> {
+    let mut y = vec![0.0f32; b * o];
+    // Columns j0..j1 of Wᵀ are rows j0..j1 of W, read transposed.
+    by_columns(&mut y, MatRef::new(x, b, i), (b, i, o), |j0, j1| {
+        MatRef::new(&w[j0 * i..j1 * i], j1 - j0, i).t()
+    });
+    for row in y.chunks_mut(o.max(1)) {
+        for (v, c) in row.iter_mut().zip(bias) {
+            *v += c;
+        }
+    }
+    y
+}
+
+/// `dx (b × in) = g (b × out) · W (out × in)`.
+fn input_grad(g: &[f32], w: &[f32], (b, i, o): (usize, usize, usize)) -> Vec<f32> {
+    let mut dx = vec![0.0f32; b * i];
+    by_columns(&mut dx, MatRef::new(g, b, o), (b, o, i), |j0, j1| {
+        MatRef::strided(&w[j0..], o, j1 - j0, i, 1)
+    });
+    dx
+}
+
+/// `dW (out × in) = gᵀ (out × b) · x (b × in)`, split over W's rows.
+fn weight_grad(g: &[f32], x: &[f32], (b, i, o): (usize, usize, usize)) -> Vec<f32> {
+    let mut dw = vec![0.0f32; o * i];
+    let t = parts(b * i * o, o);
+    let rows = o.div_ceil(t).max(1);
+    let xm = MatRef::new(x, b, i);
+    dw.par_chunks_mut(rows * i.max(1))
+        .enumerate()
+        .for_each(|(n, out)| {
+            let r0 = n * rows;
+            let r = out.len() / i.max(1);
+            // Rows r0.. of gᵀ: element (row, n) is g[n · out + r0 + row].
+            let band = MatRef::strided(&g[r0..], r, b, 1, o);
+            matmul(out, band, xm, false, Parallelism::None);
+        });
+    dw
+}
+
+struct LinearOp {
+    b: usize,
+    i: usize,
+    o: usize,
+}
+
+impl LinearOp {
+    fn dims(&self) -> (usize, usize, usize) {
+        (self.b, self.i, self.o)
+    }
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "gats-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, i, o) = self.dims();
+        let x = contiguous(s1, l1, b * i, "input")?;
+        let w = contiguous(s2, l2, o * i, "weight")?;
+        let bias = contiguous(s3, l3, o, "bias")?;
+        let y = forward(x, w, bias, self.dims());
+        Ok((CpuStorage::F32(y), Shape::from((b, o))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let gx = x
+            .track_op()
+            .then(|| grad.apply_op2_no_bwd(w, &Grad::Input(self.dims())))
+            .transpose()?;
+        let gw = w
+            .track_op()
+            .then(|| grad.apply_op2_no_bwd(x, &Grad::Weight(self.dims())))
+            .transpose()?;
+        let gb = bias.track_op().then(|| grad.sum(0)).transpose()?;
+        Ok((gx, gw, gb))
+    }
+}
+
+/// The two gradient products, with the output gradient as the first operand.
+enum Grad {
+    Input((usize, usize, usize)),
+    Weight((usize, usize, usize)),
+}
+
+impl CustomOp2 for Grad {
+    fn name(&self) -> &'static str {
+        match self {
+            Grad::Input(_) => "gats-linear-input-grad",
+            Grad::Weight(_) => "gats-linear-weight-grad",
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (data, shape) = match *self {
+            Grad::Input((b, i, o)) => {
+                let g = contiguous(s1, l1, b * o, "gradient")?;
+                let w = contiguous(s2, l2, o * i, "weight")?;
+                (input_grad(g, w, (b, i, o)), Shape::from((b, i)))
+            }
+            Grad::Weight((b, i, o)) => {
+                let g = contiguous(s1, l1, b * o, "gradient")?;
+                let x = contiguous(s2, l2, b * i, "input")?;
+                (weight_grad(g, x, (b, i, o)), Shape::from((o, i)))
+            }
+        };
+        Ok((CpuStorage::F32(data), shape))
+    }
+}
+
+/// `x (b, in) · wᵀ (w: out × in) [+ bias (out)]`, like [`candle_nn::Linear`]; other
+/// ranks, devices and dtypes go to candle's ops.
+pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    if !crate::conv::handled(x) || x.rank() != 2 || w.rank() != 2 {
+        return candle_nn::Linear::new(w.clone(), bias.cloned()).forward(x);
+    }
+    let (b, i) = x.dims2()?;
+    let (o, i_w) = w.dims2()?;
+    if i != i_w {
+        candle_core::bail!("linear: input has {i} features, the weight expects {i_w}");
+    }
+    let bias = match bias {
+        Some(v) if v.dims() == [o] => v.contiguous()?,
+        Some(v) => candle_core::bail!("linear: bias of shape {:?} for {o} outputs", v.dims()),
+        None => Tensor::zeros(o, x.dtype(), x.device())?,
+    };
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &bias, LinearOp { b, i, o })
+}
