@@ -1,0 +1,89 @@
+//! Per-layer times of the fast kernels: each conv of the DQN torso and a 1024³ GEMM as a
+//! ceiling, forward and forward + backward, medians in ms with the GFLOP/s they reach.
+//!
+//! ```text
+//! cargo bench -p gats-kernels --bench layers -- [--batch 36] [--reps 30]
+//! ```
+//! Compare a layer with its row in `bench/nets` (whole nets, beside PyTorch).
+
+use candle_core::{Device, Tensor, Var};
+use std::time::Instant;
+
+fn arg(name: &str, default: usize) -> usize {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..reps)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(|a, b| a.total_cmp(b));
+    t[reps / 2]
+}
+
+fn main() -> candle_core::Result<()> {
+    let b = arg("--batch", 36);
+    let reps = arg("--reps", 30).max(1);
+    let dev = Device::Cpu;
+    println!(
+        "# gats-kernels layers, batch {b}, {} threads, median of {reps}",
+        rayon::current_num_threads()
+    );
+    // (name, c_in, c_out, k, stride, h)
+    let layers = [
+        ("dqn_c1", 4, 32, 8, 4, 84),
+        ("dqn_c2", 32, 64, 4, 2, 20),
+        ("dqn_c3", 64, 64, 3, 1, 9),
+        ("unet_e1_w24", 4, 24, 4, 2, 84),
+        ("unet_e4_w24", 96, 192, 4, 2, 10),
+    ];
+    for (name, ci, co, k, s, h) in layers {
+        let x = Var::from_tensor(&Tensor::rand(-1f32, 1.0, (b, ci, h, h), &dev)?)?;
+        let w = Var::from_tensor(&Tensor::rand(-0.1f32, 0.1, (co, ci, k, k), &dev)?)?;
+        let bias = Var::from_tensor(&Tensor::zeros(co, candle_core::DType::F32, &dev)?)?;
+        let o = (h - k) / s + 1;
+        let gflop = 2.0 * (b * co * o * o * ci * k * k) as f64 / 1e9;
+        let fwd = median_ms(reps, || {
+            drop(gats_kernels::conv2d(&x, &w, Some(&bias), 0, s).unwrap());
+        });
+        let train = median_ms(reps, || {
+            let y = gats_kernels::conv2d(&x, &w, Some(&bias), 0, s).unwrap();
+            drop(y.sum_all().unwrap().backward().unwrap());
+        });
+        println!(
+            "LAYER {name} fwd {fwd:.3} ms ({:.0} GFLOP/s) fwd+bwd {train:.3} ms ({:.0} GFLOP/s)",
+            gflop / fwd * 1e3,
+            3.0 * gflop / train * 1e3
+        );
+    }
+    let x = Tensor::rand(0f32, 1.0, (b, 3136), &dev)?;
+    let w = Tensor::rand(0f32, 1.0, (512, 3136), &dev)?;
+    let fc = median_ms(reps, || drop(x.matmul(&w.t().unwrap()).unwrap()));
+    println!(
+        "LAYER dqn_fc {fc:.3} ms ({:.0} GFLOP/s)",
+        2.0 * (b * 3136 * 512) as f64 / fc / 1e6
+    );
+    let wt = w.t()?.contiguous()?;
+    let fc2 = median_ms(reps, || drop(x.matmul(&wt).unwrap()));
+    println!("LAYER dqn_fc_pre_t {fc2:.3} ms");
+    let xt = x.t()?.contiguous()?;
+    let fc3 = median_ms(reps, || drop(w.matmul(&xt).unwrap()));
+    println!("LAYER dqn_fc_w_x {fc3:.3} ms");
+    let a = Tensor::rand(0f32, 1.0, (1024, 1024), &dev)?;
+    let gemm = median_ms(reps, || drop(a.matmul(&a).unwrap()));
+    println!(
+        "LAYER gemm_1024 {gemm:.3} ms ({:.0} GFLOP/s)",
+        2.0 * 1024f64.powi(3) / gemm / 1e6
+    );
+    Ok(())
+}
