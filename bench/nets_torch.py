@@ -188,7 +188,12 @@ def main() -> None:
     for name, job in rows(widths):
         if args.only not in name:
             continue
-        job()  # warm-up
+        # Warm-up: at least 3 calls and 0.2 s, as in the candle bench, so that neither side
+        # times waking its thread pool or first-touching its buffers.
+        start, calls = time.perf_counter(), 0
+        while calls < 3 or time.perf_counter() - start < 0.2:
+            job()
+            calls += 1
         times = []
         for _ in range(max(1, args.reps)):
             t = time.perf_counter()

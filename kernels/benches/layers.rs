@@ -2,14 +2,14 @@
 //! ceiling, forward and forward + backward, medians in ms with the GFLOP/s they reach.
 //!
 //! ```text
-//! cargo bench -p gats-kernels --bench layers -- [--batch 36] [--reps 30]
+//! cargo bench -p gats-kernels --bench layers -- [--batch 36] [--reps 30] [--only dqn]
 //! ```
 //! Compare a layer with its row in `bench/nets` (whole nets, beside PyTorch).
 
 use candle_core::{Device, Tensor, Var};
 use std::time::Instant;
 
-fn arg(name: &str, default: usize) -> usize {
+fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
     let args: Vec<String> = std::env::args().collect();
     args.iter()
         .position(|a| a == name)
@@ -32,8 +32,9 @@ fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() -> candle_core::Result<()> {
-    let b = arg("--batch", 36);
-    let reps = arg("--reps", 30).max(1);
+    let b = arg("--batch", 36usize);
+    let reps = arg("--reps", 30usize).max(1);
+    let only: String = arg("--only", String::new());
     let dev = Device::Cpu;
     println!(
         "# gats-kernels layers, batch {b}, {} threads, median of {reps}",
@@ -48,6 +49,9 @@ fn main() -> candle_core::Result<()> {
         ("unet_e4_w24", 96, 192, 4, 2, 10),
     ];
     for (name, ci, co, k, s, h) in layers {
+        if !name.contains(&only) {
+            continue;
+        }
         let x = Var::from_tensor(&Tensor::rand(-1f32, 1.0, (b, ci, h, h), &dev)?)?;
         let w = Var::from_tensor(&Tensor::rand(-0.1f32, 0.1, (co, ci, k, k), &dev)?)?;
         let bias = Var::from_tensor(&Tensor::zeros(co, candle_core::DType::F32, &dev)?)?;
@@ -56,29 +60,34 @@ fn main() -> candle_core::Result<()> {
         let fwd = median_ms(reps, || {
             drop(gats_kernels::conv2d(&x, &w, Some(&bias), 0, s).unwrap());
         });
-        let train = median_ms(reps, || {
-            let y = gats_kernels::conv2d(&x, &w, Some(&bias), 0, s).unwrap();
-            drop(y.sum_all().unwrap().backward().unwrap());
-        });
+        // Backward alone (forward subtracted), with the gradient of the input, of the
+        // weight, or of both.
+        let bwd = |xv: &Tensor, wv: &Tensor| {
+            median_ms(reps, || {
+                let y = gats_kernels::conv2d(xv, wv, Some(&bias), 0, s).unwrap();
+                drop(y.sum_all().unwrap().backward().unwrap());
+            }) - fwd
+        };
+        let (xc, wc) = (x.as_tensor().detach(), w.as_tensor().detach());
+        let (dx, dw, both) = (bwd(&x, &wc), bwd(&xc, &w), bwd(&x, &w));
+        let rate = |ms: f64| gflop / ms * 1e3;
         println!(
-            "LAYER {name} fwd {fwd:.3} ms ({:.0} GFLOP/s) fwd+bwd {train:.3} ms ({:.0} GFLOP/s)",
-            gflop / fwd * 1e3,
-            3.0 * gflop / train * 1e3
+            "LAYER {name} fwd {fwd:.3} ms ({:.0} GFLOP/s) | bwd dx {dx:.3} ({:.0}) dW {dw:.3} ({:.0}) both {both:.3}",
+            rate(fwd),
+            rate(dx),
+            rate(dw)
         );
     }
+    // The DQN's dense layer, and the same product through candle's matmul.
     let x = Tensor::rand(0f32, 1.0, (b, 3136), &dev)?;
     let w = Tensor::rand(0f32, 1.0, (512, 3136), &dev)?;
-    let fc = median_ms(reps, || drop(x.matmul(&w.t().unwrap()).unwrap()));
+    let gflop = 2.0 * (b * 3136 * 512) as f64 / 1e9;
+    let fc = median_ms(reps, || drop(gats_kernels::linear(&x, &w, None).unwrap()));
+    let stock = median_ms(reps, || drop(x.matmul(&w.t().unwrap()).unwrap()));
     println!(
-        "LAYER dqn_fc {fc:.3} ms ({:.0} GFLOP/s)",
-        2.0 * (b * 3136 * 512) as f64 / fc / 1e6
+        "LAYER dqn_fc {fc:.3} ms ({:.0} GFLOP/s), candle matmul {stock:.3} ms",
+        gflop / fc * 1e3
     );
-    let wt = w.t()?.contiguous()?;
-    let fc2 = median_ms(reps, || drop(x.matmul(&wt).unwrap()));
-    println!("LAYER dqn_fc_pre_t {fc2:.3} ms");
-    let xt = x.t()?.contiguous()?;
-    let fc3 = median_ms(reps, || drop(w.matmul(&xt).unwrap()));
-    println!("LAYER dqn_fc_w_x {fc3:.3} ms");
     let a = Tensor::rand(0f32, 1.0, (1024, 1024), &dev)?;
     let gemm = median_ms(reps, || drop(a.matmul(&a).unwrap()));
     println!(

@@ -132,7 +132,14 @@ fn main() {
         if !name.contains(&only) {
             continue;
         }
-        job(); // warm-up
+        // Warm-up: at least 3 calls and 0.2 s, as in bench/nets_torch.py, so that neither
+        // side times waking its thread pool or first-touching its buffers.
+        let start = Instant::now();
+        let mut calls = 0;
+        while calls < 3 || start.elapsed().as_secs_f64() < 0.2 {
+            job();
+            calls += 1;
+        }
         let mut t: Vec<f64> = (0..reps.max(1))
             .map(|_| {
                 let s = Instant::now();
