@@ -39,11 +39,16 @@ fn gemm_par(t: usize) -> Parallelism {
 /// 7×7 layers, the U-Net's bottleneck).
 const MIN_COLS: usize = 1024;
 
-/// Images per GEMM for `p` positions each: enough for [`MIN_COLS`] columns, at most an
-/// even share of the batch per thread when the batch is split over the threads.
+/// Images per GEMM for `p` positions each: enough for [`MIN_COLS`] columns, and when the
+/// batch is split over the threads, a number of groups that the threads share evenly
+/// (36 images of 81 positions: 4 groups of 9, not 13 + 13 + 10 on two threads).
 fn group(p: usize, b: usize, t: usize) -> usize {
-    let share = if split(b, t) { b.div_ceil(t) } else { b };
-    MIN_COLS.div_ceil(p.max(1)).clamp(1, share.max(1))
+    let want = MIN_COLS.div_ceil(p.max(1)).clamp(1, b.max(1));
+    let mut groups = b.div_ceil(want);
+    if split(b, t) {
+        groups = groups.div_ceil(t) * t;
+    }
+    b.div_ceil(groups.max(1)).max(1)
 }
 
 /// Whether the batch is split over the threads (else each GEMM uses all of them).
