@@ -19,6 +19,7 @@ mod linear;
 mod mat;
 mod modules;
 mod norm;
+mod spectral;
 mod update;
 
 pub use act::{leaky_relu, relu};
@@ -26,6 +27,7 @@ pub use conv::{conv2d, conv_transpose2d};
 pub use linear::linear;
 pub use modules::{Conv2d, ConvTranspose2d, Linear};
 pub use norm::GroupNorm;
+pub use spectral::spectral_divide;
 pub use update::update_in_place;
 
 use std::sync::atomic::{AtomicU8, Ordering};

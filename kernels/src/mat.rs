@@ -156,16 +156,64 @@ mod tmp_timing {
             let w: Vec<f32> = (0..m * kr).map(|i| (i % 7) as f32).collect(); // m x kr
             let g: Vec<f32> = (0..m * p).map(|i| (i % 5) as f32).collect(); // m x p
             let mut wt = vec![0.0; kr * m];
-            for i in 0..m { for j in 0..kr { wt[j * m + i] = w[i * kr + j]; } }
+            for i in 0..m {
+                for j in 0..kr {
+                    wt[j * m + i] = w[i * kr + j];
+                }
+            }
             let mut c = vec![0.0f32; kr * p];
-            let t1 = med(&mut || matmul(&mut c, MatRef::new(&w, m, kr).t(), MatRef::new(&g, m, p), false, Parallelism::None));
-            let t2 = med(&mut || matmul_strided(&mut c, 1, p, MatRef::new(&g, m, p).t(), MatRef::new(&w, m, kr), false, Parallelism::None));
-            let t3 = med(&mut || matmul(&mut c, MatRef::new(&wt, kr, m), MatRef::new(&g, m, p), false, Parallelism::None));
+            let t1 = med(&mut || {
+                matmul(
+                    &mut c,
+                    MatRef::new(&w, m, kr).t(),
+                    MatRef::new(&g, m, p),
+                    false,
+                    Parallelism::None,
+                )
+            });
+            let t2 = med(&mut || {
+                matmul_strided(
+                    &mut c,
+                    1,
+                    p,
+                    MatRef::new(&g, m, p).t(),
+                    MatRef::new(&w, m, kr),
+                    false,
+                    Parallelism::None,
+                )
+            });
+            let t3 = med(&mut || {
+                matmul(
+                    &mut c,
+                    MatRef::new(&wt, kr, m),
+                    MatRef::new(&g, m, p),
+                    false,
+                    Parallelism::None,
+                )
+            });
             // weight grad: acc (m x kr) += g (m x p) . cols^T (p x kr)
             let cols: Vec<f32> = (0..kr * p).map(|i| (i % 3) as f32).collect();
             let mut acc = vec![0.0f32; m * kr];
-            let t4 = med(&mut || matmul(&mut acc, MatRef::new(&g, m, p), MatRef::new(&cols, kr, p).t(), true, Parallelism::None));
-            let t5 = med(&mut || matmul_strided(&mut acc, 1, kr, MatRef::new(&cols, kr, p), MatRef::new(&g, m, p).t(), true, Parallelism::None));
+            let t4 = med(&mut || {
+                matmul(
+                    &mut acc,
+                    MatRef::new(&g, m, p),
+                    MatRef::new(&cols, kr, p).t(),
+                    true,
+                    Parallelism::None,
+                )
+            });
+            let t5 = med(&mut || {
+                matmul_strided(
+                    &mut acc,
+                    1,
+                    kr,
+                    MatRef::new(&cols, kr, p),
+                    MatRef::new(&g, m, p).t(),
+                    true,
+                    Parallelism::None,
+                )
+            });
             let gf = 2.0 * (kr * m * p) as f64 / 1e6;
             println!("TMP k{kr} m{m} p{p}: sink cur {:.0} tr {:.0} wt {:.0} | wgrad cur {:.0} tr {:.0} GFLOP/s", gf / t1, gf / t2, gf / t3, gf / t4, gf / t5);
         }

@@ -308,3 +308,29 @@ fn linear_matches_candle() {
     assert!(gats_kernels::linear(&x, &rand(&[3, 5], 2), None).is_err());
     assert!(gats_kernels::linear(&x, &rand(&[3, 4], 2), Some(&rand(&[4], 3))).is_err());
 }
+
+#[test]
+fn spectral_divide_matches_candle() {
+    // A dense weight and a conv weight (rows = output channels, the rest flattened).
+    for (i, shape) in [vec![7usize, 13], vec![6, 3, 4, 4]].into_iter().enumerate() {
+        let seed = 40 + 10 * i as u64;
+        let rows = shape[0];
+        let cols: usize = shape[1..].iter().product();
+        let w0 = rand(&shape, seed);
+        let (u, v) = (rand(&[rows], seed + 1), rand(&[cols], seed + 2));
+        let x = Var::from_tensor(&w0).unwrap();
+        let vars = VarMap::new();
+        let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
+        let mut sides = [true, false].map(|fast| {
+            gats_kernels::set_enabled(fast);
+            let f = |x: &Tensor| gats_kernels::spectral_divide(x, &u, &v).unwrap();
+            run(f, &x, &vars, seed + 3)
+        });
+        gats_kernels::set_enabled(true);
+        let slow = std::mem::take(&mut sides[1]);
+        let fast = std::mem::take(&mut sides[0]);
+        compare(&format!("spectral divide {shape:?}"), fast, slow);
+    }
+    let w = rand(&[3, 4], 1);
+    assert!(gats_kernels::spectral_divide(&w, &rand(&[4], 2), &rand(&[4], 3)).is_err());
+}

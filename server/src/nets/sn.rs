@@ -36,23 +36,22 @@ impl SpectralNorm {
     }
 
     /// `w / σ(w)`. With `update`, one power-iteration step refines `u` first. The
-    /// gradient flows through `w` (u and v are constants), as in the paper.
+    /// gradient flows through `w`, directly and through σ = uᵀwv (u and v are constants),
+    /// as in the paper. (`uᵀW` rather than `Wᵀu`: the same vector without a transposed
+    /// product over the whole weight.)
     pub fn normalise(&self, w: &Tensor, update: bool) -> Result<Tensor> {
         let rows = w.dim(0)?;
         let mat = w.reshape((rows, ()))?;
         let wd = mat.detach();
         let mut u = self.u.as_tensor().detach();
         if update {
-            let v = l2_normalise(&wd.t()?.matmul(&u.unsqueeze(1)?)?.squeeze(1)?)?;
+            let v = l2_normalise(&u.unsqueeze(0)?.matmul(&wd)?.squeeze(0)?)?;
             u = l2_normalise(&wd.matmul(&v.unsqueeze(1)?)?.squeeze(1)?)?;
             self.u.set(&u)?;
         }
-        let v = l2_normalise(&wd.t()?.matmul(&u.unsqueeze(1)?)?.squeeze(1)?)?;
-        let sigma = u
-            .unsqueeze(0)?
-            .matmul(&mat.matmul(&v.unsqueeze(1)?)?)?
-            .reshape(())?;
-        w.broadcast_div(&sigma)
+        let v = l2_normalise(&u.unsqueeze(0)?.matmul(&wd)?.squeeze(0)?)?;
+        // σ = uᵀ W v, the gradient reaching W directly and through σ.
+        gats_kernels::spectral_divide(w, &u, &v)
     }
 
     /// The current estimate of σ(w).
