@@ -78,6 +78,8 @@ fn main() {
             frames: 4,
             num_actions: a,
             residual: false,
+            delta_scale: 2.0,
+            noise_std: 0.1,
         };
         let g = Gdm::new(cfg, VarBuilder::from_varmap(&gv, DType::F32, &dev)).unwrap();
         for b in [1, 6, 36] {

@@ -44,7 +44,7 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
         #[command(flatten)]
-        config: Config,
+        config: Box<Config>,
     },
     /// Fidelity of a trained model on held-out real episodes; writes eval.csv, eval.png
     /// and the figures into the checkpoint's metadata.
@@ -111,7 +111,7 @@ fn main() -> anyhow::Result<()> {
                         config.replay_capacity,
                         (config.replay_capacity * 84 * 84) as f64 / (1u64 << 30) as f64
                     );
-                    Trainer::new(config, &rom, &out)?
+                    Trainer::new(*config, &rom, &out)?
                 }
             };
             let start = std::time::Instant::now();

@@ -23,6 +23,14 @@ pub enum DeviceKind {
     Cuda,
 }
 
+fn one() -> f32 {
+    1.0
+}
+
+fn dqn_adam_eps() -> f64 {
+    1.5e-4
+}
+
 /// Hyperparameters of a GATS(H) run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
 pub struct Config {
@@ -90,6 +98,17 @@ pub struct Config {
     /// GDM predicts the change from the last frame (not in the paper; see server/README.md).
     #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
     pub gdm_residual: bool,
+    /// Residual GDM: next = clamp(last + scale · tanh(output)). 2 lets one step turn any
+    /// pixel into any other ([-1, 1] spans 2; Pong's ball on its background is a change of
+    /// 1.17, out of reach at 1). Runs saved before this flag existed used 1.
+    #[arg(long, default_value_t = 2.0)]
+    #[serde(default = "one")]
+    pub gdm_delta_scale: f32,
+    /// Standard deviation of the GDM's Gaussian noise plane. At 1 it drowns the ball (a
+    /// one- or two-pixel object) in the first layer. Runs saved before this flag used 1.
+    #[arg(long, default_value_t = 0.1)]
+    #[serde(default = "one")]
+    pub gdm_noise_std: f32,
     /// Minibatch of GDM, critic and RP updates (authors: 128).
     #[arg(long, default_value_t = 128)]
     pub gan_batch: usize,
@@ -99,12 +118,24 @@ pub struct Config {
     /// Learning rate of GDM, critic, RP and Q′ (Adam).
     #[arg(long, default_value_t = 2e-4)]
     pub model_lr: f64,
+    /// Adam's ε for GDM, critic, RP and Q′ (authors' code: PyTorch's default 1e-8), apart
+    /// from the Q network's DQN value 1.5e-4. Runs saved before this flag used 1.5e-4.
+    #[arg(long, default_value_t = 1e-8)]
+    #[serde(default = "dqn_adam_eps")]
+    pub model_adam_eps: f64,
     /// Weight of the L1 loss (authors' code: 50).
     #[arg(long, default_value_t = 50.0)]
     pub lambda_l1: f32,
     /// Weight of the L2 loss (authors' code: 50).
     #[arg(long, default_value_t = 50.0)]
     pub lambda_l2: f32,
+    /// Extra weight of the L1/L2 losses on pixels the true frame changes (the ball, the
+    /// paddles, the score): per-pixel weight 1 + this where |x_{t+1} − x_t| > 1/255, the
+    /// losses normalised by the mean weight. 0 is the paper's unweighted loss (see
+    /// server/README.md).
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub motion_weight: f32,
     /// Weight of the adversarial loss.
     #[arg(long, default_value_t = 1.0)]
     pub lambda_adv: f32,

@@ -78,6 +78,16 @@ fn frames_at(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
         .collect()
 }
 
+/// Per-pixel loss weights `1 + extra · [|real − prev| > 1/255]` for frames in [-1, 1]
+/// (one pixel level is 2/255 there): the pixels the true next frame changes.
+fn motion_weights(real: &Tensor, prev: &Tensor, extra: f32) -> Result<Tensor> {
+    let changed = (real - prev)?
+        .abs()?
+        .gt(1.0 / 255.0)?
+        .to_dtype(DType::F32)?;
+    (changed * extra as f64)? + 1.0
+}
+
 fn huber(x: &Tensor, delta: f32) -> Result<Tensor> {
     let a = x.abs()?;
     let quad = (x.sqr()? * 0.5)?;
@@ -99,6 +109,8 @@ impl Agent {
                 frames: FRAMES,
                 num_actions,
                 residual: cfg.gdm_residual,
+                delta_scale: cfg.gdm_delta_scale,
+                noise_std: cfg.gdm_noise_std,
             },
             vb(3),
         )?;
@@ -170,12 +182,15 @@ impl Agent {
             Optim::new(kind, lr, &data, |k| k.ends_with(SN_SUFFIX))
         };
         use super::optim::OptimKind::Adam;
+        let model = |i: usize| {
+            Ok::<_, candle_core::Error>(make(i, Adam, cfg.model_lr)?.with_eps(cfg.model_adam_eps))
+        };
         Ok(vec![
             make(0, cfg.optimizer, cfg.lr)?,
-            make(2, Adam, cfg.model_lr)?,
-            make(3, Adam, cfg.model_lr)?,
-            make(4, Adam, cfg.model_lr)?,
-            make(5, Adam, cfg.model_lr)?,
+            model(2)?,
+            model(3)?,
+            model(4)?,
+            model(5)?,
         ])
     }
 
@@ -278,6 +293,7 @@ impl Agent {
         );
         let mut fake0 = None;
         let mut real0 = None;
+        let mut prev = first.narrow(1, FRAMES - 1, 1)?;
         for (k, acts) in actions.iter().enumerate() {
             let real = signed_frames(&frames_at(replay, &ts, k as u64 + 1), n, 1, SIDE, dev)?;
             let z = noise(rng, n, SIDE, dev)?;
@@ -285,8 +301,19 @@ impl Agent {
                 .gdm
                 .forward(&cur, &one_hot(acts, self.num_actions, dev)?, &z)?;
             let diff = (&pred - &real)?;
-            l1 = (l1 + diff.abs()?.mean_all()?)?;
-            l2 = (l2 + diff.sqr()?.mean_all()?)?;
+            let (e1, e2) = if cfg.motion_weight > 0.0 {
+                let w = motion_weights(&real, &prev, cfg.motion_weight)?;
+                let mean_w = w.mean_all()?;
+                (
+                    (&w * diff.abs()?)?.mean_all()?.div(&mean_w)?,
+                    (&w * diff.sqr()?)?.mean_all()?.div(&mean_w)?,
+                )
+            } else {
+                (diff.abs()?.mean_all()?, diff.sqr()?.mean_all()?)
+            };
+            l1 = (l1 + e1)?;
+            l2 = (l2 + e2)?;
+            prev = real.clone();
             if k == 0 {
                 fake0 = Some(pred.clone());
                 real0 = Some(real.clone());

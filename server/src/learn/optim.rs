@@ -14,10 +14,23 @@ pub enum OptimKind {
     Adam,
 }
 
+impl OptimKind {
+    /// ε of the Q network's optimisers: 0.01 for RMSprop, 1.5e-4 for Adam (DQN values;
+    /// the model nets' Adam uses `--model-adam-eps` instead).
+    pub fn default_eps(self) -> f64 {
+        match self {
+            OptimKind::Rmsprop => 0.01,
+            OptimKind::Adam => 1.5e-4,
+        }
+    }
+}
+
 /// A named set of variables with their optimiser state.
 pub struct Optim {
     kind: OptimKind,
     lr: f64,
+    /// The denominator's ε (see [`OptimKind::default_eps`]).
+    eps: f64,
     vars: Vec<(String, Var)>,
     /// Per variable: first and second moment (RMSprop uses only the second).
     m: Vec<Tensor>,
@@ -45,11 +58,18 @@ impl Optim {
         Ok(Optim {
             kind,
             lr,
+            eps: kind.default_eps(),
             vars,
             m,
             v,
             step: 0,
         })
+    }
+
+    /// The same optimiser with another ε.
+    pub fn with_eps(mut self, eps: f64) -> Self {
+        self.eps = eps;
+        self
     }
 
     /// Updates the variables from `grads`.
@@ -63,14 +83,14 @@ impl Optim {
             }
             match self.kind {
                 OptimKind::Rmsprop => {
-                    let (alpha, eps) = (0.95, 0.01);
+                    let (alpha, eps) = (0.95, self.eps);
                     let v = ((&self.v[i] * alpha)? + (g.sqr()? * (1.0 - alpha))?)?;
                     let upd = (g / (v.sqrt()? + eps)?)?;
                     var.set(&(var.as_tensor() - (upd * self.lr)?)?)?;
                     self.v[i] = v;
                 }
                 OptimKind::Adam => {
-                    let (b1, b2, eps) = (0.9f64, 0.999f64, 1.5e-4);
+                    let (b1, b2, eps) = (0.9f64, 0.999f64, self.eps);
                     let m = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
                     let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
                     let mh = (&m / (1.0 - b1.powi(t)))?;
@@ -88,18 +108,18 @@ impl Optim {
     /// The same update as the tensor code in [`Optim::step`], as one in-place pass on the
     /// CPU (gats-kernels); `false` where it does not apply.
     fn fused(&self, i: usize, var: &Var, g: &Tensor, t: i32) -> Result<bool> {
-        let lr = self.lr as f32;
+        let (lr, eps) = (self.lr as f32, self.eps as f32);
         let (p, m, v) = (var.as_tensor(), &self.m[i], &self.v[i]);
         match self.kind {
             OptimKind::Rmsprop => {
-                let (alpha, eps) = (0.95f32, 0.01f32);
+                let alpha = 0.95f32;
                 gats_kernels::update_in_place(p, m, v, g, |p, _m, v, g| {
                     *v = *v * alpha + g * g * (1.0 - alpha);
                     *p -= lr * (g / (v.sqrt() + eps));
                 })
             }
             OptimKind::Adam => {
-                let (b1, b2, eps) = (0.9f32, 0.999f32, 1.5e-4f32);
+                let (b1, b2) = (0.9f32, 0.999f32);
                 let (c1, c2) = (1.0 - 0.9f64.powi(t), 1.0 - 0.999f64.powi(t));
                 let (c1, c2) = (c1 as f32, c2 as f32);
                 gats_kernels::update_in_place(p, m, v, g, |p, m, v, g| {

@@ -13,7 +13,7 @@ use candle_nn::{Conv2dConfig, ConvTranspose2dConfig, VarBuilder};
 use gats_kernels::{Conv2d, ConvTranspose2d, GroupNorm};
 
 /// Sizes of a GDM.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct GdmConfig {
     /// Base width (authors: 24).
     pub ngf: usize,
@@ -21,11 +21,25 @@ pub struct GdmConfig {
     pub frames: usize,
     /// Discrete actions.
     pub num_actions: usize,
-    /// Predict the change from the last frame (next = clamp(last + tanh output)) instead
+    /// Predict the change from the last frame (next = clamp(last + scale · tanh output)) instead
     /// of the frame itself. Not in the paper: it learns the static background at once,
     /// which matters on a CPU budget.
     #[serde(default)]
     pub residual: bool,
+    /// The residual's range: next = clamp(last + delta_scale · tanh output). 2 reaches
+    /// every pixel value from every other; 1 (the first models) cannot erase a bright
+    /// object from a dark background in one step.
+    #[serde(default = "one")]
+    pub delta_scale: f32,
+    /// Standard deviation the noise plane is scaled to. At 1 (the first models) the noise
+    /// drowns one- and two-pixel objects (Pong's ball) in the first layer and the net
+    /// learns nothing about them.
+    #[serde(default = "one")]
+    pub noise_std: f32,
+}
+
+fn one() -> f32 {
+    1.0
 }
 
 fn groups(channels: usize) -> usize {
@@ -127,7 +141,12 @@ impl Gdm {
     /// `frames (B, F, 84, 84)` in [-1, 1], `onehot (B, A)`, `noise (B, 1, 84, 84)` →
     /// next frame `(B, 1, 84, 84)` in [-1, 1].
     pub fn forward(&self, frames: &Tensor, onehot: &Tensor, noise: &Tensor) -> Result<Tensor> {
-        let mut x = Tensor::cat(&[frames, noise], 1)?;
+        let noise = if self.cfg.noise_std == 1.0 {
+            noise.clone()
+        } else {
+            (noise * self.cfg.noise_std as f64)?
+        };
+        let mut x = Tensor::cat(&[frames, &noise], 1)?;
         let mut skips = Vec::with_capacity(6);
         for d in &self.down {
             x = d.conv.forward(&x)?;
@@ -153,7 +172,7 @@ impl Gdm {
         }
         if self.cfg.residual {
             let last = frames.narrow(1, self.cfg.frames - 1, 1)?;
-            x = (last + x)?.clamp(-1f32, 1f32)?;
+            x = (last + (x * self.cfg.delta_scale as f64)?)?.clamp(-1f32, 1f32)?;
         }
         Ok(x)
     }
@@ -175,6 +194,8 @@ mod tests {
             frames: 4,
             num_actions: 6,
             residual: false,
+            delta_scale: 2.0,
+            noise_std: 0.1,
         };
         let g = Gdm::new(cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev))?;
         let x = Tensor::rand(-1f32, 1.0, (2, 4, 84, 84), &dev)?;
@@ -197,6 +218,8 @@ mod tests {
                 frames: 4,
                 num_actions: 6,
                 residual: true,
+                delta_scale: 2.0,
+                noise_std: 0.1,
             },
             VarBuilder::from_varmap(&vars, DType::F32, &dev),
         )?;
