@@ -57,9 +57,62 @@ fn split(b: usize, t: usize) -> bool {
 }
 
 /// Per-thread buffers: the (grouped) column matrix and a gathered `m × group·P` matrix.
+/// Both are at least as long as asked and hold stale values: every use writes the part it
+/// reads first (im2col writes every element of its slab, GEMMs into them do not
+/// accumulate).
+#[derive(Default)]
 struct Scratch {
     cols: Vec<f32>,
     tmp: Vec<f32>,
+}
+
+thread_local! {
+    /// Buffers kept between calls, so that a conv does not allocate and zero megabytes of
+    /// scratch per group. Taken out while in use (a thread that steals another conv's job
+    /// inside a GEMM simply finds none and makes its own).
+    static POOL: std::cell::RefCell<Vec<Scratch>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// A [`Scratch`] from this thread's pool, returned to it when dropped.
+struct Pooled(Option<Scratch>);
+
+impl Pooled {
+    fn take(cols: usize, tmp: usize) -> Pooled {
+        let mut s = POOL.with(|p| p.borrow_mut().pop()).unwrap_or_default();
+        if s.cols.len() < cols {
+            s.cols.resize(cols, 0.0);
+        }
+        if s.tmp.len() < tmp {
+            s.tmp.resize(tmp, 0.0);
+        }
+        Pooled(Some(s))
+    }
+}
+
+impl std::ops::Deref for Pooled {
+    type Target = Scratch;
+    fn deref(&self) -> &Scratch {
+        self.0.as_ref().expect("present until dropped")
+    }
+}
+
+impl std::ops::DerefMut for Pooled {
+    fn deref_mut(&mut self) -> &mut Scratch {
+        self.0.as_mut().expect("present until dropped")
+    }
+}
+
+impl Drop for Pooled {
+    fn drop(&mut self) {
+        if let Some(s) = self.0.take() {
+            POOL.with(|p| {
+                let mut p = p.borrow_mut();
+                if p.len() < 2 {
+                    p.push(s);
+                }
+            });
+        }
+    }
 }
 
 /// Runs `f(scratch, first image, out chunk, parallelism)` for each group of `gs` images,
@@ -70,7 +123,7 @@ fn each_group(
     out: &mut [f32],
     per: usize,
     gs: usize,
-    scratch: impl Fn() -> Scratch + Sync,
+    scratch: impl Fn() -> Pooled + Sync,
     f: impl Fn(&mut Scratch, usize, &mut [f32], Parallelism) + Sync,
 ) {
     let t = threads();
@@ -81,8 +134,9 @@ fn each_group(
             .for_each_init(&scratch, |s, (i, o)| f(s, i * gs, o, Parallelism::None));
     } else {
         let mut s = scratch();
+        let s = &mut *s;
         for (i, o) in out.chunks_mut(gs * per).enumerate() {
-            f(&mut s, i * gs, o, gemm_par(t));
+            f(s, i * gs, o, gemm_par(t));
         }
     }
 }
@@ -107,10 +161,7 @@ fn lift(g: &Geom, m: usize, img: &[f32], w: &[f32], bias: Option<&[f32]>, b: usi
         return out;
     }
     let gs = group(p, b, threads());
-    let scratch = || Scratch {
-        cols: vec![0.0; k * gs * p],
-        tmp: vec![0.0; if gs > 1 { m * gs * p } else { 0 }],
-    };
+    let scratch = || Pooled::take(k * gs * p, if gs > 1 { m * gs * p } else { 0 });
     each_group(&mut out, m * p, gs, scratch, |s, n0, o, par| {
         let gn = o.len() / (m * p);
         let ld = gn * p;
@@ -155,10 +206,7 @@ fn sink(g: &Geom, m: usize, gin: &[f32], w: &[f32], bias: Option<&[f32]>, b: usi
         return out;
     }
     let gs = group(p, b, threads());
-    let scratch = || Scratch {
-        cols: vec![0.0; k * gs * p],
-        tmp: vec![0.0; if gs > 1 { m * gs * p } else { 0 }],
-    };
+    let scratch = || Pooled::take(k * gs * p, if gs > 1 { m * gs * p } else { 0 });
     each_group(&mut out, im, gs, scratch, |s, n0, o, par| {
         let gn = o.len() / im;
         let ld = gn * p;
@@ -189,19 +237,19 @@ fn weight_grad(g: &Geom, m: usize, img: &[f32], gin: &[f32], b: usize) -> Vec<f3
     let gs = group(p, b, t);
     let range = |n0: usize, n1: usize, par| {
         let mut acc = vec![0.0f32; m * k];
-        let mut cols = vec![0.0f32; k * gs * p];
-        let mut tmp = vec![0.0f32; if gs > 1 { m * gs * p } else { 0 }];
+        let mut scratch = Pooled::take(k * gs * p, if gs > 1 { m * gs * p } else { 0 });
+        let Scratch { cols, tmp } = &mut *scratch;
         for first in (n0..n1).step_by(gs) {
             let gn = gs.min(n1 - first);
             let ld = gn * p;
             for i in 0..gn {
                 let n = first + i;
-                g.im2col_at(&img[n * im..(n + 1) * im], &mut cols, ld, i * p);
+                g.im2col_at(&img[n * im..(n + 1) * im], cols, ld, i * p);
             }
             let src = if gn == 1 {
                 &gin[first * m * p..(first + 1) * m * p]
             } else {
-                gather(gin, m, p, first, gn, &mut tmp);
+                gather(gin, m, p, first, gn, tmp);
                 &tmp[..m * ld]
             };
             let cm = MatRef::new(&cols[..k * ld], k, ld).t();
