@@ -304,6 +304,19 @@ pub(crate) fn contiguous<'a>(
     }
 }
 
+/// `f` on the f32 elements of a contiguous CPU tensor.
+pub(crate) fn with_slice<R>(
+    t: &Tensor,
+    what: &str,
+    f: impl FnOnce(&[f32]) -> Result<R>,
+) -> Result<R> {
+    let (s, l) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(s) = &*s else {
+        candle_core::bail!("gats-kernels: {what} is not on the CPU");
+    };
+    f(contiguous(s, l, t.elem_count(), what)?)
+}
+
 /// One primitive with fixed geometry; no backward of its own (it only runs inside one).
 struct PrimOp {
     prim: Prim,
@@ -458,17 +471,7 @@ impl CustomOp3 for ConvOp {
         let gb = need_b
             .then(|| {
                 let (c, plane) = self.out_channels();
-                let sums = {
-                    let (storage, layout) = grad.storage_and_layout();
-                    let candle_core::Storage::Cpu(cpu) = &*storage else {
-                        candle_core::bail!("gats-kernels: gradient is not on the CPU");
-                    };
-                    channel_sums(
-                        contiguous(cpu, layout, self.b * c * plane, "gradient")?,
-                        c,
-                        plane,
-                    )
-                };
+                let sums = with_slice(&grad, "gradient", |g| Ok(channel_sums(g, c, plane)))?;
                 Tensor::from_vec(sums, c, grad.device())
             })
             .transpose()?;

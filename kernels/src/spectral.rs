@@ -7,7 +7,7 @@
 //! pass and the backward three: `σ`, `⟨G, W/σ⟩`, and
 //! `dW = G/σ − (⟨G, W⟩/σ²) · u vᵀ` (u and v are constants, as in the paper).
 
-use crate::conv::contiguous;
+use crate::conv::{contiguous, with_slice};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -80,15 +80,6 @@ impl CustomOp3 for Scale {
 struct ScaleGrad {
     u: Tensor,
     v: Tensor,
-}
-
-/// The f32 slice of a contiguous CPU tensor.
-fn with_slice<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
-    let (s, l) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(s) = &*s else {
-        candle_core::bail!("gats-kernels: {what} is not on the CPU");
-    };
-    f(contiguous(s, l, t.elem_count(), what)?)
 }
 
 impl CustomOp3 for ScaleGrad {
