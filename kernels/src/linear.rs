@@ -55,15 +55,52 @@ fn by_columns<'a>(
 }
 
 /// `y (b × out) = x (b × in) · Wᵀ [+ bias]`, W `out × in`.
+///
+/// Computed as `yᵀ = W · xᵀ` with `xᵀ` copied contiguous (it is small): W is then the
+/// row-major left-hand side gemm packs fast, whereas as the transposed right-hand side of
+/// `x · Wᵀ` its packing costs as much as the product. Each thread takes a band of W's
+/// rows (output features) and writes its columns of y.
+/// Below 8 rows (the planner's batch 1) `x · Wᵀ` in bands of output columns is faster: the
+/// product is a matrix-vector one, bound by reading W either way.
 fn forward(x: &[f32], w: &[f32], bias: &[f32], (b, i, o): (usize, usize, usize)) -> Vec<f32> {
+    if b < 8 {
+        let mut y = vec![0.0f32; b * o];
+        // Columns j0..j1 of Wᵀ are rows j0..j1 of W, read transposed.
+        by_columns(&mut y, MatRef::new(x, b, i), (b, i, o), |j0, j1| {
+            MatRef::new(&w[j0 * i..j1 * i], j1 - j0, i).t()
+        });
+        for row in y.chunks_mut(o.max(1)) {
+            for (v, c) in row.iter_mut().zip(bias) {
+                *v += c;
+            }
+        }
+        return y;
+    }
+    let mut xt = vec![0.0f32; i * b];
+    for (n, row) in x.chunks(i.max(1)).enumerate() {
+        for (k, &v) in row.iter().enumerate() {
+            xt[k * b + n] = v;
+        }
+    }
+    let xt = MatRef::new(&xt, i, b);
+    let t = parts(b * i * o, o);
+    let bands: Vec<(usize, Vec<f32>)> = (0..t)
+        .into_par_iter()
+        .map(|p| {
+            let (j0, j1) = (p * o / t, (p + 1) * o / t);
+            let mut yt = vec![0.0f32; (j1 - j0) * b];
+            let wb = MatRef::new(&w[j0 * i..j1 * i], j1 - j0, i);
+            matmul(&mut yt, wb, xt, false, Parallelism::None);
+            (j0, yt)
+        })
+        .collect();
     let mut y = vec![0.0f32; b * o];
-    // Columns j0..j1 of Wᵀ are rows j0..j1 of W, read transposed.
-    by_columns(&mut y, MatRef::new(x, b, i), (b, i, o), |j0, j1| {
-        MatRef::new(&w[j0 * i..j1 * i], j1 - j0, i).t()
-    });
-    for row in y.chunks_mut(o.max(1)) {
-        for (v, c) in row.iter_mut().zip(bias) {
-            *v += c;
+    for (j0, yt) in bands {
+        for (dj, col) in yt.chunks(b.max(1)).enumerate() {
+            let (j, c) = (j0 + dj, bias[j0 + dj]);
+            for (n, &v) in col.iter().enumerate() {
+                y[n * o + j] = v + c;
+            }
         }
     }
     y
