@@ -49,38 +49,15 @@ impl<'a> MatRef<'a> {
 
 /// `dst (m × n, row-major) = [dst +] a (m × k) · b (k × n)`.
 pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, par: Parallelism) {
-    assert_eq!(dst.len(), a.rows * b.cols, "destination has the wrong size");
-    matmul_strided(dst, b.cols, 1, a, b, accumulate, par)
-}
-
-/// [`matmul`] into a destination with any strides: element (i, j) at `i·rs + j·cs`.
-pub fn matmul_strided(
-    dst: &mut [f32],
-    rs: usize,
-    cs: usize,
-    a: MatRef<'_>,
-    b: MatRef<'_>,
-    accumulate: bool,
-    par: Parallelism,
-) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     assert_eq!(b.rows, k, "inner dimensions differ");
-    if m > 0 && n > 0 {
-        assert!(
-            (m - 1) * rs + (n - 1) * cs < dst.len(),
-            "destination out of bounds"
-        );
-    }
+    assert_eq!(dst.len(), m * n, "destination has the wrong size");
     if m == 0 || n == 0 {
         return;
     }
     if k == 0 {
         if !accumulate {
-            for i in 0..m {
-                for j in 0..n {
-                    dst[i * rs + j * cs] = 0.0;
-                }
-            }
+            dst.fill(0.0);
         }
         return;
     }
@@ -92,8 +69,8 @@ pub fn matmul_strided(
             n,
             k,
             dst.as_mut_ptr(),
-            cs as isize,
-            rs as isize,
+            1,
+            n as isize,
             accumulate,
             a.data.as_ptr(),
             a.cs as isize,
@@ -135,87 +112,5 @@ mod tests {
         assert_eq!(e, [17.0, 22.0, 27.0, 22.0, 29.0, 36.0, 27.0, 36.0, 45.0]);
         matmul(&mut e, at, MatRef::new(&a, 2, 3), true, Parallelism::None);
         assert_eq!(e[0], 34.0);
-    }
-}
-#[cfg(test)]
-mod tmp_timing {
-    use super::*;
-    fn med(f: &mut dyn FnMut()) -> f64 {
-        let mut ts = vec![];
-        for _ in 0..40 {
-            let s = std::time::Instant::now();
-            f();
-            ts.push(s.elapsed().as_secs_f64() * 1e3);
-        }
-        ts.sort_by(|a, b| a.total_cmp(b));
-        ts[20]
-    }
-    #[test]
-    fn tmp_sink_timing() {
-        for (kr, m, p) in [(64usize, 24usize, 1764usize), (512, 32, 400), (512, 64, 81)] {
-            let w: Vec<f32> = (0..m * kr).map(|i| (i % 7) as f32).collect(); // m x kr
-            let g: Vec<f32> = (0..m * p).map(|i| (i % 5) as f32).collect(); // m x p
-            let mut wt = vec![0.0; kr * m];
-            for i in 0..m {
-                for j in 0..kr {
-                    wt[j * m + i] = w[i * kr + j];
-                }
-            }
-            let mut c = vec![0.0f32; kr * p];
-            let t1 = med(&mut || {
-                matmul(
-                    &mut c,
-                    MatRef::new(&w, m, kr).t(),
-                    MatRef::new(&g, m, p),
-                    false,
-                    Parallelism::None,
-                )
-            });
-            let t2 = med(&mut || {
-                matmul_strided(
-                    &mut c,
-                    1,
-                    p,
-                    MatRef::new(&g, m, p).t(),
-                    MatRef::new(&w, m, kr),
-                    false,
-                    Parallelism::None,
-                )
-            });
-            let t3 = med(&mut || {
-                matmul(
-                    &mut c,
-                    MatRef::new(&wt, kr, m),
-                    MatRef::new(&g, m, p),
-                    false,
-                    Parallelism::None,
-                )
-            });
-            // weight grad: acc (m x kr) += g (m x p) . cols^T (p x kr)
-            let cols: Vec<f32> = (0..kr * p).map(|i| (i % 3) as f32).collect();
-            let mut acc = vec![0.0f32; m * kr];
-            let t4 = med(&mut || {
-                matmul(
-                    &mut acc,
-                    MatRef::new(&g, m, p),
-                    MatRef::new(&cols, kr, p).t(),
-                    true,
-                    Parallelism::None,
-                )
-            });
-            let t5 = med(&mut || {
-                matmul_strided(
-                    &mut acc,
-                    1,
-                    kr,
-                    MatRef::new(&cols, kr, p),
-                    MatRef::new(&g, m, p).t(),
-                    true,
-                    Parallelism::None,
-                )
-            });
-            let gf = 2.0 * (kr * m * p) as f64 / 1e6;
-            println!("TMP k{kr} m{m} p{p}: sink cur {:.0} tr {:.0} wt {:.0} | wgrad cur {:.0} tr {:.0} GFLOP/s", gf / t1, gf / t2, gf / t3, gf / t4, gf / t5);
-        }
     }
 }
