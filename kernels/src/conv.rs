@@ -77,6 +77,12 @@ thread_local! {
 struct Pooled(Option<Scratch>);
 
 impl Pooled {
+    /// Buffers for groups of `gs` images of `p` positions, `k` rows and `m` channels:
+    /// the column matrix, and (when images are grouped) the gathered `m × gs·p` one.
+    fn for_groups(k: usize, m: usize, p: usize, gs: usize) -> Pooled {
+        Pooled::take(k * gs * p, if gs > 1 { m * gs * p } else { 0 })
+    }
+
     fn take(cols: usize, tmp: usize) -> Pooled {
         let mut s = POOL.with(|p| p.borrow_mut().pop()).unwrap_or_default();
         if s.cols.len() < cols {
@@ -161,7 +167,7 @@ fn lift(g: &Geom, m: usize, img: &[f32], w: &[f32], bias: Option<&[f32]>, b: usi
         return out;
     }
     let gs = group(p, b, threads());
-    let scratch = || Pooled::take(k * gs * p, if gs > 1 { m * gs * p } else { 0 });
+    let scratch = || Pooled::for_groups(k, m, p, gs);
     each_group(&mut out, m * p, gs, scratch, |s, n0, o, par| {
         let gn = o.len() / (m * p);
         let ld = gn * p;
@@ -206,7 +212,7 @@ fn sink(g: &Geom, m: usize, gin: &[f32], w: &[f32], bias: Option<&[f32]>, b: usi
         return out;
     }
     let gs = group(p, b, threads());
-    let scratch = || Pooled::take(k * gs * p, if gs > 1 { m * gs * p } else { 0 });
+    let scratch = || Pooled::for_groups(k, m, p, gs);
     each_group(&mut out, im, gs, scratch, |s, n0, o, par| {
         let gn = o.len() / im;
         let ld = gn * p;
@@ -237,7 +243,7 @@ fn weight_grad(g: &Geom, m: usize, img: &[f32], gin: &[f32], b: usize) -> Vec<f3
     let gs = group(p, b, t);
     let range = |n0: usize, n1: usize, par| {
         let mut acc = vec![0.0f32; m * k];
-        let mut scratch = Pooled::take(k * gs * p, if gs > 1 { m * gs * p } else { 0 });
+        let mut scratch = Pooled::for_groups(k, m, p, gs);
         let Scratch { cols, tmp } = &mut *scratch;
         for first in (n0..n1).step_by(gs) {
             let gn = gs.min(n1 - first);
@@ -487,10 +493,10 @@ fn add_bias(y: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
 }
 
 /// The bias as a contiguous `(c,)` tensor; a constant zero one (no gradient) when absent.
-fn bias_or_zeros(bias: Option<&Tensor>, c: usize, x: &Tensor) -> Result<Tensor> {
+pub(crate) fn bias_or_zeros(bias: Option<&Tensor>, c: usize, x: &Tensor) -> Result<Tensor> {
     match bias {
         Some(b) if b.dims() == [c] => b.contiguous(),
-        Some(b) => candle_core::bail!("bias of shape {:?} for {c} output channels", b.dims()),
+        Some(b) => candle_core::bail!("bias of shape {:?} for {c} outputs", b.dims()),
         None => Tensor::zeros(c, x.dtype(), x.device()),
     }
 }

@@ -4,10 +4,11 @@
 //! `gemm` with a transposed right-hand side and gemm's own thread split; at the DQN's
 //! `36 × 3136 · 3136 × 512` that runs at a third of what the same GEMM reaches with each
 //! thread owning a band of output features (W's rows, contiguous) and no thread split
-//! inside gemm. Every product here is split that way: the forward and the input
-//! gradient over output columns, the weight gradient over its rows.
+//! inside gemm. Every product here is split into one band per thread: over rows of the
+//! result where they are contiguous (the forward from 8 rows up, as `yᵀ`, and the weight
+//! gradient), over its columns otherwise (the forward below 8 rows, the input gradient).
 
-use crate::conv::contiguous;
+use crate::conv::{bias_or_zeros, contiguous};
 use crate::mat::{matmul, MatRef};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Module, Result, Shape, Tensor};
 use gemm::Parallelism;
@@ -54,17 +55,30 @@ fn by_columns<'a>(
     }
 }
 
+/// `dst (m × n, row-major)` from `k`-long products in bands of rows, one per thread:
+/// `band(r0, rows)` fills `rows`, the rows `r0..` of `dst`.
+fn by_rows(
+    dst: &mut [f32],
+    (m, k, n): (usize, usize, usize),
+    band: impl Fn(usize, &mut [f32]) + Sync,
+) {
+    let t = parts(m * k * n, m);
+    let rows = m.div_ceil(t).max(1);
+    dst.par_chunks_mut(rows * n.max(1))
+        .enumerate()
+        .for_each(|(i, out)| band(i * rows, out));
+}
+
 /// `y (b × out) = x (b × in) · Wᵀ [+ bias]`, W `out × in`.
 ///
-/// Computed as `yᵀ = W · xᵀ` with `xᵀ` copied contiguous (it is small): W is then the
-/// row-major left-hand side gemm packs fast, whereas as the transposed right-hand side of
-/// `x · Wᵀ` its packing costs as much as the product. Each thread takes a band of W's
-/// rows (output features) and writes its columns of y.
-/// Below 8 rows (the planner's batch 1) `x · Wᵀ` in bands of output columns is faster: the
+/// From 8 rows up it is computed as `yᵀ = W · xᵀ` with `xᵀ` copied contiguous (it is
+/// small): W is then the row-major left-hand side gemm packs fast, whereas as the
+/// transposed right-hand side of `x · Wᵀ` its packing costs as much as the product. Below
+/// 8 rows (the planner's batch 1) `x · Wᵀ` in bands of output columns is faster: the
 /// product is a matrix-vector one, bound by reading W either way.
 fn forward(x: &[f32], w: &[f32], bias: &[f32], (b, i, o): (usize, usize, usize)) -> Vec<f32> {
+    let mut y = vec![0.0f32; b * o];
     if b < 8 {
-        let mut y = vec![0.0f32; b * o];
         // Columns j0..j1 of Wᵀ are rows j0..j1 of W, read transposed.
         by_columns(&mut y, MatRef::new(x, b, i), (b, i, o), |j0, j1| {
             MatRef::new(&w[j0 * i..j1 * i], j1 - j0, i).t()
@@ -83,24 +97,15 @@ fn forward(x: &[f32], w: &[f32], bias: &[f32], (b, i, o): (usize, usize, usize))
         }
     }
     let xt = MatRef::new(&xt, i, b);
-    let t = parts(b * i * o, o);
-    let bands: Vec<(usize, Vec<f32>)> = (0..t)
-        .into_par_iter()
-        .map(|p| {
-            let (j0, j1) = (p * o / t, (p + 1) * o / t);
-            let mut yt = vec![0.0f32; (j1 - j0) * b];
-            let wb = MatRef::new(&w[j0 * i..j1 * i], j1 - j0, i);
-            matmul(&mut yt, wb, xt, false, Parallelism::None);
-            (j0, yt)
-        })
-        .collect();
-    let mut y = vec![0.0f32; b * o];
-    for (j0, yt) in bands {
-        for (dj, col) in yt.chunks(b.max(1)).enumerate() {
-            let (j, c) = (j0 + dj, bias[j0 + dj]);
-            for (n, &v) in col.iter().enumerate() {
-                y[n * o + j] = v + c;
-            }
+    let mut yt = vec![0.0f32; o * b];
+    by_rows(&mut yt, (o, i, b), |j0, out| {
+        let r = out.len() / b;
+        let wb = MatRef::new(&w[j0 * i..(j0 + r) * i], r, i);
+        matmul(out, wb, xt, false, Parallelism::None);
+    });
+    for (j, (col, &c)) in yt.chunks(b).zip(bias).enumerate() {
+        for (n, &v) in col.iter().enumerate() {
+            y[n * o + j] = v + c;
         }
     }
     y
@@ -118,18 +123,13 @@ fn input_grad(g: &[f32], w: &[f32], (b, i, o): (usize, usize, usize)) -> Vec<f32
 /// `dW (out × in) = gᵀ (out × b) · x (b × in)`, split over W's rows.
 fn weight_grad(g: &[f32], x: &[f32], (b, i, o): (usize, usize, usize)) -> Vec<f32> {
     let mut dw = vec![0.0f32; o * i];
-    let t = parts(b * i * o, o);
-    let rows = o.div_ceil(t).max(1);
     let xm = MatRef::new(x, b, i);
-    dw.par_chunks_mut(rows * i.max(1))
-        .enumerate()
-        .for_each(|(n, out)| {
-            let r0 = n * rows;
-            let r = out.len() / i.max(1);
-            // Rows r0.. of gᵀ: element (row, n) is g[n · out + r0 + row].
-            let band = MatRef::strided(&g[r0..], r, b, 1, o);
-            matmul(out, band, xm, false, Parallelism::None);
-        });
+    by_rows(&mut dw, (o, b, i), |r0, out| {
+        let r = out.len() / i.max(1);
+        // Rows r0.. of gᵀ: element (row, n) is g[n · out + r0 + row].
+        let band = MatRef::strided(&g[r0..], r, b, 1, o);
+        matmul(out, band, xm, false, Parallelism::None);
+    });
     dw
 }
 
@@ -237,11 +237,7 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     if i != i_w {
         candle_core::bail!("linear: input has {i} features, the weight expects {i_w}");
     }
-    let bias = match bias {
-        Some(v) if v.dims() == [o] => v.contiguous()?,
-        Some(v) => candle_core::bail!("linear: bias of shape {:?} for {o} outputs", v.dims()),
-        None => Tensor::zeros(o, x.dtype(), x.device())?,
-    };
+    let bias = bias_or_zeros(bias, o, x)?;
     x.contiguous()?
         .apply_op3(&w.contiguous()?, &bias, LinearOp { b, i, o })
 }
