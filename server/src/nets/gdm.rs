@@ -28,18 +28,13 @@ pub struct GdmConfig {
     pub residual: bool,
     /// The residual's range: next = clamp(last + delta_scale · tanh output). 2 reaches
     /// every pixel value from every other; 1 (the first models) cannot erase a bright
-    /// object from a dark background in one step.
-    #[serde(default = "one")]
+    /// object from a dark background in one step. (Runs store this in their
+    /// [`crate::learn::Config`], which supplies the old value for old runs.)
     pub delta_scale: f32,
     /// Standard deviation the noise plane is scaled to. At 1 (the first models) the noise
     /// drowns one- and two-pixel objects (Pong's ball) in the first layer and the net
     /// learns nothing about them.
-    #[serde(default = "one")]
     pub noise_std: f32,
-}
-
-fn one() -> f32 {
-    1.0
 }
 
 fn groups(channels: usize) -> usize {
@@ -141,11 +136,7 @@ impl Gdm {
     /// `frames (B, F, 84, 84)` in [-1, 1], `onehot (B, A)`, `noise (B, 1, 84, 84)` →
     /// next frame `(B, 1, 84, 84)` in [-1, 1].
     pub fn forward(&self, frames: &Tensor, onehot: &Tensor, noise: &Tensor) -> Result<Tensor> {
-        let noise = if self.cfg.noise_std == 1.0 {
-            noise.clone()
-        } else {
-            (noise * self.cfg.noise_std as f64)?
-        };
+        let noise = (noise * self.cfg.noise_std as f64)?;
         let mut x = Tensor::cat(&[frames, &noise], 1)?;
         let mut skips = Vec::with_capacity(6);
         for d in &self.down {
