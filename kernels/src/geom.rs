@@ -5,6 +5,26 @@
 //! "Image" is always the large side: the input of a conv2d, the output of a
 //! conv_transpose2d. "Positions" are the small side's `oh × ow` grid.
 
+thread_local! {
+    /// [`Geom::im2col_at`]'s phase buffer, kept between calls.
+    static PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// One image row into its `S` phases of `len` (`out`: `S × len`, pre-zeroed past each
+/// phase's end): a transpose of `len × S` blocks, which a constant `S` lets the compiler
+/// turn into shuffles.
+fn split_row<const S: usize>(row: &[f32], out: &mut [f32], len: usize) {
+    let full = row.len() / S;
+    for (j, ch) in row.chunks_exact(S).enumerate() {
+        for r in 0..S {
+            out[r * len + j] = ch[r];
+        }
+    }
+    for (r, &v) in row[full * S..].iter().enumerate() {
+        out[r * len + full] = v;
+    }
+}
+
 /// One image of `c × h × w` seen through a `kh × kw` window with stride and zero padding,
 /// giving `oh × ow` window positions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -66,34 +86,69 @@ impl Geom {
     /// [`Geom::im2col`] into columns `off..off + positions` of a wider row-major matrix
     /// with rows of `ld` elements (several images side by side, one GEMM for all).
     pub fn im2col_at(&self, img: &[f32], cols: &mut [f32], ld: usize, off: usize) {
-        let (s, p) = (self.stride, self.positions());
+        debug_assert!(off + self.positions() <= ld);
+        PHASES.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            let ph = self.phases(img, &mut buf);
+            self.im2col_rows(ph, 0, self.oh, cols, ld, off);
+        });
+    }
+
+    /// `img` with each row split into its `stride` phases (elements `r, r + s, r + 2s, …`,
+    /// each phase `w.div_ceil(s)` long, zero-padded), so that every tap of a strided conv
+    /// is a contiguous copy instead of a strided gather: written into `buf`, or at
+    /// stride 1 the image itself.
+    pub fn phases<'a>(&self, img: &'a [f32], buf: &'a mut Vec<f32>) -> &'a [f32] {
         debug_assert_eq!(img.len(), self.image());
-        debug_assert!(off + p <= ld && cols.len() >= (self.rows() - 1) * ld + off + p);
-        let len = self.w.div_ceil(s);
+        let (s, w) = (self.stride, self.w);
+        if s == 1 || w == 0 {
+            return img;
+        }
+        let len = w.div_ceil(s);
+        buf.clear();
+        buf.resize(self.c * self.h * s * len, 0.0);
         // phased[((c · h + iy) · s + r) · len + j] = img[c, iy, j · s + r]
-        let phased: std::borrow::Cow<[f32]> = if s == 1 {
-            std::borrow::Cow::Borrowed(img)
-        } else {
-            let mut phased = vec![0.0f32; self.c * self.h * s * len];
-            for (row, out) in img.chunks(self.w).zip(phased.chunks_mut(s * len)) {
-                for (r, phase) in out.chunks_mut(len).enumerate() {
-                    for (o, &v) in phase.iter_mut().zip(row.iter().skip(r).step_by(s)) {
-                        *o = v;
+        for (row, out) in img.chunks_exact(w).zip(buf.chunks_exact_mut(s * len)) {
+            match s {
+                2 => split_row::<2>(row, out, len),
+                4 => split_row::<4>(row, out, len),
+                _ => {
+                    for (x, &v) in row.iter().enumerate() {
+                        out[(x % s) * len + x / s] = v;
                     }
                 }
             }
-            std::borrow::Cow::Owned(phased)
-        };
+        }
+        buf
+    }
+
+    /// The column matrix's columns for output rows `oy0..oy1` only, from the image's
+    /// [`Geom::phases`]: row `(c, ky, kx)` at `cols[row · ld + off ..]`, `(oy1 − oy0) · ow`
+    /// columns (output row `oy` starting at column `(oy − oy0) · ow`).
+    pub fn im2col_rows(
+        &self,
+        phased: &[f32],
+        oy0: usize,
+        oy1: usize,
+        cols: &mut [f32],
+        ld: usize,
+        off: usize,
+    ) {
+        let s = self.stride;
+        let width = (oy1 - oy0) * self.ow;
+        let len = self.w.div_ceil(s);
+        debug_assert!(oy0 <= oy1 && oy1 <= self.oh && off + width <= ld);
+        debug_assert!(self.rows() == 0 || cols.len() >= (self.rows() - 1) * ld + off + width);
         for c in 0..self.c {
             for ky in 0..self.kh {
-                let (oy0, oy1) = self.span(ky, self.oh, self.h);
+                let (vy0, vy1) = self.span(ky, self.oh, self.h);
                 for kx in 0..self.kw {
                     let (ox0, ox1) = self.span(kx, self.ow, self.w);
                     let row = ((c * self.kh + ky) * self.kw + kx) * ld + off;
-                    let dst = &mut cols[row..row + p];
-                    for oy in 0..self.oh {
-                        let d = &mut dst[oy * self.ow..(oy + 1) * self.ow];
-                        if oy < oy0 || oy >= oy1 || ox0 >= ox1 {
+                    let dst = &mut cols[row..row + width];
+                    for oy in oy0..oy1 {
+                        let d = &mut dst[(oy - oy0) * self.ow..(oy - oy0 + 1) * self.ow];
+                        if oy < vy0 || oy >= vy1 || ox0 >= ox1 {
                             d.fill(0.0);
                             continue;
                         }
