@@ -27,6 +27,10 @@ fn one() -> f32 {
     1.0
 }
 
+fn one_update() -> usize {
+    1
+}
+
 fn dqn_adam_eps() -> f64 {
     1.5e-4
 }
@@ -148,6 +152,12 @@ pub struct Config {
     /// Share of RP minibatches drawn among nonzero-reward transitions.
     #[arg(long, default_value_t = 0.5)]
     pub rp_nonzero_fraction: f64,
+    /// RP updates per model update. The RP is a small classifier (a tenth of a GDM
+    /// update's time) with few nonzero rewards to learn from; more updates per model update
+    /// cost little. Runs saved before this flag used 1.
+    #[arg(long, default_value_t = 1)]
+    #[serde(default = "one_update")]
+    pub rp_updates: usize,
 
     // Bookkeeping.
     /// Agent steps between metric rows.
@@ -184,8 +194,15 @@ impl Config {
         if !(0.0..=1.0).contains(&self.gamma) {
             return Err("--gamma must be in [0, 1]".into());
         }
-        if self.batch_size == 0 || self.gan_batch == 0 || self.ngf == 0 || self.rollout_len == 0 {
-            return Err("batch sizes, --ngf and --rollout-len must be positive".into());
+        if self.batch_size == 0
+            || self.gan_batch == 0
+            || self.ngf == 0
+            || self.rollout_len == 0
+            || self.rp_updates == 0
+        {
+            return Err(
+                "batch sizes, --ngf, --rollout-len and --rp-updates must be positive".into(),
+            );
         }
         if self.replay_capacity < 1000 {
             return Err("--replay-capacity must be at least 1000 frames".into());

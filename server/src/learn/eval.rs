@@ -27,6 +27,9 @@ pub struct Fidelity {
     pub rp_mistakes_per_episode: f64,
     /// RP mistakes per episode on generated next frames (what the planner sees).
     pub rp_mistakes_per_episode_generated: f64,
+    /// RP confusion on real next frames: `[true class][predicted class]`, classes in
+    /// `REWARD_CLASSES` order (−1, 0, +1), counts over all transitions.
+    pub rp_confusion: [[u64; 3]; 3],
     /// Mean |Q(ŝ′) − Q(s′)| / mean |Q(s′)| over actions, ŝ′ with a generated last frame.
     pub q_gap: f64,
     /// Held-out episodes and transitions used.
@@ -191,7 +194,9 @@ pub fn fidelity(
     let all: Vec<u64> = (0..replay.len() as u64)
         .filter(|&t| replay.valid_sequence(t, 1))
         .collect();
-    let (mut mistakes, mut mistakes_gen, mut gap, mut scale) = (0usize, 0usize, 0.0, 0.0);
+    // Mistakes on real and on generated next frames.
+    let (mut mistakes, mut gap, mut scale) = ([0usize; 2], 0.0, 0.0);
+    let mut confusion = [[0u64; 3]; 3];
     for chunk in all.chunks(32) {
         let mut s = Vec::new();
         let mut s_next = Vec::new();
@@ -217,16 +222,20 @@ pub fn fidelity(
             .chunks(FRAMES * PIX)
             .flat_map(|c| c[(FRAMES - 1) * PIX..].iter().copied())
             .collect();
-        for (next, count) in [(&real_next, &mut mistakes), (&gen_next, &mut mistakes_gen)] {
+        for (i, next) in [&real_next, &gen_next].into_iter().enumerate() {
             let (logits, _) = agent
                 .rp
                 .forward(&x, &signed_frames(next, m, 1, SIDE, dev)?, &a)?;
             let pred: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
-            *count += pred
-                .iter()
-                .zip(&taken)
-                .filter(|(p, t)| **p as usize != reward_class(t.reward))
-                .count();
+            for (&p, t) in pred.iter().zip(&taken) {
+                let truth = reward_class(t.reward);
+                if i == 0 {
+                    confusion[truth][p as usize] += 1;
+                }
+                if p as usize != truth {
+                    mistakes[i] += 1;
+                }
+            }
         }
         let q_real = agent.q_values(&agent.q, &s_next)?;
         let q_gen = agent.q_values(&agent.q, &gen)?;
@@ -241,8 +250,9 @@ pub fn fidelity(
         psnr: psnr_k,
         l1: l1_k,
         copy_psnr: copy_k,
-        rp_mistakes_per_episode: mistakes as f64 / episodes as f64,
-        rp_mistakes_per_episode_generated: mistakes_gen as f64 / episodes as f64,
+        rp_mistakes_per_episode: mistakes[0] as f64 / episodes as f64,
+        rp_mistakes_per_episode_generated: mistakes[1] as f64 / episodes as f64,
+        rp_confusion: confusion,
         q_gap: if scale > 0.0 { gap / scale } else { f64::NAN },
         episodes,
         transitions: all.len(),

@@ -351,7 +351,10 @@ impl Agent {
             + (&l2 * cfg.lambda_l2 as f64)?)?;
         opts[2].backward_step(&g_loss)?;
 
-        let rp_acc = self.rp_update(&mut opts[4], replay, cfg, rng)?;
+        let mut rp_acc = None;
+        for _ in 0..cfg.rp_updates {
+            rp_acc = self.rp_update(&mut opts[4], replay, cfg, rng)?;
+        }
         let qp_loss = self.q_prime_update(&mut opts[1], replay, cfg, rng)?;
         Ok(Some(ModelStats {
             l1: l1.to_scalar()?,
