@@ -226,8 +226,10 @@ pub fn load_into(
                 ),
             ));
         }
+        // Exports store f16: widened (or narrowed) to the net's own dtype.
         var.set(
-            &t.to_device(var.device())
+            &t.to_dtype(var.dtype())
+                .and_then(|t| t.to_device(var.device()))
                 .map_err(|e| invalid(&path, e.to_string()))?,
         )
         .map_err(|e| invalid(&path, e.to_string()))?;

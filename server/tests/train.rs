@@ -176,3 +176,55 @@ fn checkpoint_loads_back_to_identical_outputs() {
     assert!(err.to_string().contains("q.safetensors"), "{err}");
     let _ = std::fs::remove_dir_all(dir);
 }
+
+/// `gats-train export` then `gats-train eval` on the export (f16 weights, no target net or
+/// critic): the figures land in the export's own meta.json and eval.csv, with the RP's
+/// confusion matrix counting every held-out transition.
+#[test]
+fn eval_runs_on_an_exported_model() {
+    let rom = rom();
+    let run = tmp("export-run");
+    Trainer::new(tiny(60), &rom, &run)
+        .unwrap()
+        .run(true)
+        .unwrap();
+    let out = tmp("export-out");
+    let bin = env!("CARGO_BIN_EXE_gats-train");
+    let rom_path = rom.path().to_str().unwrap();
+    let ok = |args: &[&str]| {
+        let o = std::process::Command::new(bin)
+            .args(["--rom", rom_path])
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "gats-train {args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    let (run_s, out_s) = (run.to_str().unwrap(), out.to_str().unwrap());
+    ok(&["export", "--model", run_s, "--out", out_s]);
+    ok(&[
+        "eval",
+        "--model",
+        out_s,
+        "--episodes",
+        "1",
+        "--max-steps",
+        "120",
+        "--horizon",
+        "2",
+        "--samples",
+        "4",
+    ]);
+    let csv = std::fs::read_to_string(out.join("eval.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "header + 2 steps: {csv}");
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("meta.json")).unwrap()).unwrap();
+    let f = &meta["fidelity"];
+    let confusion: Vec<Vec<u64>> = serde_json::from_value(f["rp_confusion"].clone()).unwrap();
+    let counted: u64 = confusion.iter().flatten().sum();
+    assert_eq!(counted, f["transitions"].as_u64().unwrap());
+    assert!(counted > 100, "{counted} held-out transitions");
+}

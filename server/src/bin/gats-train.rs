@@ -49,7 +49,7 @@ enum Cmd {
     /// Fidelity of a trained model on held-out real episodes; writes eval.csv, eval.png
     /// and the figures into the checkpoint's metadata.
     Eval {
-        /// A run or checkpoint directory.
+        /// A run, checkpoint or export directory.
         #[arg(long)]
         model: PathBuf,
         /// Held-out episodes to play.
@@ -138,13 +138,18 @@ fn main() -> anyhow::Result<()> {
             samples,
             seed,
         } => {
-            let ck = Checkpoint::load(&model, &NET_NAMES, &[])?;
+            // Only the nets eval uses, so an export directory (no target net, no critic)
+            // evaluates as well as a run.
+            use gats_server::serve::model::SERVED_NETS;
+            let ck = Checkpoint::load(&model, &SERVED_NETS, &[])?;
             let cfg = ck.meta.config.clone();
             let dev = device(cfg.device)?;
             let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
             let agent = Agent::new(&cfg, ck.meta.num_actions, &dev, &mut rng)?;
             for (i, name) in NET_NAMES.iter().enumerate() {
-                gats_server::ckpt::load_into(&agent.vars[i], &ck.tensors[*name], name)?;
+                if let Some(t) = ck.tensors.get(*name) {
+                    gats_server::ckpt::load_into(&agent.vars[i], t, name)?;
+                }
             }
             let (held_out, eps) =
                 eval::collect(&agent, &rom, env_options(&cfg), episodes, max_steps, seed)?;
@@ -154,10 +159,15 @@ fn main() -> anyhow::Result<()> {
             } else {
                 gats_server::ckpt::dir_of(&model)
             };
-            let run = dir
-                .parent()
-                .map(PathBuf::from)
-                .unwrap_or_else(|| dir.clone());
+            // Outputs beside the run's other files: a checkpoint's run directory, or the
+            // export directory itself.
+            let is_ckpt = dir
+                .file_name()
+                .is_some_and(|n| n == "ckpt" || n == "ckpt.old");
+            let run = match dir.parent() {
+                Some(parent) if is_ckpt => parent.to_path_buf(),
+                _ => dir.clone(),
+            };
             let mut csv = String::from("k,psnr_db,l1,copy_last_psnr_db\n");
             for k in 0..horizon {
                 csv.push_str(&format!(
@@ -205,10 +215,15 @@ fn main() -> anyhow::Result<()> {
                 gats_server::ckpt::dir_of(&model)
             };
             std::fs::copy(dir.join("meta.json"), out.join("meta.json"))?;
-            let run = dir
-                .parent()
-                .map(PathBuf::from)
-                .unwrap_or_else(|| dir.clone());
+            // Outputs beside the run's other files: a checkpoint's run directory, or the
+            // export directory itself.
+            let is_ckpt = dir
+                .file_name()
+                .is_some_and(|n| n == "ckpt" || n == "ckpt.old");
+            let run = match dir.parent() {
+                Some(parent) if is_ckpt => parent.to_path_buf(),
+                _ => dir.clone(),
+            };
             for f in [
                 "curves.png",
                 "frames.png",

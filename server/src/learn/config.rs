@@ -152,6 +152,13 @@ pub struct Config {
     /// Share of RP minibatches drawn among nonzero-reward transitions.
     #[arg(long, default_value_t = 0.5)]
     pub rp_nonzero_fraction: f64,
+    /// Train the RP with the oversampling's prior shift added to its logits (logit
+    /// adjustment), so that its outputs are the buffer's reward probabilities rather than
+    /// the oversampled batches' (without it an RP trained at --rp-nonzero-fraction 0.5
+    /// predicts a reward ~20× too often). Runs saved before this flag trained without.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    #[serde(default)]
+    pub rp_prior_correction: bool,
     /// RP updates per model update. The RP is a small classifier (a tenth of a GDM
     /// update's time) with few nonzero rewards to learn from; more updates per model update
     /// cost little. Runs saved before this flag used 1.

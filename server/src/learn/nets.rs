@@ -390,12 +390,18 @@ impl Agent {
             dev,
         )?;
         let (logits, done) = self.rp.forward(&s, &next, &a)?;
+        let trained = if cfg.rp_prior_correction {
+            let shift = replay.sampling_log_ratio(cfg.rp_nonzero_fraction);
+            logits.broadcast_add(&Tensor::from_slice(&shift, (1, 3), dev)?)?
+        } else {
+            logits.clone()
+        };
         let classes: Vec<u32> = taken
             .iter()
             .map(|t| reward_class(t.reward) as u32)
             .collect();
         let target = Tensor::from_vec(classes.clone(), n, dev)?;
-        let ce = candle_nn::loss::cross_entropy(&logits, &target)?;
+        let ce = candle_nn::loss::cross_entropy(&trained, &target)?;
         let dt = Tensor::from_vec(
             taken
                 .iter()

@@ -225,6 +225,30 @@ impl Replay {
         Some(out)
     }
 
+    /// `log(π_sample(c) / π_buffer(c))` for the reward classes c = (−1, 0, +1), with
+    /// `π_sample` the class frequencies of [`Replay::sample`] at `nonzero_fraction` and
+    /// `π_buffer` those of the stored transitions (0 for a class never seen). Added to a
+    /// classifier's logits in its training loss, it makes the logits estimate the buffer's
+    /// posterior instead of the oversampled one (logit adjustment, Menon et al. 2021).
+    pub fn sampling_log_ratio(&self, nonzero_fraction: f64) -> [f32; 3] {
+        let (lo, hi) = (self.oldest(), self.next);
+        let n = hi.saturating_sub(lo) as f64;
+        let nz = self.nonzero.len() as f64;
+        if !(n > 0.0 && nz > 0.0) {
+            return [0.0; 3];
+        }
+        let f = nonzero_fraction.clamp(0.0, 1.0);
+        // A nonzero class c with count n_c: π_buffer = n_c / n, π_sample = f·n_c/nz +
+        // (1 − f)·n_c/n, so the ratio is f·n/nz + 1 − f whatever n_c; class 0: 1 − f.
+        let nonzero = ((f * n / nz + 1.0 - f) as f32).ln();
+        let zero = if f < 1.0 {
+            ((1.0 - f) as f32).ln()
+        } else {
+            0.0
+        };
+        [nonzero, zero, nonzero]
+    }
+
     /// A compact form for checkpoints: metadata + lz4-compressed frames (Atari frames
     /// compress 20–50×).
     pub fn to_bytes(&self) -> Vec<u8> {
@@ -381,6 +405,37 @@ mod tests {
             (0.4..0.6).contains(&share),
             "nonzero share {share}, natural rate 1%"
         );
+    }
+
+    /// The shift turns the oversampled class frequencies back into the buffer's: a
+    /// minibatch's empirical class shares times exp(−shift), renormalised, are the buffer's.
+    #[test]
+    fn sampling_log_ratio_undoes_the_oversampling() {
+        let mut r = Replay::new(1000, 2, 4);
+        r.push_start(&frame(0));
+        for v in 1..=900u32 {
+            let reward = if v % 100 == 0 { -1.0 } else { 0.0 };
+            step(&mut r, (v % 250) as u8, reward, false);
+        }
+        let shift = r.sampling_log_ratio(0.5);
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        let ts = r.sample(&mut rng, 20_000, 1, 0.5).unwrap();
+        let neg = ts
+            .iter()
+            .filter(|&&t| r.taken(t).unwrap().reward < 0.0)
+            .count() as f64;
+        let (p_neg, p_zero) = (neg / 20_000.0, 1.0 - neg / 20_000.0);
+        let (a, b) = (
+            p_neg * (-shift[0] as f64).exp(),
+            p_zero * (-shift[1] as f64).exp(),
+        );
+        let corrected = a / (a + b);
+        assert!(
+            (corrected - 9.0 / 900.0).abs() < 0.003,
+            "corrected nonzero share {corrected}, buffer 1%, sampled {p_neg}"
+        );
+        assert_eq!(shift[0], shift[2]);
+        assert_eq!(Replay::new(1000, 2, 4).sampling_log_ratio(0.5), [0.0; 3]);
     }
 
     #[test]
