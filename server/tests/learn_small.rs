@@ -1,5 +1,6 @@
 //! The learning blocks on small real data: the GDM learns the motion of a short Pong
-//! trajectory, the RP learns its rewards, and DQN solves a tiny deterministic corridor.
+//! trajectory (one step, and eight steps of its own rollouts), the RP learns its rewards,
+//! and DQN solves a tiny deterministic corridor.
 
 use clap::Parser;
 use gats_schemas::EnvOptions;
@@ -271,4 +272,102 @@ fn dqn_solves_a_tiny_deterministic_corridor() {
         "Q(next to goal, right) = {} should be near 1",
         v[3]
     );
+}
+
+/// Errors of the `h`-step self-fed rollout (the real actions) from every 5th start before
+/// `end`: mean |error| on the pixels where frame t+h differs from frame t, the same for
+/// copying frame t, and PSNR (dB) over all pixels of the rollout and of the copy.
+struct Rollout {
+    changed: f64,
+    copy_changed: f64,
+    psnr: f64,
+    copy_psnr: f64,
+}
+
+fn h_step_errors(agent: &Agent, replay: &Replay, h: usize, end: u64, rng: &mut Pcg64) -> Rollout {
+    let (mut m, mut c, mut n) = (0.0, 0.0, 0.0);
+    let (mut se, mut sc, mut na) = (0.0, 0.0, 0.0);
+    for t in (3..end - h as u64).step_by(5) {
+        if !replay.valid_sequence(t, h) {
+            continue;
+        }
+        let mut s = Vec::new();
+        replay.write_stack(t, &mut s);
+        for k in 0..h {
+            let a = replay.taken(t + k as u64).unwrap().action as usize;
+            s = agent.generate(&s, &[a], rng).unwrap();
+        }
+        let gen = &s[(FRAMES - 1) * SIDE * SIDE..];
+        let (real, first) = (replay.frame(t + h as u64), replay.frame(t));
+        for i in 0..SIDE * SIDE {
+            let em = (gen[i] as f64 - real[i] as f64).abs();
+            let ec = (first[i] as f64 - real[i] as f64).abs();
+            (se, sc, na) = (se + em * em, sc + ec * ec, na + 1.0);
+            if real[i] != first[i] {
+                (m, c, n) = (m + em, c + ec, n + 1.0);
+            }
+        }
+    }
+    let psnr = |se: f64| 10.0 * (255.0f64 * 255.0 / (se / na)).log10();
+    Rollout {
+        changed: m / n,
+        copy_changed: c / n,
+        psnr: psnr(se),
+        copy_psnr: psnr(sc),
+    }
+}
+
+/// The issue's "GDM overfits a short real trajectory to a low 8-step error": trained with
+/// 4-step self-fed rollouts on 160 real steps, the GDM's own 8-step rollouts predict the
+/// motion (the error on the pixels that change over those 8 steps well below copying the
+/// first frame) at the fidelity goal's 30 dB over all pixels. Measured: changed-pixel error
+/// 23.4 vs 39.6 for the copy, PSNR 31.4 dB after 200 updates (the copy: 34.0 dB; a Pong
+/// frame is mostly static background, which the model still blurs a little).
+#[test]
+fn gdm_overfits_a_short_trajectory_to_a_low_8_step_error() {
+    let replay = pong_replay(160, 1);
+    let cfg = config(&[
+        "--ngf",
+        "8",
+        "--gan-batch",
+        "8",
+        "--rollout-len",
+        "4",
+        "--self-feed-ramp",
+        "100",
+        "--gdm-residual",
+        "true",
+        "--motion-weight",
+        "50",
+        "--model-lr",
+        "1e-3",
+    ]);
+    let mut rng = Pcg64::seed_from_u64(2);
+    let agent = Agent::new(&cfg, 6, &candle_core::Device::Cpu, &mut rng).unwrap();
+    let mut opts = agent.optimisers(&cfg).unwrap();
+    let before = h_step_errors(&agent, &replay, 8, 160, &mut rng);
+    let t0 = std::time::Instant::now();
+    for u in 0..200 {
+        agent
+            .model_update(&mut opts, &replay, &cfg, u, &mut rng)
+            .unwrap();
+    }
+    let r = h_step_errors(&agent, &replay, 8, 160, &mut rng);
+    eprintln!(
+        "{:.1} s for 200 updates; 8-step error on changed pixels {:.1} (copy {:.1}, before \
+         training {:.1}), PSNR {:.2} dB (copy {:.2})",
+        t0.elapsed().as_secs_f64(),
+        r.changed,
+        r.copy_changed,
+        before.changed,
+        r.psnr,
+        r.copy_psnr
+    );
+    assert!(
+        r.changed < 0.7 * r.copy_changed,
+        "8-step error on changed pixels {:.1} vs copy {:.1}",
+        r.changed,
+        r.copy_changed
+    );
+    assert!(r.psnr >= 30.0, "8-step PSNR {:.2} dB", r.psnr);
 }
