@@ -159,6 +159,13 @@ pub struct Config {
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     #[serde(default)]
     pub rp_prior_correction: bool,
+    /// Split the RP's oversampled share evenly between the rewarding transitions and the
+    /// ones right after them (hard negatives: the score has just changed inside their
+    /// frame stack, and without them the RP calls a point twice). Runs saved before this
+    /// flag sampled rewards only.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    #[serde(default)]
+    pub rp_hard_negatives: bool,
     /// RP updates per model update. The RP is a small classifier (a tenth of a GDM
     /// update's time) with few nonzero rewards to learn from; more updates per model update
     /// cost little. Runs saved before this flag used 1.

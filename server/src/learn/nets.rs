@@ -373,7 +373,8 @@ impl Agent {
         cfg: &Config,
         rng: &mut Pcg64,
     ) -> Result<Option<f32>> {
-        let Some(ts) = replay.sample(rng, cfg.gan_batch, 1, cfg.rp_nonzero_fraction) else {
+        let (f, successors) = (cfg.rp_nonzero_fraction, cfg.rp_hard_negatives);
+        let Some(ts) = replay.sample_rewards(rng, cfg.gan_batch, f, successors) else {
             return Ok(None);
         };
         let n = ts.len();
@@ -391,7 +392,7 @@ impl Agent {
         )?;
         let (logits, done) = self.rp.forward(&s, &next, &a)?;
         let trained = if cfg.rp_prior_correction {
-            let shift = replay.sampling_log_ratio(cfg.rp_nonzero_fraction);
+            let shift = replay.sampling_log_ratio(f, successors);
             logits.broadcast_add(&Tensor::from_slice(&shift, (1, 3), dev)?)?
         } else {
             logits.clone()

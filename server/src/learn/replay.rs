@@ -5,6 +5,7 @@
 //! `frames` newest frames up to `t`, padded at an episode start with the start frame
 //! (as Gymnasium's `FrameStackObservation`). A transition at `t` goes to frame `t + 1`.
 
+use crate::nets::rp::reward_class;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -202,6 +203,32 @@ impl Replay {
         len: usize,
         nonzero_fraction: f64,
     ) -> Option<Vec<u64>> {
+        self.sample_with(rng, n, len, nonzero_fraction, false)
+    }
+
+    /// RP minibatches: single transitions, `nonzero_fraction` of them drawn around the
+    /// nonzero rewards. With `successors`, that share is split evenly between the rewarding
+    /// transitions and the ones right after them: those hard negatives look like a point
+    /// (the score has just changed inside the stack), and uniform draws almost never hit
+    /// them.
+    pub fn sample_rewards<R: Rng>(
+        &self,
+        rng: &mut R,
+        n: usize,
+        nonzero_fraction: f64,
+        successors: bool,
+    ) -> Option<Vec<u64>> {
+        self.sample_with(rng, n, 1, nonzero_fraction, successors)
+    }
+
+    fn sample_with<R: Rng>(
+        &self,
+        rng: &mut R,
+        n: usize,
+        len: usize,
+        nonzero_fraction: f64,
+        successors: bool,
+    ) -> Option<Vec<u64>> {
         let (lo, hi) = (self.oldest(), self.next);
         if hi <= lo + len as u64 + 1 {
             return None;
@@ -214,7 +241,8 @@ impl Replay {
                 return None;
             }
             let t = if !self.nonzero.is_empty() && rng.gen_bool(nonzero_fraction) {
-                self.nonzero[rng.gen_range(0..self.nonzero.len())]
+                let r = self.nonzero[rng.gen_range(0..self.nonzero.len())];
+                r + (successors && rng.gen_bool(0.5)) as u64
             } else {
                 rng.gen_range(lo..hi)
             };
@@ -226,27 +254,45 @@ impl Replay {
     }
 
     /// `log(π_sample(c) / π_buffer(c))` for the reward classes c = (−1, 0, +1), with
-    /// `π_sample` the class frequencies of [`Replay::sample`] at `nonzero_fraction` and
-    /// `π_buffer` those of the stored transitions (0 for a class never seen). Added to a
-    /// classifier's logits in its training loss, it makes the logits estimate the buffer's
-    /// posterior instead of the oversampled one (logit adjustment, Menon et al. 2021).
-    pub fn sampling_log_ratio(&self, nonzero_fraction: f64) -> [f32; 3] {
-        let (lo, hi) = (self.oldest(), self.next);
-        let n = hi.saturating_sub(lo) as f64;
-        let nz = self.nonzero.len() as f64;
-        if !(n > 0.0 && nz > 0.0) {
+    /// `π_sample` the class frequencies of [`Replay::sample_rewards`] with these arguments
+    /// and `π_buffer` those of the stored transitions (0 for a class never seen). Added to
+    /// a classifier's logits in its training loss, it makes the logits estimate the
+    /// buffer's posterior instead of the oversampled one (logit adjustment, Menon et al.
+    /// 2021).
+    pub fn sampling_log_ratio(&self, nonzero_fraction: f64, successors: bool) -> [f32; 3] {
+        let n = self.next.saturating_sub(self.oldest()) as f64;
+        let class = |t: u64| self.taken(t).map(|x| reward_class(x.reward));
+        // Class counts of the buffer, and of the oversampled pool (weights 1, or ½ for a
+        // reward and ½ for its successor).
+        let (mut buffer, mut pool) = ([0.0f64; 3], [0.0f64; 3]);
+        for &r in &self.nonzero {
+            let Some(c) = class(r) else { continue };
+            buffer[c] += 1.0;
+            match (successors, class(r + 1)) {
+                (false, _) => pool[c] += 1.0,
+                (true, Some(next)) => {
+                    pool[c] += 0.5;
+                    pool[next] += 0.5;
+                }
+                // The newest transition's successor is not stored yet: never drawn.
+                (true, None) => pool[c] += 0.5,
+            }
+        }
+        let nonzero: f64 = buffer.iter().sum();
+        buffer[1] = n - nonzero;
+        let pooled: f64 = pool.iter().sum();
+        if !(n > 0.0 && pooled > 0.0) {
             return [0.0; 3];
         }
         let f = nonzero_fraction.clamp(0.0, 1.0);
-        // A nonzero class c with count n_c: π_buffer = n_c / n, π_sample = f·n_c/nz +
-        // (1 − f)·n_c/n, so the ratio is f·n/nz + 1 − f whatever n_c; class 0: 1 − f.
-        let nonzero = ((f * n / nz + 1.0 - f) as f32).ln();
-        let zero = if f < 1.0 {
-            ((1.0 - f) as f32).ln()
-        } else {
-            0.0
-        };
-        [nonzero, zero, nonzero]
+        std::array::from_fn(|c| {
+            let data = buffer[c] / n;
+            if data > 0.0 {
+                ((f * pool[c] / pooled + (1.0 - f) * data) / data).ln() as f32
+            } else {
+                0.0
+            }
+        })
     }
 
     /// A compact form for checkpoints: metadata + lz4-compressed frames (Atari frames
@@ -408,7 +454,8 @@ mod tests {
     }
 
     /// The shift turns the oversampled class frequencies back into the buffer's: a
-    /// minibatch's empirical class shares times exp(−shift), renormalised, are the buffer's.
+    /// minibatch's empirical class shares times exp(−shift), renormalised, are the buffer's;
+    /// with successors, a quarter of the batch is the transition right after a reward.
     #[test]
     fn sampling_log_ratio_undoes_the_oversampling() {
         let mut r = Replay::new(1000, 2, 4);
@@ -417,25 +464,35 @@ mod tests {
             let reward = if v % 100 == 0 { -1.0 } else { 0.0 };
             step(&mut r, (v % 250) as u8, reward, false);
         }
-        let shift = r.sampling_log_ratio(0.5);
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
-        let ts = r.sample(&mut rng, 20_000, 1, 0.5).unwrap();
-        let neg = ts
-            .iter()
-            .filter(|&&t| r.taken(t).unwrap().reward < 0.0)
-            .count() as f64;
-        let (p_neg, p_zero) = (neg / 20_000.0, 1.0 - neg / 20_000.0);
-        let (a, b) = (
-            p_neg * (-shift[0] as f64).exp(),
-            p_zero * (-shift[1] as f64).exp(),
+        let rewarded = |t: u64| r.taken(t).is_some_and(|x| x.reward != 0.0);
+        for successors in [false, true] {
+            let shift = r.sampling_log_ratio(0.5, successors);
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+            let ts = r.sample_rewards(&mut rng, 20_000, 0.5, successors).unwrap();
+            let share = |f: &dyn Fn(u64) -> bool| {
+                ts.iter().filter(|&&t| f(t)).count() as f64 / ts.len() as f64
+            };
+            let p_neg = share(&|t| rewarded(t));
+            let after = share(&|t| t > 0 && rewarded(t - 1));
+            let want_after = if successors { 0.25 } else { 0.005 };
+            assert!(
+                (after - want_after).abs() < 0.02,
+                "successors {successors}: {after} of the batch follows a reward"
+            );
+            let a = p_neg * (-shift[0] as f64).exp();
+            let b = (1.0 - p_neg) * (-shift[1] as f64).exp();
+            let corrected = a / (a + b);
+            assert!(
+                (corrected - 9.0 / 900.0).abs() < 0.003,
+                "successors {successors}: corrected nonzero share {corrected}, buffer 1%, \
+                 sampled {p_neg}"
+            );
+            assert_eq!(shift[2], 0.0, "no +1 rewards stored");
+        }
+        assert_eq!(
+            Replay::new(1000, 2, 4).sampling_log_ratio(0.5, true),
+            [0.0; 3]
         );
-        let corrected = a / (a + b);
-        assert!(
-            (corrected - 9.0 / 900.0).abs() < 0.003,
-            "corrected nonzero share {corrected}, buffer 1%, sampled {p_neg}"
-        );
-        assert_eq!(shift[0], shift[2]);
-        assert_eq!(Replay::new(1000, 2, 4).sampling_log_ratio(0.5), [0.0; 3]);
     }
 
     #[test]
