@@ -10,11 +10,11 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use gats_server::ckpt::Checkpoint;
 use gats_server::env::Rom;
-use gats_server::learn::nets::{Agent, NET_NAMES};
+use gats_server::learn::nets::Agent;
 use gats_server::learn::train::{device, env_options, Trainer};
 use gats_server::learn::{eval, plot, Config};
 use rand::SeedableRng;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -83,6 +83,25 @@ enum Cmd {
     },
 }
 
+/// For `--model` (a run, checkpoint or export directory): the directory holding
+/// `meta.json`, and the one holding the run's other files (curves, CSVs, strips) — a
+/// checkpoint's run directory, or an export directory itself.
+fn model_dirs(model: &Path) -> (PathBuf, PathBuf) {
+    let dir = if model.join("meta.json").exists() {
+        model.to_path_buf()
+    } else {
+        gats_server::ckpt::dir_of(model)
+    };
+    let is_ckpt = dir
+        .file_name()
+        .is_some_and(|n| n == "ckpt" || n == "ckpt.old");
+    let run = match dir.parent() {
+        Some(parent) if is_ckpt => parent.to_path_buf(),
+        _ => dir.clone(),
+    };
+    (dir, run)
+}
+
 fn main() -> anyhow::Result<()> {
     gats_server::keep_freed_memory();
     tracing_subscriber::fmt()
@@ -146,28 +165,11 @@ fn main() -> anyhow::Result<()> {
             let dev = device(cfg.device)?;
             let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
             let agent = Agent::new(&cfg, ck.meta.num_actions, &dev, &mut rng)?;
-            for (i, name) in NET_NAMES.iter().enumerate() {
-                if let Some(t) = ck.tensors.get(*name) {
-                    gats_server::ckpt::load_into(&agent.vars[i], t, name)?;
-                }
-            }
+            gats_server::serve::model::load_served_nets(&agent, &ck, &model)?;
             let (held_out, eps) =
                 eval::collect(&agent, &rom, env_options(&cfg), episodes, max_steps, seed)?;
             let f = eval::fidelity(&agent, &held_out, eps, horizon, samples, seed)?;
-            let dir = if model.join("meta.json").exists() {
-                model.clone()
-            } else {
-                gats_server::ckpt::dir_of(&model)
-            };
-            // Outputs beside the run's other files: a checkpoint's run directory, or the
-            // export directory itself.
-            let is_ckpt = dir
-                .file_name()
-                .is_some_and(|n| n == "ckpt" || n == "ckpt.old");
-            let run = match dir.parent() {
-                Some(parent) if is_ckpt => parent.to_path_buf(),
-                _ => dir.clone(),
-            };
+            let (dir, run) = model_dirs(&model);
             let mut csv = String::from("k,psnr_db,l1,copy_last_psnr_db\n");
             for k in 0..horizon {
                 csv.push_str(&format!(
@@ -209,21 +211,8 @@ fn main() -> anyhow::Result<()> {
                 candle_core::safetensors::save(&tensors, &p)?;
                 total += std::fs::metadata(&p)?.len();
             }
-            let dir = if model.join("meta.json").exists() {
-                model.clone()
-            } else {
-                gats_server::ckpt::dir_of(&model)
-            };
+            let (dir, run) = model_dirs(&model);
             std::fs::copy(dir.join("meta.json"), out.join("meta.json"))?;
-            // Outputs beside the run's other files: a checkpoint's run directory, or the
-            // export directory itself.
-            let is_ckpt = dir
-                .file_name()
-                .is_some_and(|n| n == "ckpt" || n == "ckpt.old");
-            let run = match dir.parent() {
-                Some(parent) if is_ckpt => parent.to_path_buf(),
-                _ => dir.clone(),
-            };
             for f in [
                 "curves.png",
                 "frames.png",

@@ -34,6 +34,22 @@ fn invalid(path: &Path, message: impl Into<String>) -> CkptError {
     }
 }
 
+/// Copies the [`SERVED_NETS`] of `ck` (loaded from `dir`) into `agent`, f16 weights
+/// widened to the nets' f32 (`ckpt::load_into`).
+pub fn load_served_nets(agent: &Agent, ck: &Checkpoint, dir: &Path) -> Result<(), CkptError> {
+    for name in SERVED_NETS {
+        let vars = agent
+            .var_map(name)
+            .ok_or_else(|| invalid(dir, format!("no net {name}")))?;
+        let tensors = ck
+            .tensors
+            .get(name)
+            .ok_or_else(|| invalid(dir, format!("lacks {name}.safetensors")))?;
+        ckpt::load_into(vars, tensors, name)?;
+    }
+    Ok(())
+}
+
 impl ServedModel {
     /// A model from nets in memory (tests, benchmarks).
     pub fn new(agent: Agent, meta: Meta, path: PathBuf) -> Self {
@@ -44,24 +60,13 @@ impl ServedModel {
     /// Weights stored as f16 are widened to f32.
     pub fn load(dir: &Path) -> Result<Self, CkptError> {
         let ck = Checkpoint::load(dir, &SERVED_NETS, &[])?;
-        let meta = ck.meta;
         let mut rng = Pcg64::seed_from_u64(0);
-        let agent = Agent::new(&meta.config, meta.num_actions, &Device::Cpu, &mut rng)
+        let agent = Agent::new(&ck.meta.config, ck.meta.num_actions, &Device::Cpu, &mut rng)
             .map_err(|e| invalid(dir, format!("cannot build the nets of its config: {e}")))?;
-        for name in SERVED_NETS {
-            let tensors = ck.tensors[name]
-                .iter()
-                .map(|(k, t)| Ok((k.clone(), t.to_dtype(candle_core::DType::F32)?)))
-                .collect::<candle_core::Result<_>>()
-                .map_err(|e| invalid(dir, e.to_string()))?;
-            let vars = agent
-                .var_map(name)
-                .ok_or_else(|| invalid(dir, format!("no net {name}")))?;
-            ckpt::load_into(vars, &tensors, name)?;
-        }
+        load_served_nets(&agent, &ck, dir)?;
         Ok(ServedModel {
             agent,
-            meta,
+            meta: ck.meta,
             path: dir.to_path_buf(),
         })
     }
