@@ -56,31 +56,66 @@ fn pong_replay(steps: usize, seed: u64) -> Replay {
     replay
 }
 
-/// Mean absolute 1-step error (pixel levels) of the GDM's prediction and of copying the last
-/// frame, over all pixels and over the pixels the true next frame changes (ball, paddles,
-/// score): `(model_all, copy_all, model_changed, copy_changed)`.
-fn one_step_errors(agent: &Agent, replay: &Replay, rng: &mut Pcg64) -> (f64, f64, f64, f64) {
-    let (mut m, mut c, mut mc, mut cc, mut n, mut nc) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    for t in (3..590u64).step_by(7) {
-        if !replay.valid_sequence(t, 1) {
+/// Errors (pixel levels) of the GDM's `h`-step self-fed rollout (the real actions) from
+/// each of `starts`, beside copying the start frame: over all pixels, and over the pixels
+/// where frame t+h differs from frame t (ball, paddles, score).
+struct Rollout {
+    /// Mean |error| over all pixels, model and copy.
+    all: f64,
+    copy_all: f64,
+    /// Mean |error| over the pixels that change.
+    changed: f64,
+    copy_changed: f64,
+    /// PSNR (dB) over all pixels.
+    psnr: f64,
+    copy_psnr: f64,
+}
+
+fn rollout_errors(
+    agent: &Agent,
+    replay: &Replay,
+    h: usize,
+    starts: impl Iterator<Item = u64>,
+    rng: &mut Pcg64,
+) -> Rollout {
+    let (mut m, mut c, mut n) = (0.0, 0.0, 0.0);
+    let (mut ma, mut ca, mut se, mut sc, mut na) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for t in starts {
+        if !replay.valid_sequence(t, h) {
             continue;
         }
         let mut s = Vec::new();
         replay.write_stack(t, &mut s);
-        let a = replay.taken(t).unwrap().action as usize;
-        let g = agent.generate(&s, &[a], rng).unwrap();
-        let gen = &g[(FRAMES - 1) * SIDE * SIDE..];
-        let (real, last) = (replay.frame(t + 1), replay.frame(t));
+        for k in 0..h {
+            let a = replay.taken(t + k as u64).unwrap().action as usize;
+            s = agent.generate(&s, &[a], rng).unwrap();
+        }
+        let gen = &s[(FRAMES - 1) * SIDE * SIDE..];
+        let (real, first) = (replay.frame(t + h as u64), replay.frame(t));
         for i in 0..SIDE * SIDE {
             let em = (gen[i] as f64 - real[i] as f64).abs();
-            let ec = (last[i] as f64 - real[i] as f64).abs();
-            (m, c, n) = (m + em, c + ec, n + 1.0);
-            if real[i] != last[i] {
-                (mc, cc, nc) = (mc + em, cc + ec, nc + 1.0);
+            let ec = (first[i] as f64 - real[i] as f64).abs();
+            (ma, ca, na) = (ma + em, ca + ec, na + 1.0);
+            (se, sc) = (se + em * em, sc + ec * ec);
+            if real[i] != first[i] {
+                (m, c, n) = (m + em, c + ec, n + 1.0);
             }
         }
     }
-    (m / n, c / n, mc / nc, cc / nc)
+    let psnr = |se: f64| 10.0 * (255.0f64 * 255.0 / (se / na)).log10();
+    Rollout {
+        all: ma / na,
+        copy_all: ca / na,
+        changed: m / n,
+        copy_changed: c / n,
+        psnr: psnr(se),
+        copy_psnr: psnr(sc),
+    }
+}
+
+/// 1-step errors from every 7th step of the 600-step trajectory.
+fn one_step_errors(agent: &Agent, replay: &Replay, rng: &mut Pcg64) -> Rollout {
+    rollout_errors(agent, replay, 1, (3..590u64).step_by(7), rng)
 }
 
 #[test]
@@ -109,7 +144,8 @@ fn gdm_learns_the_motion_of_a_short_trajectory_and_rp_its_rewards() {
     let mut rng = Pcg64::seed_from_u64(2);
     let agent = Agent::new(&cfg, 6, &candle_core::Device::Cpu, &mut rng).unwrap();
     let mut opts = agent.optimisers(&cfg).unwrap();
-    let (_, _, before, copy) = one_step_errors(&agent, &replay, &mut rng);
+    let before = one_step_errors(&agent, &replay, &mut rng);
+    let (before, copy) = (before.changed, before.copy_changed);
     // A residual GDM starts as "nothing moves".
     assert!((before - copy).abs() < 1.0, "{before} vs {copy}");
     let t0 = std::time::Instant::now();
@@ -119,7 +155,13 @@ fn gdm_learns_the_motion_of_a_short_trajectory_and_rp_its_rewards() {
             .model_update(&mut opts, &replay, &cfg, u, &mut rng)
             .unwrap();
     }
-    let (all, copy_all, changed, copy_changed) = one_step_errors(&agent, &replay, &mut rng);
+    let Rollout {
+        all,
+        copy_all,
+        changed,
+        copy_changed,
+        ..
+    } = one_step_errors(&agent, &replay, &mut rng);
     eprintln!(
         "{:.1} s for 150 updates; 1-step error on changed pixels {changed:.1} (copy-last \
          {copy_changed:.1}), on all pixels {all:.2} (copy-last {copy_all:.2}); last {last:?}",
@@ -274,49 +316,6 @@ fn dqn_solves_a_tiny_deterministic_corridor() {
     );
 }
 
-/// Errors of the `h`-step self-fed rollout (the real actions) from every 5th start before
-/// `end`: mean |error| on the pixels where frame t+h differs from frame t, the same for
-/// copying frame t, and PSNR (dB) over all pixels of the rollout and of the copy.
-struct Rollout {
-    changed: f64,
-    copy_changed: f64,
-    psnr: f64,
-    copy_psnr: f64,
-}
-
-fn h_step_errors(agent: &Agent, replay: &Replay, h: usize, end: u64, rng: &mut Pcg64) -> Rollout {
-    let (mut m, mut c, mut n) = (0.0, 0.0, 0.0);
-    let (mut se, mut sc, mut na) = (0.0, 0.0, 0.0);
-    for t in (3..end - h as u64).step_by(5) {
-        if !replay.valid_sequence(t, h) {
-            continue;
-        }
-        let mut s = Vec::new();
-        replay.write_stack(t, &mut s);
-        for k in 0..h {
-            let a = replay.taken(t + k as u64).unwrap().action as usize;
-            s = agent.generate(&s, &[a], rng).unwrap();
-        }
-        let gen = &s[(FRAMES - 1) * SIDE * SIDE..];
-        let (real, first) = (replay.frame(t + h as u64), replay.frame(t));
-        for i in 0..SIDE * SIDE {
-            let em = (gen[i] as f64 - real[i] as f64).abs();
-            let ec = (first[i] as f64 - real[i] as f64).abs();
-            (se, sc, na) = (se + em * em, sc + ec * ec, na + 1.0);
-            if real[i] != first[i] {
-                (m, c, n) = (m + em, c + ec, n + 1.0);
-            }
-        }
-    }
-    let psnr = |se: f64| 10.0 * (255.0f64 * 255.0 / (se / na)).log10();
-    Rollout {
-        changed: m / n,
-        copy_changed: c / n,
-        psnr: psnr(se),
-        copy_psnr: psnr(sc),
-    }
-}
-
 /// The issue's "GDM overfits a short real trajectory to a low 8-step error": trained with
 /// 4-step self-fed rollouts on 160 real steps, the GDM's own 8-step rollouts predict the
 /// motion (the error on the pixels that change over those 8 steps well below copying the
@@ -345,14 +344,15 @@ fn gdm_overfits_a_short_trajectory_to_a_low_8_step_error() {
     let mut rng = Pcg64::seed_from_u64(2);
     let agent = Agent::new(&cfg, 6, &candle_core::Device::Cpu, &mut rng).unwrap();
     let mut opts = agent.optimisers(&cfg).unwrap();
-    let before = h_step_errors(&agent, &replay, 8, 160, &mut rng);
+    let starts = || (3..152u64).step_by(5);
+    let before = rollout_errors(&agent, &replay, 8, starts(), &mut rng);
     let t0 = std::time::Instant::now();
     for u in 0..200 {
         agent
             .model_update(&mut opts, &replay, &cfg, u, &mut rng)
             .unwrap();
     }
-    let r = h_step_errors(&agent, &replay, 8, 160, &mut rng);
+    let r = rollout_errors(&agent, &replay, 8, starts(), &mut rng);
     eprintln!(
         "{:.1} s for 200 updates; 8-step error on changed pixels {:.1} (copy {:.1}, before \
          training {:.1}), PSNR {:.2} dB (copy {:.2})",
