@@ -90,7 +90,7 @@ impl Geom {
         PHASES.with(|buf| {
             let mut buf = buf.borrow_mut();
             let ph = self.phases(img, &mut buf);
-            self.im2col_rows(ph, 0, self.oh, cols, ld, off);
+            self.im2col_phased(ph, cols, ld, off);
         });
     }
 
@@ -98,7 +98,7 @@ impl Geom {
     /// each phase `w.div_ceil(s)` long, zero-padded), so that every tap of a strided conv
     /// is a contiguous copy instead of a strided gather: written into `buf`, or at
     /// stride 1 the image itself.
-    pub fn phases<'a>(&self, img: &'a [f32], buf: &'a mut Vec<f32>) -> &'a [f32] {
+    fn phases<'a>(&self, img: &'a [f32], buf: &'a mut Vec<f32>) -> &'a [f32] {
         debug_assert_eq!(img.len(), self.image());
         let (s, w) = (self.stride, self.w);
         if s == 1 || w == 0 {
@@ -122,33 +122,21 @@ impl Geom {
         buf
     }
 
-    /// The column matrix's columns for output rows `oy0..oy1` only, from the image's
-    /// [`Geom::phases`]: row `(c, ky, kx)` at `cols[row · ld + off ..]`, `(oy1 − oy0) · ow`
-    /// columns (output row `oy` starting at column `(oy − oy0) · ow`).
-    pub fn im2col_rows(
-        &self,
-        phased: &[f32],
-        oy0: usize,
-        oy1: usize,
-        cols: &mut [f32],
-        ld: usize,
-        off: usize,
-    ) {
-        let s = self.stride;
-        let width = (oy1 - oy0) * self.ow;
+    /// [`Geom::im2col_at`] from the image's [`Geom::phases`].
+    fn im2col_phased(&self, phased: &[f32], cols: &mut [f32], ld: usize, off: usize) {
+        let (s, p) = (self.stride, self.positions());
         let len = self.w.div_ceil(s);
-        debug_assert!(oy0 <= oy1 && oy1 <= self.oh && off + width <= ld);
-        debug_assert!(self.rows() == 0 || cols.len() >= (self.rows() - 1) * ld + off + width);
+        debug_assert!(self.rows() == 0 || cols.len() >= (self.rows() - 1) * ld + off + p);
         for c in 0..self.c {
             for ky in 0..self.kh {
-                let (vy0, vy1) = self.span(ky, self.oh, self.h);
+                let (oy0, oy1) = self.span(ky, self.oh, self.h);
                 for kx in 0..self.kw {
                     let (ox0, ox1) = self.span(kx, self.ow, self.w);
                     let row = ((c * self.kh + ky) * self.kw + kx) * ld + off;
-                    let dst = &mut cols[row..row + width];
-                    for oy in oy0..oy1 {
-                        let d = &mut dst[(oy - oy0) * self.ow..(oy - oy0 + 1) * self.ow];
-                        if oy < vy0 || oy >= vy1 || ox0 >= ox1 {
+                    let dst = &mut cols[row..row + p];
+                    for oy in 0..self.oh {
+                        let d = &mut dst[oy * self.ow..(oy + 1) * self.ow];
+                        if oy < oy0 || oy >= oy1 || ox0 >= ox1 {
                             d.fill(0.0);
                             continue;
                         }
