@@ -26,6 +26,34 @@ fn with_mut(t: &Tensor, f: impl FnMut(&mut [f32]) -> Result<()>) -> Result<()> {
     t.inplace_op1(&Op(RefCell::new(f)))
 }
 
+/// Runs `body` compiled for AVX-512 (else AVX2 + FMA) where this CPU has it, so that a loop
+/// inlined into it is vectorised 16 (8) lanes wide instead of SSE's 4: an optimiser's
+/// square roots and divisions are compute-bound at 4 lanes. The portable build is unchanged.
+#[inline(always)]
+fn wide<R>(body: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        unsafe fn avx512<R>(body: impl FnOnce() -> R) -> R {
+            body()
+        }
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2<R>(body: impl FnOnce() -> R) -> R {
+            body()
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU was just checked to have the features the function is compiled for.
+            return unsafe { avx512(body) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { avx2(body) };
+        }
+    }
+    body()
+}
+
 /// `f(param, m, v, grad)` for every element, in place, in parallel. Returns `Ok(false)`
 /// (and does nothing) where the fast path does not apply — not f32 on the CPU, or the
 /// kernels are switched off — so the caller can fall back to tensor ops.
@@ -62,9 +90,14 @@ pub fn update_in_place(
                     .zip(v.par_chunks_mut(CHUNK))
                     .zip(g.par_chunks(CHUNK))
                     .for_each(|(((p, m), v), g)| {
-                        for (((p, m), v), &g) in p.iter_mut().zip(m).zip(v).zip(g) {
-                            f(p, m, v, g);
-                        }
+                        wide(
+                            #[inline(always)]
+                            || {
+                                for (((p, m), v), &g) in p.iter_mut().zip(m).zip(v).zip(g) {
+                                    f(p, m, v, g);
+                                }
+                            },
+                        )
                     });
                 Ok(())
             })

@@ -121,11 +121,13 @@ impl Optim {
             OptimKind::Adam => {
                 let (b1, b2) = (0.9f32, 0.999f32);
                 let (c1, c2) = (1.0 - 0.9f64.powi(t), 1.0 - 0.999f64.powi(t));
-                let (c1, c2) = (c1 as f32, c2 as f32);
+                // lr·m̂ / (√v̂ + ε) with the bias corrections folded into two constants: one
+                // division and one square root per element.
+                let (step, inv_sqrt_c2) = ((lr as f64 / c1) as f32, (1.0 / c2.sqrt()) as f32);
                 gats_kernels::update_in_place(p, m, v, g, |p, m, v, g| {
                     *m = *m * b1 + g * (1.0 - b1);
                     *v = *v * b2 + g * g * (1.0 - b2);
-                    *p -= lr * ((*m / c1) / ((*v / c2).sqrt() + eps));
+                    *p -= step * *m / (v.sqrt() * inv_sqrt_c2 + eps);
                 })
             }
         }
