@@ -9,7 +9,7 @@
 //! with its own column buffer and single-threaded GEMM), otherwise the GEMM itself runs
 //! on every thread.
 
-use crate::geom::Geom;
+use crate::geom::{Geom, Taps};
 use crate::mat::{matmul, MatRef};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
@@ -158,8 +158,111 @@ fn gather(x: &[f32], m: usize, p: usize, n0: usize, gn: usize, dst: &mut [f32]) 
     }
 }
 
+/// Below this many space-to-depth channels a tap's GEMM is too thin and im2col's single
+/// GEMM wins.
+const MIN_TAP_CHANNELS: usize = 64;
+
+/// Whether [`lift_taps`] moves less memory than im2col: per output element each tap
+/// re-reads and re-writes the output (`2·m·taps` per position) where im2col writes and reads
+/// its column matrix (`2·taps·k2` per position), so it pays where `m < k2` — the strided
+/// convs; stride-1 convs (`k2 = c ≤ m`) also compute on `w2 − ow` discarded columns.
+/// And only while one image's output (`m × oh·w2`) stays about L1-sized, where those
+/// re-reads are cheap, and without padding. Measured (`bench/nets`, interleaved): DQN
+/// forward b36 −15–35 % (its 8×8/4 and 4×4/2 convs). Through taps the U-Net's 3×3 stride-1
+/// bottleneck made its forward b6 60 % slower, and its padded 4×4/2 levels still 10–20 %
+/// even when small — not understood yet, so they stay on im2col.
+fn use_taps(g: &Geom, t: &Taps, m: usize) -> bool {
+    let nw = g.oh * t.w2;
+    g.pad == 0 && t.k2 >= MIN_TAP_CHANNELS && m < t.k2 && m * nw <= MAX_TAP_OUTPUT
+}
+
+/// Output elements per image for [`use_taps`]: 64 KB of f32.
+const MAX_TAP_OUTPUT: usize = 16 * 1024;
+
 /// `out (b × m × P) = W (m × K) · im2col(img[n]) [+ bias (m)]`.
 fn lift(g: &Geom, m: usize, img: &[f32], w: &[f32], bias: Option<&[f32]>, b: usize) -> Vec<f32> {
+    if split(b, threads()) {
+        if let Some(t) = g.taps().filter(|t| use_taps(g, t, m)) {
+            return lift_taps(g, &t, m, img, w, bias, b);
+        }
+    }
+    lift_im2col(g, m, img, w, bias, b)
+}
+
+/// [`lift`] through the space-to-depth image ([`Taps`]): per image one copy of the input
+/// and one accumulating GEMM per tap, instead of a column matrix `kh·kw / s²` times the
+/// image's size written and read again (where [`use_taps`] says it pays). Outputs
+/// are computed on the `oh × w2` grid, the `w2 − ow` columns past each row's end
+/// discarded. Images are split over the threads.
+fn lift_taps(
+    g: &Geom,
+    t: &Taps,
+    m: usize,
+    img: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    b: usize,
+) -> Vec<f32> {
+    let (s, p, im) = (g.stride, g.positions(), g.image());
+    let (k2, plane, taps) = (t.k2, t.plane(), t.th * t.tw);
+    // W per tap, `m × k2` each: wt[tap][o][(ci·s + ry)·s + rx] = w[o][ci][ty·s + ry][tx·s + rx].
+    let mut wt = vec![0.0f32; taps * m * k2];
+    let mut src = w.iter();
+    for o in 0..m {
+        for ci in 0..g.c {
+            for ky in 0..g.kh {
+                for kx in 0..g.kw {
+                    let tap = (ky / s) * t.tw + kx / s;
+                    let kk = (ci * s + ky % s) * s + kx % s;
+                    wt[(tap * m + o) * k2 + kk] = *src.next().expect("w has m · rows elements");
+                }
+            }
+        }
+    }
+    let nw = g.oh * t.w2;
+    let mut out = vec![0.0f32; b * m * p];
+    if out.is_empty() {
+        return out;
+    }
+    out.par_chunks_mut(m * p).enumerate().for_each_init(
+        || Pooled::take(t.len(), m * nw),
+        |sc, (n, o)| {
+            let Scratch {
+                cols: sd,
+                tmp: wide,
+            } = &mut **sc;
+            g.space_to_depth(t, &img[n * im..(n + 1) * im], sd);
+            let wide = &mut wide[..m * nw];
+            if let Some(bias) = bias {
+                for (row, &v) in wide.chunks_mut(nw).zip(bias) {
+                    row.fill(v);
+                }
+            }
+            for tap in 0..taps {
+                let off = (tap / t.tw) * t.w2 + tap % t.tw;
+                let wm = MatRef::new(&wt[tap * m * k2..(tap + 1) * m * k2], m, k2);
+                let src = MatRef::strided(&sd[off..t.len()], k2, nw, plane, 1);
+                matmul(wide, wm, src, bias.is_some() || tap > 0, Parallelism::None);
+            }
+            for (oc, wc) in o.chunks_mut(p).zip(wide.chunks(nw)) {
+                for (orow, wrow) in oc.chunks_mut(g.ow).zip(wc.chunks(t.w2)) {
+                    orow.copy_from_slice(&wrow[..g.ow]);
+                }
+            }
+        },
+    );
+    out
+}
+
+/// [`lift`] through a column matrix: im2col, then one GEMM.
+fn lift_im2col(
+    g: &Geom,
+    m: usize,
+    img: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    b: usize,
+) -> Vec<f32> {
     let (k, p, im) = (g.rows(), g.positions(), g.image());
     let wm = MatRef::new(w, m, k);
     let mut out = vec![0.0f32; b * m * p];
@@ -600,4 +703,83 @@ pub fn conv_transpose2d(
         b,
     };
     x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, seed: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0)
+            .collect()
+    }
+
+    /// The space-to-depth path against the im2col one (itself checked against candle's
+    /// conv2d in tests/reference.rs), for every stride that divides the kernel, with and
+    /// without padding, bias, square or not, including channel counts under the threshold
+    /// that `lift` would not send there.
+    #[test]
+    fn lift_over_taps_matches_im2col() {
+        let mut checked = 0;
+        for (c, h, w) in [(1, 9, 9), (3, 8, 11), (4, 21, 20), (16, 10, 10)] {
+            for (k, s) in [(1, 1), (3, 1), (2, 2), (4, 2), (6, 3), (8, 4), (4, 4)] {
+                for pad in [0, 1, 2] {
+                    if h + 2 * pad < k || w + 2 * pad < k {
+                        continue;
+                    }
+                    let g = Geom {
+                        c,
+                        h,
+                        w,
+                        kh: k,
+                        kw: k,
+                        stride: s,
+                        pad,
+                        oh: (h + 2 * pad - k) / s + 1,
+                        ow: (w + 2 * pad - k) / s + 1,
+                    };
+                    let t = g.taps().expect("the kernel is a multiple of the stride");
+                    let (b, m) = (3, 5);
+                    let img = values(b * g.image(), 1);
+                    let wt = values(m * g.rows(), 2);
+                    let bias = values(m, 3);
+                    for bias in [None, Some(&bias[..])] {
+                        let want = lift_im2col(&g, m, &img, &wt, bias, b);
+                        let got = lift_taps(&g, &t, m, &img, &wt, bias, b);
+                        let scale = want.iter().fold(1f32, |a, v| a.max(v.abs()));
+                        for (i, (x, y)) in got.iter().zip(&want).enumerate() {
+                            assert!(
+                                (x - y).abs() <= 1e-5 * scale,
+                                "{g:?} bias {}: element {i}: {x} vs {y}",
+                                bias.is_some()
+                            );
+                        }
+                        assert_eq!(got.len(), want.len());
+                        checked += 1;
+                    }
+                }
+            }
+        }
+        assert!(checked > 100, "only {checked} cases");
+    }
+
+    #[test]
+    fn taps_only_where_the_stride_divides_the_kernel() {
+        let g = |k: usize, s: usize| Geom {
+            c: 4,
+            h: 84,
+            w: 84,
+            kh: k,
+            kw: k,
+            stride: s,
+            pad: 0,
+            oh: (84 - k) / s + 1,
+            ow: (84 - k) / s + 1,
+        };
+        let t = g(8, 4).taps().expect("8 = 2 · 4");
+        assert_eq!((t.k2, t.h2, t.w2, t.th, t.tw), (64, 21, 21, 2, 2));
+        assert!(g(3, 2).taps().is_none());
+        assert!(g(5, 4).taps().is_none());
+    }
 }

@@ -14,14 +14,47 @@ thread_local! {
 /// phase's end): a transpose of `len × S` blocks, which a constant `S` lets the compiler
 /// turn into shuffles.
 fn split_row<const S: usize>(row: &[f32], out: &mut [f32], len: usize) {
+    split_row_to::<S>(row, out, len);
+}
+
+/// [`split_row`] with phase `r` written at `out[r · stride..]`.
+fn split_row_to<const S: usize>(row: &[f32], out: &mut [f32], stride: usize) {
     let full = row.len() / S;
     for (j, ch) in row.chunks_exact(S).enumerate() {
         for r in 0..S {
-            out[r * len + j] = ch[r];
+            out[r * stride + j] = ch[r];
         }
     }
     for (r, &v) in row[full * S..].iter().enumerate() {
-        out[r * len + full] = v;
+        out[r * stride + full] = v;
+    }
+}
+
+/// A conv whose kernel is a multiple of its stride `s`, seen as a stride-1 conv over the
+/// space-to-depth image: the padded `c × hp × wp` image becomes `k2 = c·s²` channels of
+/// `h2 × w2` (`h2 = ⌈hp/s⌉`), channel `(ci·s + ry)·s + rx` holding the pixels
+/// `(y2·s + ry, x2·s + rx)`, and the `kh × kw` kernel becomes `th × tw` taps of `k2` inputs
+/// each (tap `(ty, tx)`, input `kk` ↔ kernel element `(ty·s + ry, tx·s + rx)`). Output
+/// `(oy, ox)` is then `Σ_taps W_tap · s2d[:, oy + ty, ox + tx]`: for every tap one GEMM
+/// against the s2d image read at an offset, with no column matrix.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Taps {
+    pub k2: usize,
+    pub h2: usize,
+    pub w2: usize,
+    pub th: usize,
+    pub tw: usize,
+}
+
+impl Taps {
+    pub fn plane(&self) -> usize {
+        self.h2 * self.w2
+    }
+
+    /// Elements of a space-to-depth buffer: the image and `tw` zeros of slack, which the
+    /// last tap's wide read runs into.
+    pub fn len(&self) -> usize {
+        self.k2 * self.plane() + self.tw
     }
 }
 
@@ -54,6 +87,62 @@ impl Geom {
     /// Elements of one image.
     pub fn image(&self) -> usize {
         self.c * self.h * self.w
+    }
+
+    /// The space-to-depth form of this conv ([`Taps`]), where the kernel is a multiple of
+    /// the stride.
+    pub(crate) fn taps(&self) -> Option<Taps> {
+        let s = self.stride;
+        if s == 0 || (self.kh / s) * s != self.kh || (self.kw / s) * s != self.kw {
+            return None;
+        }
+        Some(Taps {
+            k2: self.c * s * s,
+            h2: (self.h + 2 * self.pad).div_ceil(s),
+            w2: (self.w + 2 * self.pad).div_ceil(s),
+            th: self.kh / s,
+            tw: self.kw / s,
+        })
+    }
+
+    /// Writes the space-to-depth image of `img` (see [`Taps`]) into `out` (`t.len()`
+    /// elements, padding and slack zeroed).
+    pub(crate) fn space_to_depth(&self, t: &Taps, img: &[f32], out: &mut [f32]) {
+        debug_assert_eq!(img.len(), self.image());
+        let out = &mut out[..t.len()];
+        out.fill(0.0);
+        match self.stride {
+            1 => self.s2d_rows(t, img, out, |row, dst, _| dst.copy_from_slice(row)),
+            2 => self.s2d_rows(t, img, out, split_row_to::<2>),
+            4 => self.s2d_rows(t, img, out, split_row_to::<4>),
+            s => self.s2d_rows(t, img, out, |row, dst, plane| {
+                for (x, &v) in row.iter().enumerate() {
+                    dst[(x % s) * plane + x / s] = v;
+                }
+            }),
+        }
+    }
+
+    /// Each zero-padded image row (`w2 · s` long) split into its `s` phases by
+    /// `split(row, dst, plane)`, phase `r` to `dst[r · plane..]`.
+    fn s2d_rows(
+        &self,
+        t: &Taps,
+        img: &[f32],
+        out: &mut [f32],
+        split: impl Fn(&[f32], &mut [f32], usize),
+    ) {
+        let (s, plane, pad) = (self.stride, t.plane(), self.pad);
+        let mut padded = vec![0.0f32; t.w2 * s];
+        for (ci, chan) in img.chunks_exact(self.h * self.w).enumerate() {
+            for (y, row) in chan.chunks_exact(self.w).enumerate() {
+                let yp = y + pad;
+                let base = (ci * s + yp % s) * s * plane + (yp / s) * t.w2;
+                padded[pad..pad + self.w].copy_from_slice(row);
+                let end = base + (s - 1) * plane + t.w2;
+                split(&padded[..], &mut out[base..end], plane);
+            }
+        }
     }
 
     /// The positions `o` in `0..n_out` whose tap `k` lands inside `0..n_in`
