@@ -169,7 +169,7 @@ const MIN_TAP_CHANNELS: usize = 64;
 /// And only while one image's output (`m × oh·w2`) stays about L1-sized, where those
 /// re-reads are cheap, and without padding. Measured at batch 36, interleaved with the
 /// im2col path: the DQN's 8×8/4 conv 15–20 % and its 4×4/2 one 10–15 % faster (medians);
-/// its 3×3/1 one level (`m = k2`, excluded). Through taps the U-Net's 3×3 stride-1
+/// its 3×3/1 one (`m = k2`, so excluded) level with im2col. Through taps the U-Net's 3×3 stride-1
 /// bottleneck made its forward b6 60 % slower, and its padded 4×4/2 levels still 10–20 %
 /// even when small — not understood yet, so they stay on im2col.
 fn use_taps(g: &Geom, t: &Taps, m: usize) -> bool {
