@@ -17,8 +17,9 @@ pub mod serve;
 /// each one) cost up to half of a train step. Call first thing in `main` of a binary that
 /// uses mimalloc as its global allocator.
 pub fn keep_freed_memory() {
-    // mimalloc v2's `mi_option_purge_delay` (mimalloc.h); libmimalloc-sys names the
-    // options before and after it but not this one.
+    // `mi_option_purge_delay` (mimalloc.h): the same index in v2 and in v3, which
+    // libmimalloc-sys 0.1.49 builds by default; it names the options before and after it
+    // but not this one.
     const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
     // SAFETY: setting a mimalloc option is a plain store; -1 means "never purge".
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
