@@ -71,8 +71,8 @@ fn by_rows(
 
 /// `y (b × out) = x (b × in) · Wᵀ [+ bias]`, W `out × in`.
 ///
-/// From 8 rows up it is computed as `yᵀ = W · xᵀ` with `xᵀ` copied contiguous (it is
-/// small): W is then the row-major left-hand side gemm packs fast, whereas as the
+/// From 8 rows up it is computed as `yᵀ = W · xᵀ`, `xᵀ` a transposed view of x (small;
+/// gemm packs it): W is then the row-major left-hand side gemm packs fast, whereas as the
 /// transposed right-hand side of `x · Wᵀ` its packing costs as much as the product. Below
 /// 8 rows (the planner's batch 1) `x · Wᵀ` in bands of output columns is faster: the
 /// product is a matrix-vector one, bound by reading W either way.
@@ -90,13 +90,10 @@ fn forward(x: &[f32], w: &[f32], bias: &[f32], (b, i, o): (usize, usize, usize))
         }
         return y;
     }
-    let mut xt = vec![0.0f32; i * b];
-    for (n, row) in x.chunks(i.max(1)).enumerate() {
-        for (k, &v) in row.iter().enumerate() {
-            xt[k * b + n] = v;
-        }
-    }
-    let xt = MatRef::new(&xt, i, b);
+    // xᵀ as a view: gemm packs it into its own panels (it would repack a contiguous copy
+    // just the same, `b` not being a multiple of its tile), so a transposed copy first
+    // only cost time, 0.18 ms of 1.2 at the DQN's b = 36.
+    let xt = MatRef::new(x, b, i).t();
     let mut yt = vec![0.0f32; o * b];
     by_rows(&mut yt, (o, i, b), |j0, out| {
         let r = out.len() / b;
