@@ -110,7 +110,16 @@ impl Geom {
     pub(crate) fn space_to_depth(&self, t: &Taps, img: &[f32], out: &mut [f32]) {
         debug_assert_eq!(img.len(), self.image());
         let out = &mut out[..t.len()];
-        out.fill(0.0);
+        // Every row of every plane is written below unless zero rows pad the image (above,
+        // below, or up to a multiple of the stride); columns always are (each row is split
+        // from a zero-padded copy). So only then does the whole buffer need zeroing first,
+        // else just the slack: at the DQN's first conv and batch 36 that is 4 MB of
+        // memset saved per forward.
+        if self.pad == 0 && self.h % self.stride.max(1) == 0 {
+            out[t.k2 * t.plane()..].fill(0.0);
+        } else {
+            out.fill(0.0);
+        }
         match self.stride {
             1 => self.s2d_rows(t, img, out, |row, dst, _| dst.copy_from_slice(row)),
             2 => self.s2d_rows(t, img, out, split_row_to::<2>),
