@@ -115,7 +115,7 @@ impl Geom {
         // from a zero-padded copy). So only then does the whole buffer need zeroing first,
         // else just the slack: at the DQN's first conv and batch 36 that is 4 MB of
         // memset saved per forward.
-        if self.pad == 0 && self.h % self.stride.max(1) == 0 {
+        if self.pad == 0 && self.h.is_multiple_of(self.stride.max(1)) {
             out[t.k2 * t.plane()..].fill(0.0);
         } else {
             out.fill(0.0);
