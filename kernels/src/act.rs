@@ -43,7 +43,7 @@ impl CustomOp1 for Leaky {
 }
 
 /// `dx = dy · (x > 0 ? 1 : slope)`.
-struct LeakyGrad(f32);
+pub(crate) struct LeakyGrad(pub f32);
 
 impl CustomOp2 for LeakyGrad {
     fn name(&self) -> &'static str {

@@ -180,14 +180,30 @@ fn use_taps(g: &Geom, t: &Taps, m: usize) -> bool {
 /// Output elements per image for [`use_taps`]: 64 KB of f32.
 const MAX_TAP_OUTPUT: usize = 16 * 1024;
 
-/// `out (b × m × P) = W (m × K) · im2col(img[n]) [+ bias (m)]`.
-fn lift(g: &Geom, m: usize, img: &[f32], w: &[f32], bias: Option<&[f32]>, b: usize) -> Vec<f32> {
+/// `out (b × m × P) = W (m × K) · im2col(img[n]) [+ bias (m)]`, through a ReLU if `relu`
+/// (applied to each image's output while it is still in cache).
+fn lift(
+    g: &Geom,
+    m: usize,
+    img: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    b: usize,
+    relu: bool,
+) -> Vec<f32> {
     if split(b, threads()) {
         if let Some(t) = g.taps().filter(|t| use_taps(g, t, m)) {
-            return lift_taps(g, &t, m, img, w, bias, b);
+            return lift_taps(g, &t, m, img, w, bias, b, relu);
         }
     }
-    lift_im2col(g, m, img, w, bias, b)
+    lift_im2col(g, m, img, w, bias, b, relu)
+}
+
+/// `max(x, 0)` in place.
+fn relu_in_place(x: &mut [f32]) {
+    for v in x {
+        *v = v.max(0.0);
+    }
 }
 
 /// [`lift`] through the space-to-depth image ([`Taps`]): per image one copy of the input
@@ -195,6 +211,7 @@ fn lift(g: &Geom, m: usize, img: &[f32], w: &[f32], bias: Option<&[f32]>, b: usi
 /// image's size written and read again (where [`use_taps`] says it pays). Outputs
 /// are computed on the `oh × w2` grid, the `w2 − ow` columns past each row's end
 /// discarded. Images are split over the threads.
+#[allow(clippy::too_many_arguments)]
 fn lift_taps(
     g: &Geom,
     t: &Taps,
@@ -203,6 +220,7 @@ fn lift_taps(
     w: &[f32],
     bias: Option<&[f32]>,
     b: usize,
+    relu: bool,
 ) -> Vec<f32> {
     let (s, p, im) = (g.stride, g.positions(), g.image());
     let (k2, plane, taps) = (t.k2, t.plane(), t.th * t.tw);
@@ -247,7 +265,13 @@ fn lift_taps(
             }
             for (oc, wc) in o.chunks_mut(p).zip(wide.chunks(nw)) {
                 for (orow, wrow) in oc.chunks_mut(g.ow).zip(wc.chunks(t.w2)) {
-                    orow.copy_from_slice(&wrow[..g.ow]);
+                    if relu {
+                        for (v, &x) in orow.iter_mut().zip(&wrow[..g.ow]) {
+                            *v = x.max(0.0);
+                        }
+                    } else {
+                        orow.copy_from_slice(&wrow[..g.ow]);
+                    }
                 }
             }
         },
@@ -263,6 +287,7 @@ fn lift_im2col(
     w: &[f32],
     bias: Option<&[f32]>,
     b: usize,
+    relu: bool,
 ) -> Vec<f32> {
     let (k, p, im) = (g.rows(), g.positions(), g.image());
     let wm = MatRef::new(w, m, k);
@@ -302,6 +327,9 @@ fn lift_im2col(
                     row.copy_from_slice(&s.tmp[mi * ld + i * p..mi * ld + (i + 1) * p]);
                 }
             }
+        }
+        if relu {
+            relu_in_place(o);
         }
     });
     out
@@ -449,7 +477,10 @@ impl PrimOp {
             Prim::Lift => {
                 let img = contiguous(s1, l1, b * g.image(), "input")?;
                 let w = contiguous(s2, l2, m * k, "weight")?;
-                (lift(g, m, img, w, None, b), Shape::from((b, m, g.oh, g.ow)))
+                (
+                    lift(g, m, img, w, None, b, false),
+                    Shape::from((b, m, g.oh, g.ow)),
+                )
             }
             Prim::Sink => {
                 let gin = contiguous(s1, l1, b * m * p, "input")?;
@@ -489,9 +520,11 @@ impl CustomOp2 for PrimOp {
     }
 }
 
-/// conv2d (`transposed == false`) or conv_transpose2d with a fused bias, and a backward pass.
+/// conv2d (`transposed == false`) or conv_transpose2d with a fused bias (and for conv2d
+/// optionally a fused ReLU), and a backward pass.
 struct ConvOp {
     transposed: bool,
+    relu: bool,
     g: Geom,
     m: usize,
     b: usize,
@@ -549,7 +582,7 @@ impl CustomOp3 for ConvOp {
             let x = contiguous(s1, l1, b * g.image(), "input")?;
             let bias = contiguous(s3, l3, m, "bias")?;
             (
-                lift(g, m, x, w, Some(bias), b),
+                lift(g, m, x, w, Some(bias), b, self.relu),
                 Shape::from((b, m, g.oh, g.ow)),
             )
         };
@@ -561,10 +594,16 @@ impl CustomOp3 for ConvOp {
         x: &Tensor,
         w: &Tensor,
         bias: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
+        // Through the fused ReLU: the output is positive exactly where its input was.
+        let grad = if self.relu {
+            grad.apply_op2_no_bwd(res, &crate::act::LeakyGrad(0.0))?
+        } else {
+            grad
+        };
         // Constants (the frames fed to a first layer, a zero bias) need no gradient.
         let (need_x, need_w, need_b) = (x.track_op(), w.track_op(), bias.track_op());
         let (gx, gw) = if self.transposed {
@@ -620,8 +659,34 @@ pub fn conv2d(
     padding: usize,
     stride: usize,
 ) -> Result<Tensor> {
+    conv2d_act(x, w, bias, padding, stride, false)
+}
+
+/// `max(conv2d(x, w, bias), 0)` as one op: the ReLU is applied to each image's output
+/// while it is in cache, and its backward is folded into the conv's, saving a pass over
+/// the activation and its allocation each way. The same as [`conv2d`] then
+/// [`crate::relu`], which it falls back to off the CPU.
+pub fn conv2d_relu(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    padding: usize,
+    stride: usize,
+) -> Result<Tensor> {
+    conv2d_act(x, w, bias, padding, stride, true)
+}
+
+fn conv2d_act(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    padding: usize,
+    stride: usize,
+    relu: bool,
+) -> Result<Tensor> {
     if !handled(x) {
-        return add_bias(x.conv2d(w, padding, stride, 1, 1)?, bias);
+        let y = add_bias(x.conv2d(w, padding, stride, 1, 1)?, bias)?;
+        return if relu { y.relu() } else { Ok(y) };
     }
     let (b, ci, h, wd) = x.dims4()?;
     let (co, ci_w, kh, kw) = w.dims4()?;
@@ -645,6 +710,7 @@ pub fn conv2d(
     let bias = bias_or_zeros(bias, co, x)?;
     let op = ConvOp {
         transposed: false,
+        relu,
         g,
         m: co,
         b,
@@ -699,6 +765,7 @@ pub fn conv_transpose2d(
     let bias = bias_or_zeros(bias, co, x)?;
     let op = ConvOp {
         transposed: true,
+        relu: false,
         g,
         m: ci,
         b,
@@ -746,8 +813,8 @@ mod tests {
                     let wt = values(m * g.rows(), 2);
                     let bias = values(m, 3);
                     for bias in [None, Some(&bias[..])] {
-                        let want = lift_im2col(&g, m, &img, &wt, bias, b);
-                        let got = lift_taps(&g, &t, m, &img, &wt, bias, b);
+                        let want = lift_im2col(&g, m, &img, &wt, bias, b, false);
+                        let got = lift_taps(&g, &t, m, &img, &wt, bias, b, false);
                         let scale = want.iter().fold(1f32, |a, v| a.max(v.abs()));
                         for (i, (x, y)) in got.iter().zip(&want).enumerate() {
                             assert!(

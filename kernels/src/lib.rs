@@ -23,7 +23,7 @@ mod spectral;
 mod update;
 
 pub use act::{leaky_relu, relu};
-pub use conv::{conv2d, conv_transpose2d};
+pub use conv::{conv2d, conv2d_relu, conv_transpose2d};
 pub use linear::linear;
 pub use modules::{Conv2d, ConvTranspose2d, Linear};
 pub use norm::GroupNorm;

@@ -63,6 +63,23 @@ impl Conv2d {
     }
 }
 
+impl Conv2d {
+    /// `relu(self.forward(x))` as one op where the fast kernels run ([`crate::conv2d_relu`]).
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        let cfg = self.inner.config();
+        if !crate::conv::handled(x) || cfg.dilation != 1 || cfg.groups != 1 {
+            return crate::relu(&self.inner.forward(x)?);
+        }
+        crate::conv2d_relu(
+            x,
+            self.inner.weight(),
+            self.inner.bias(),
+            cfg.padding,
+            cfg.stride,
+        )
+    }
+}
+
 impl From<candle_nn::Conv2d> for Conv2d {
     fn from(inner: candle_nn::Conv2d) -> Self {
         Conv2d { inner }

@@ -144,6 +144,40 @@ fn conv2d_matches_candle() {
     assert!(cases > 300, "only {cases} cases ran");
 }
 
+/// [`Conv2d::forward_relu`] (conv and ReLU fused, one op) against candle's conv followed by
+/// its ReLU: outputs and gradients, on both forward paths (space-to-depth taps, where the
+/// batch covers the threads and the stride divides the kernel, and im2col).
+#[test]
+fn conv2d_relu_matches_conv_then_relu() {
+    struct Fused(Conv2d);
+    impl Module for Fused {
+        fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+            self.0.forward_relu(x)
+        }
+    }
+    let cases = [
+        // (b, c_in, c_out, h, k, stride, padding)
+        (4, 4, 8, 20, 8, 4, 0),
+        (4, 32, 16, 10, 4, 2, 0),
+        (3, 3, 5, 9, 3, 1, 1),
+        (2, 16, 8, 9, 3, 1, 0),
+        (1, 4, 6, 12, 4, 2, 1),
+    ];
+    for (i, (b, ci, co, h, k, stride, padding)) in cases.into_iter().enumerate() {
+        let label = format!("relu b{b} {ci}→{co} {h}×{h} k{k} s{stride} p{padding}");
+        let cfg = Conv2dConfig {
+            padding,
+            stride,
+            ..Default::default()
+        };
+        let seed = 7000 + i as u64;
+        let x0 = rand(&[b, ci, h, h], seed + 1000);
+        check_against_candle(&label, &x0, seed, seed + 2000, |vb| {
+            Fused(Conv2d::new(ci, co, k, cfg, vb).unwrap())
+        });
+    }
+}
+
 #[test]
 fn conv_transpose2d_matches_candle() {
     let mut cases = 0;

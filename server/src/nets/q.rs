@@ -32,9 +32,9 @@ impl QNet {
 
     /// `(B, frames, 84, 84)` in [0, 1] → Q values `(B, A)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = gats_kernels::relu(&self.c1.forward(x)?)?;
-        let x = gats_kernels::relu(&self.c2.forward(&x)?)?;
-        let x = gats_kernels::relu(&self.c3.forward(&x)?)?.flatten_from(1)?;
+        let x = self.c1.forward_relu(x)?;
+        let x = self.c2.forward_relu(&x)?;
+        let x = self.c3.forward_relu(&x)?.flatten_from(1)?;
         self.out
             .forward(&gats_kernels::relu(&self.fc.forward(&x)?)?)
     }

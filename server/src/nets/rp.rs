@@ -57,9 +57,9 @@ impl RewardPredictor {
         onehot: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
         let x = Tensor::cat(&[frames, next], 1)?;
-        let x = gats_kernels::relu(&self.c1.forward(&x)?)?;
-        let x = gats_kernels::relu(&self.c2.forward(&x)?)?;
-        let x = gats_kernels::relu(&self.c3.forward(&x)?)?.flatten_from(1)?;
+        let x = self.c1.forward_relu(&x)?;
+        let x = self.c2.forward_relu(&x)?;
+        let x = self.c3.forward_relu(&x)?.flatten_from(1)?;
         let h = gats_kernels::relu(&self.fc.forward(&Tensor::cat(&[&x, onehot], 1)?)?)?;
         Ok((self.reward.forward(&h)?, self.done.forward(&h)?.squeeze(1)?))
     }
