@@ -14,11 +14,47 @@ struct GroupNormOp {
     eps: f32,
 }
 
+/// Independent partial sums per reduction: one running sum is a chain of dependent
+/// scalar adds (the compiler may not reassociate floats), eight of them vectorise.
+const LANES: usize = 8;
+
+/// `Σ f(v)` over `x` in f64, in [`LANES`] partial sums.
+fn sum_f64(x: &[f32], f: impl Fn(f64) -> f64) -> f64 {
+    let mut acc = [0.0f64; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f(v as f64);
+        }
+    }
+    let tail: f64 = chunks.remainder().iter().map(|&v| f(v as f64)).sum();
+    acc.iter().sum::<f64>() + tail
+}
+
+/// `(Σ d, Σ d · x̂)` over one channel, `x̂ = (x − mean) · rstd`, in [`LANES`] partial sums.
+fn grad_sums(x: &[f32], dy: &[f32], mean: f32, rstd: f32) -> (f32, f32) {
+    let (mut sd, mut sdx) = ([0.0f32; LANES], [0.0f32; LANES]);
+    let (xc, dc) = (x.chunks_exact(LANES), dy.chunks_exact(LANES));
+    let (xr, dr) = (xc.remainder(), dc.remainder());
+    for (xs, ds) in xc.zip(dc) {
+        for k in 0..LANES {
+            sd[k] += ds[k];
+            sdx[k] += ds[k] * ((xs[k] - mean) * rstd);
+        }
+    }
+    let (mut a, mut b) = (sd.iter().sum::<f32>(), sdx.iter().sum::<f32>());
+    for (&v, &d) in xr.iter().zip(dr) {
+        a += d;
+        b += d * ((v - mean) * rstd);
+    }
+    (a, b)
+}
+
 /// Mean and reciprocal standard deviation of one group's values (f64 accumulation).
 fn stats(x: &[f32], eps: f32) -> (f32, f32) {
     let n = x.len() as f64;
-    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+    let mean = sum_f64(x, |v| v) / n;
+    let var = sum_f64(x, |v| (v - mean) * (v - mean)) / n;
     (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
 }
 
@@ -112,12 +148,7 @@ impl CustomOp3 for GroupNormOp {
                         &xg[j * plane..(j + 1) * plane],
                         &dyg[j * plane..(j + 1) * plane],
                     );
-                    let (mut sd, mut sdx) = (0.0f32, 0.0f32);
-                    for (&v, &d) in xc.iter().zip(dc) {
-                        let xh = (v - mean) * rstd;
-                        sd += d;
-                        sdx += d * xh;
-                    }
+                    let (sd, sdx) = grad_sums(xc, dc, mean, rstd);
                     *s = (sd, sdx);
                     m1 += (sd * gamma[c0 + j]) as f64;
                     m2 += (sdx * gamma[c0 + j]) as f64;
