@@ -63,42 +63,44 @@ impl Conv2d {
     }
 }
 
-impl Conv2d {
-    /// `relu(self.forward(x))` as one op where the fast kernels run ([`crate::conv2d_relu`]).
-    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        let cfg = self.inner.config();
-        if !crate::conv::handled(x) || cfg.dilation != 1 || cfg.groups != 1 {
-            return crate::relu(&self.inner.forward(x)?);
-        }
-        crate::conv2d_relu(
-            x,
-            self.inner.weight(),
-            self.inner.bias(),
-            cfg.padding,
-            cfg.stride,
-        )
-    }
-}
-
 impl From<candle_nn::Conv2d> for Conv2d {
     fn from(inner: candle_nn::Conv2d) -> Self {
         Conv2d { inner }
     }
 }
 
-impl Module for Conv2d {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+impl Conv2d {
+    /// `relu(self.forward(x))` as one op where the fast kernels run ([`crate::conv2d_relu`]).
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, true)
+    }
+
+    /// The fast kernels' conv2d (with the fused ReLU if `relu`), or candle-nn's layer (then
+    /// [`crate::relu`]) for what they do not cover.
+    fn apply(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         let cfg = self.inner.config();
         if !crate::conv::handled(x) || cfg.dilation != 1 || cfg.groups != 1 {
-            return self.inner.forward(x);
+            let y = self.inner.forward(x)?;
+            return if relu { crate::relu(&y) } else { Ok(y) };
         }
-        crate::conv2d(
+        let conv = if relu {
+            crate::conv2d_relu
+        } else {
+            crate::conv2d
+        };
+        conv(
             x,
             self.inner.weight(),
             self.inner.bias(),
             cfg.padding,
             cfg.stride,
         )
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, false)
     }
 }
 
