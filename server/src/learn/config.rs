@@ -27,7 +27,7 @@ fn one() -> f32 {
     1.0
 }
 
-fn one_update() -> usize {
+fn one_usize() -> usize {
     1
 }
 
@@ -82,6 +82,11 @@ pub struct Config {
     /// Q learning rate.
     #[arg(long, default_value_t = 2.5e-4)]
     pub lr: f64,
+    /// Transitions summed in the Q target (multi-step returns, Sutton 1988; Rainbow's
+    /// n = 3). 1 is DQN's one-step target. Runs saved before this flag used 1.
+    #[arg(long, default_value_t = 1)]
+    #[serde(default = "one_usize")]
+    pub n_step: usize,
     /// Huber threshold of the Bellman error (1 = DQN's error clipping).
     #[arg(long, default_value_t = 1.0)]
     pub huber_delta: f32,
@@ -170,7 +175,7 @@ pub struct Config {
     /// update's time) with few nonzero rewards to learn from; more updates per model update
     /// cost little. Runs saved before this flag used 1.
     #[arg(long, default_value_t = 1)]
-    #[serde(default = "one_update")]
+    #[serde(default = "one_usize")]
     pub rp_updates: usize,
 
     // Bookkeeping.
@@ -213,9 +218,11 @@ impl Config {
             || self.ngf == 0
             || self.rollout_len == 0
             || self.rp_updates == 0
+            || self.n_step == 0
         {
             return Err(
-                "batch sizes, --ngf, --rollout-len and --rp-updates must be positive".into(),
+                "batch sizes, --ngf, --rollout-len, --rp-updates and --n-step must be positive"
+                    .into(),
             );
         }
         if self.replay_capacity < 1000 {

@@ -8,7 +8,7 @@ use crate::blocks::{BlockResult, Dynamics, RewardModel, RewardPrediction, ValueF
 use crate::nets::critic::Critic;
 use crate::nets::gdm::{Gdm, GdmConfig};
 use crate::nets::q::QNet;
-use crate::nets::rp::{reward_class, RewardPredictor, REWARD_CLASSES};
+use crate::nets::rp::{reward_class, RewardPredictor};
 use crate::nets::sn::SN_SUFFIX;
 use crate::nets::{noise, one_hot, seeded_init, signed_frames, to_u8_frames, unit_frames};
 use candle_core::{DType, Device, Result, Tensor, D};
@@ -218,7 +218,9 @@ impl Agent {
     }
 
     /// Huber TD loss of `net` on states `s` for the transitions at `ts`, toward the
-    /// Double-DQN target r + γ (1 − d) Q_target(s′, argmax_a Q(s′, a)).
+    /// Double-DQN target with `--n-step` returns:
+    /// Σ_{i<m} γ^i r_{t+i} + γ^m (1 − d) Q_target(s_{t+m}, argmax_a Q(s_{t+m}, a)),
+    /// m = n or fewer where the episode or the buffer ends first (n = 1: r + γ (1 − d) …).
     fn td_loss(
         &self,
         net: &QNet,
@@ -232,24 +234,32 @@ impl Agent {
             .iter()
             .map(|&t| replay.taken(t).expect("sampled transitions exist"))
             .collect();
-        let s_next = unit_frames(&stacks(replay, ts, 1), n, FRAMES, SIDE, &self.dev)?;
+        let parts: Vec<_> = ts
+            .iter()
+            .map(|&t| replay.n_step_return(t, cfg.n_step, cfg.gamma))
+            .collect();
+        let mut next = Vec::with_capacity(n * FRAMES * PIX);
+        for (&t, &(_, m, _)) in ts.iter().zip(&parts) {
+            let ok = replay.write_stack(t + m, &mut next);
+            debug_assert!(ok, "bootstrap states of sampled transitions are complete");
+        }
+        let s_next = unit_frames(&next, n, FRAMES, SIDE, &self.dev)?;
         let a_star = self.q.forward(&s_next)?.argmax(D::Minus1)?;
         let q_next = self
             .q_target
             .forward(&s_next)?
             .gather(&a_star.unsqueeze(1)?, 1)?
             .squeeze(1)?;
-        let r: Vec<f32> = taken
+        let (r, bootstrap): (Vec<f32>, Vec<f32>) = parts
             .iter()
-            .map(|t| REWARD_CLASSES[reward_class(t.reward)])
-            .collect();
-        let notdone: Vec<f32> = taken
-            .iter()
-            .map(|t| if t.terminal { 0.0 } else { 1.0 })
-            .collect();
+            .map(|&(sum, m, done)| {
+                let keep = if done { 0.0 } else { 1.0 };
+                (sum, keep * cfg.gamma.powi(m as i32))
+            })
+            .unzip();
         let r = Tensor::from_vec(r, n, &self.dev)?;
-        let nd = Tensor::from_vec(notdone, n, &self.dev)?;
-        let y = (r + ((q_next * nd)? * cfg.gamma as f64)?)?.detach();
+        let bootstrap = Tensor::from_vec(bootstrap, n, &self.dev)?;
+        let y = (r + (q_next * bootstrap)?)?.detach();
         let a = Tensor::from_vec(
             taken.iter().map(|t| t.action as u32).collect::<Vec<_>>(),
             (n, 1),

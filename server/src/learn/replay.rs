@@ -5,7 +5,7 @@
 //! `frames` newest frames up to `t`, padded at an episode start with the start frame
 //! (as Gymnasium's `FrameStackObservation`). A transition at `t` goes to frame `t + 1`.
 
-use crate::nets::rp::reward_class;
+use crate::nets::rp::{reward_class, REWARD_CLASSES};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -185,6 +185,25 @@ impl Replay {
                 None => false,
             }
         })
+    }
+
+    /// The parts of an n-step target from the valid transition at `t`: the discounted sum
+    /// of the clipped rewards of up to `n` transitions `t, t+1, …` of its episode, how many
+    /// were summed (`m`, so the bootstrap state is the one at `t + m`), and whether the
+    /// last of them ended the episode (then there is no bootstrap). It stops early at a
+    /// terminal step, at the last frame of a truncated episode and at the newest frame.
+    pub fn n_step_return(&self, t: u64, n: usize, gamma: f32) -> (f32, u64, bool) {
+        let (mut sum, mut discount, mut m) = (0.0f32, 1.0f32, 0u64);
+        while (m as usize) < n && t + m + 1 < self.next {
+            let Some(tk) = self.taken(t + m) else { break };
+            sum += discount * REWARD_CLASSES[reward_class(tk.reward)];
+            discount *= gamma;
+            m += 1;
+            if tk.terminal {
+                return (sum, m, true);
+            }
+        }
+        (sum, m, false)
     }
 
     /// The transition taken at `t` (which must be valid).
@@ -373,6 +392,32 @@ mod tests {
             },
             &frame(v),
         );
+    }
+
+    #[test]
+    fn n_step_returns_stop_at_terminals_truncations_and_the_newest_frame() {
+        let mut r = Replay::new(64, 2, 4);
+        r.push_start(&frame(1)); // t = 0
+        step(&mut r, 2, 0.0, false); // taken at 0
+        step(&mut r, 3, 2.0, false); // at 1: clipped to +1
+        step(&mut r, 4, 0.0, false); // at 2
+        step(&mut r, 5, -1.0, true); // at 3: terminal
+        r.push_start(&frame(10)); // t = 5
+        step(&mut r, 11, 1.0, false); // at 5; frame 6 ends a truncated episode
+        r.push_start(&frame(20)); // t = 7
+        step(&mut r, 21, 0.0, false); // at 7
+        step(&mut r, 22, 1.0, false); // at 8; frame 9 is the newest
+        let g = 0.5;
+        // n = 1 is the one-step target: r_t, bootstrap from t + 1.
+        assert_eq!(r.n_step_return(1, 1, g), (1.0, 1, false));
+        // Three steps within the episode.
+        assert_eq!(r.n_step_return(0, 3, g), (0.0 + 0.5 * 1.0 + 0.0, 3, false));
+        // Stops at the terminal step, with no bootstrap.
+        assert_eq!(r.n_step_return(1, 5, g), (1.0 + 0.25 * -1.0, 3, true));
+        // Stops at the end of a truncated episode (its last frame has no transition).
+        assert_eq!(r.n_step_return(5, 3, g), (1.0, 1, false));
+        // Stops at the newest frame.
+        assert_eq!(r.n_step_return(7, 3, g), (0.5, 2, false));
     }
 
     #[test]
