@@ -99,6 +99,12 @@ fn global_lock() -> std::sync::MutexGuard<'static, ()> {
     ALE_GLOBAL.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// Bytes of the Atari 2600's RAM.
+pub const RAM_BYTES: usize = 128;
+
+/// A copy of the console RAM.
+pub type Ram = [u8; RAM_BYTES];
+
 fn cstr(s: &str) -> CString {
     CString::new(s).expect("ALE keys are static strings without NUL")
 }
@@ -203,6 +209,17 @@ impl Ale {
         assert_eq!(out.len(), SCREEN_HEIGHT * SCREEN_WIDTH * 3);
         // SAFETY: out holds exactly one RGB screen.
         unsafe { ale_sys::getScreenRGB(self.ptr, out.as_mut_ptr()) }
+    }
+
+    /// The console's 128 bytes of RAM (game state: Pong keeps its ball and paddles there).
+    pub fn ram(&mut self) -> Ram {
+        let mut out = [0u8; RAM_BYTES];
+        // SAFETY: valid object; the 2600 has 128 bytes of RAM, the size getRAM writes.
+        unsafe {
+            debug_assert_eq!(ale_sys::getRAMSize(self.ptr), RAM_BYTES as i32);
+            ale_sys::getRAM(self.ptr, out.as_mut_ptr());
+        }
+        out
     }
 
     /// Saves the emulator state (≈ 3 µs). The screen is not part of it.

@@ -4,7 +4,7 @@
 //! (padding with the reset frame), with sticky actions done here per emulator frame
 //! with our own seeded RNG, exactly where ALE does them.
 
-use super::ale::{Ale, ACTION_NAMES, SCREEN_HEIGHT, SCREEN_WIDTH};
+use super::ale::{Ale, Ram, ACTION_NAMES, RAM_BYTES, SCREEN_HEIGHT, SCREEN_WIDTH};
 use super::resize::AreaResize;
 use super::rom::Rom;
 use gats_schemas::{EnvOptions, StepInfo};
@@ -153,6 +153,8 @@ pub struct AtariEnv {
     resize: AreaResize,
     /// AtariPreprocessing's `obs_buffer[0]` and `[1]`.
     buf: [Vec<u8>; 2],
+    /// The RAM at the frames of `buf` (not in snapshots: only for detector checks).
+    rams: [Ram; 2],
     /// Ring of the last `stack_size` processed frames; `head` is the oldest.
     stack: Vec<Vec<u8>>,
     head: usize,
@@ -182,6 +184,7 @@ impl AtariEnv {
             seeded: false,
             resize: AreaResize::new(SCREEN_HEIGHT, SCREEN_WIDTH, s, s),
             buf: [vec![0; RAW], vec![0; RAW]],
+            rams: [[0; RAM_BYTES]; 2],
             stack: vec![vec![0; s * s]; options.stack_size as usize],
             head: 0,
             last_action: NOOP,
@@ -283,8 +286,10 @@ impl AtariEnv {
             }
             if fs >= 2 && t == fs - 2 {
                 self.ale.screen_grayscale(&mut self.buf[1]);
+                self.rams[1] = self.ale.ram();
             } else if t == fs - 1 {
                 self.ale.screen_grayscale(&mut self.buf[0]);
+                self.rams[0] = self.ale.ram();
             }
         }
         let frame = self.pooled_frame();
@@ -342,6 +347,12 @@ impl AtariEnv {
             episode_return: self.episode_return,
             ..Default::default()
         }
+    }
+
+    /// The console RAM at the two emulator frames max-pooled into the newest frame of the
+    /// last step, older first: ground truth for object detectors.
+    pub fn pooled_rams(&self) -> [Ram; 2] {
+        [self.rams[1], self.rams[0]]
     }
 
     /// The emulator, for planners that clone and restore its state.
