@@ -487,6 +487,7 @@ impl Trainer {
         let returns: Vec<(f64, f64)> = self.returns.iter().map(|&(s, r)| (s as f64, r)).collect();
         plot::line_chart(
             &self.out.join("curves.png"),
+            "agent step",
             &[
                 ("episode return", returns),
                 ("q loss", col(1)),
