@@ -217,9 +217,23 @@ fn eval_runs_on_an_exported_model() {
         "2",
         "--samples",
         "4",
+        "--play-steps",
+        "40",
     ]);
     let csv = std::fs::read_to_string(out.join("eval.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "header + 2 steps: {csv}");
+    assert!(
+        csv.starts_with("k,ball_px,copy_ball_px,ball_presence"),
+        "{csv}"
+    );
+    let play = std::fs::read_to_string(out.join("eval_play.csv")).unwrap();
+    let envs: Vec<&str> = play
+        .lines()
+        .skip(1)
+        .map(|l| &l[..l.find(',').unwrap()])
+        .collect();
+    assert_eq!(envs, ["dream", "real"], "{play}");
+    assert!(out.join("eval.png").exists() && out.join("eval_frames.png").exists());
     let meta: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("meta.json")).unwrap()).unwrap();
     let f = &meta["fidelity"];
@@ -227,4 +241,23 @@ fn eval_runs_on_an_exported_model() {
     let counted: u64 = confusion.iter().flatten().sum();
     assert_eq!(counted, f["transitions"].as_u64().unwrap());
     assert!(counted > 100, "{counted} held-out transitions");
+    for key in [
+        "ball_px",
+        "copy_ball_px",
+        "ball_presence",
+        "changed_l1",
+        "copy_changed_l1",
+    ] {
+        assert_eq!(
+            f[key].as_array().map(Vec::len),
+            Some(2),
+            "{key}: {}",
+            f[key]
+        );
+    }
+    // Presence agreement is a share; the long-horizon play is recorded for both envs.
+    let presence = f["copy_ball_presence"][0].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&presence), "{presence}");
+    assert_eq!(f["real_steps"].as_u64(), Some(40));
+    assert_eq!(f["dream_steps"].as_u64(), Some(40));
 }

@@ -4,15 +4,16 @@
 //! cargo run --release -p gats-server --bin gats-train -- train --depth 1 --steps 200000 --out runs/h1
 //! cargo run --release -p gats-server --bin gats-train -- train --resume runs/h1 --steps 400000
 //! cargo run --release -p gats-server --bin gats-train -- eval --model runs/h1
+//! cargo run --release -p gats-server --bin gats-train -- collect --agent models/pong --out runs/data
+//! cargo run --release -p gats-server --bin gats-train -- model --data runs/data --init-from models/pong --out runs/model
 //! ```
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use gats_server::ckpt::Checkpoint;
 use gats_server::env::Rom;
-use gats_server::learn::nets::Agent;
-use gats_server::learn::train::{device, env_options, Trainer};
-use gats_server::learn::{eval, plot, Config};
+use gats_server::learn::train::{env_options, Trainer};
+use gats_server::learn::{eval, plot, stages, Config};
 use rand::SeedableRng;
 use std::path::{Path, PathBuf};
 
@@ -38,16 +39,77 @@ enum Cmd {
         #[arg(long, default_value = "runs/gats")]
         out: PathBuf,
         /// Continue the run in this directory (its config is kept; --steps may raise the total).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "init_from")]
         resume: Option<PathBuf>,
+        /// Start the nets from an exported model or a run (every net it holds; the target
+        /// net from its Q): a warm start for value learning in stages.
+        #[arg(long)]
+        init_from: Option<PathBuf>,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
         #[command(flatten)]
         config: Box<Config>,
     },
-    /// Fidelity of a trained model on held-out real episodes; writes eval.csv, eval.png
-    /// and the figures into the checkpoint's metadata.
+    /// Plays real Pong with the mixed policy (an agent's greedy Q, the ball tracker and
+    /// random actions, in stretches of 32 steps) and writes the transitions as a dataset
+    /// (dataset.bin, dataset.json) for `gats-train model`.
+    Collect {
+        /// The dataset directory.
+        #[arg(long, default_value = "runs/data")]
+        out: PathBuf,
+        /// An exported model or run whose Q plays the agent's stretches (without one: the
+        /// tracker plays them).
+        #[arg(long)]
+        agent: Option<PathBuf>,
+        /// Transitions to collect.
+        #[arg(long, default_value_t = 100_000)]
+        steps: u64,
+        /// Seed of the resets and of the policy's draws.
+        #[arg(long, default_value_t = 5)]
+        seed: u64,
+        /// Sticky-action probability (0 = the paper's deterministic Pong; v5: 0.25).
+        #[arg(long, default_value_t = 0.0)]
+        repeat_action_probability: f64,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Trains the model (GDM + critic + RP + Q′) on a collected dataset with Q frozen: the
+    /// recipe's model stage.
+    Model {
+        /// Run directory: checkpoint, metrics.csv, curves.png, frames.png.
+        #[arg(long, default_value = "runs/model")]
+        out: PathBuf,
+        /// The dataset directory (`gats-train collect`).
+        #[arg(long, required_unless_present = "resume")]
+        data: Option<PathBuf>,
+        /// Start the nets from an exported model or a run (its Q is the frozen Q).
+        #[arg(long)]
+        init_from: Option<PathBuf>,
+        /// Continue the stage in this directory (--updates may raise the total).
+        #[arg(long, conflicts_with_all = ["data", "init_from"])]
+        resume: Option<PathBuf>,
+        /// Model updates in total.
+        #[arg(long, default_value_t = 1500)]
+        updates: u64,
+        /// Updates between metric rows.
+        #[arg(long, default_value_t = 10)]
+        log_every: u64,
+        /// Updates between checkpoints (with curves and a frame strip).
+        #[arg(long, default_value_t = 100)]
+        ckpt_every: u64,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+        #[command(flatten)]
+        config: Box<Config>,
+    },
+    /// Fidelity of a trained model on held-out real play (agent, ball tracker and random
+    /// actions mixed): object-level and pixel errors per rollout step beside copying,
+    /// RP mistakes, the Q gap, and long-horizon play in the dream beside the real env.
+    /// Writes eval.csv (per step k), eval_play.csv (dream vs real), eval.png (the errors
+    /// against k), eval_frames.png (a rollout) and the figures into meta.json.
     Eval {
         /// A run, checkpoint or export directory.
         #[arg(long)]
@@ -58,12 +120,18 @@ enum Cmd {
         /// Cap on held-out agent steps.
         #[arg(long, default_value_t = 4000)]
         max_steps: u64,
-        /// Rollout horizon.
-        #[arg(long, default_value_t = 8)]
+        /// Rollout horizon (steps after a sync).
+        #[arg(long, default_value_t = 16)]
         horizon: usize,
         /// Rollout start points.
-        #[arg(long, default_value_t = 128)]
+        #[arg(long, default_value_t = 256)]
         samples: usize,
+        /// Agent steps of long-horizon play in the dream and in the real env (0: none).
+        #[arg(long, default_value_t = 5000)]
+        play_steps: u64,
+        /// Sticky-action probability of the held-out play [default: the model's own].
+        #[arg(long)]
+        repeat_action_probability: Option<f64>,
         /// Seed of the held-out episodes (kept apart from training seeds).
         #[arg(long, default_value_t = 1_000_003)]
         seed: u64,
@@ -102,6 +170,144 @@ fn model_dirs(model: &Path) -> (PathBuf, PathBuf) {
     (dir, run)
 }
 
+/// What `gats-train eval` measures.
+struct EvalArgs {
+    episodes: u64,
+    max_steps: u64,
+    horizon: usize,
+    samples: usize,
+    play_steps: u64,
+    repeat_action_probability: Option<f64>,
+    seed: u64,
+}
+
+/// `gats-train eval`: see [`Cmd::Eval`].
+fn evaluate(model: &Path, rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
+    use gats_server::serve::model::{ModelHandle, ServedModel};
+    // The nets gats-serve loads, loaded as it loads them: an export directory (no target
+    // net, no critic) evaluates as well as a run.
+    let served = ServedModel::load(model)?;
+    let cfg = served.meta.config.clone();
+    let mut opts = env_options(&cfg);
+    if let Some(p) = a.repeat_action_probability {
+        opts.repeat_action_probability = p;
+    }
+    let agent = &served.agent;
+    let (held_out, eps) = eval::collect(agent, rom, opts.clone(), a.episodes, a.max_steps, a.seed)?;
+    let f = eval::fidelity(agent, &held_out, eps, a.horizon, a.samples, a.seed)?;
+    let (dir, run) = model_dirs(model);
+    let mut csv = String::from(
+        "k,ball_px,copy_ball_px,ball_presence,copy_ball_presence,player_px,copy_player_px,\
+         opponent_px,copy_opponent_px,changed_l1,copy_changed_l1,psnr_db,copy_psnr_db,l1\n",
+    );
+    for k in 0..a.horizon {
+        csv.push_str(&format!(
+            "{},{:.3},{:.3},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4}\n",
+            k + 1,
+            f.ball_px[k],
+            f.copy_ball_px[k],
+            f.ball_presence[k],
+            f.copy_ball_presence[k],
+            f.player_px[k],
+            f.copy_player_px[k],
+            f.opponent_px[k],
+            f.copy_opponent_px[k],
+            f.changed_l1[k],
+            f.copy_changed_l1[k],
+            f.psnr[k],
+            f.copy_psnr[k],
+            f.l1[k],
+        ));
+    }
+    std::fs::write(run.join("eval.csv"), csv)?;
+    let by_k = |v: &[f64]| -> Vec<(f64, f64)> {
+        v.iter()
+            .enumerate()
+            .map(|(k, &y)| ((k + 1) as f64, y))
+            .collect()
+    };
+    let vs_copy = |title, y_label, m: &[f64], c: &[f64]| plot::Panel {
+        title,
+        x_label: "rollout step k after a sync",
+        y_label,
+        series: vec![("model", by_k(m)), ("copy the synced frame", by_k(c))],
+    };
+    plot::charts(
+        &run.join("eval.png"),
+        &[
+            vs_copy(
+                "Ball centroid error (median)",
+                "px",
+                &f.ball_px,
+                &f.copy_ball_px,
+            ),
+            vs_copy(
+                "Ball presence agreement",
+                "share",
+                &f.ball_presence,
+                &f.copy_ball_presence,
+            ),
+            vs_copy(
+                "Player paddle error (median)",
+                "px",
+                &f.player_px,
+                &f.copy_player_px,
+            ),
+            vs_copy(
+                "L1 on the pixels that changed since the sync",
+                "0..255",
+                &f.changed_l1,
+                &f.copy_changed_l1,
+            ),
+        ],
+    )?;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
+    if let Some(rows) = eval::rollout_strip(agent, &held_out, a.horizon, &mut rng)? {
+        plot::frame_strip(&run.join("eval_frames.png"), &rows, 84)?;
+    }
+    let mut json = serde_json::to_value(&f)?;
+    if a.play_steps > 0 {
+        let handle = ModelHandle::spawn(ServedModel::load(model)?)?;
+        let (dream, real) = eval::long_horizon(&handle, rom, opts.clone(), a.play_steps, a.seed)?;
+        let mut csv = String::from(
+            "env,steps,player_points_per_1k,opponent_points_per_1k,mean_rally_steps,ball_share,episodes\n",
+        );
+        for (name, p) in [("dream", dream), ("real", real)] {
+            csv.push_str(&format!(
+                "{name},{},{:.3},{:.3},{:.2},{:.4},{}\n",
+                p.steps,
+                p.player_points_per_1k,
+                p.opponent_points_per_1k,
+                p.mean_rally_steps,
+                p.ball_share,
+                p.episodes
+            ));
+            for (k, v) in serde_json::to_value(p)?.as_object().into_iter().flatten() {
+                json[format!("{name}_{k}")] = v.clone();
+            }
+        }
+        std::fs::write(run.join("eval_play.csv"), csv)?;
+    }
+    json["eval_repeat_action_probability"] = opts.repeat_action_probability.into();
+    // Record the figures in the checkpoint's metadata (served by gats-serve's info).
+    let meta_path = dir.join("meta.json");
+    let mut meta: serde_json::Value = serde_json::from_slice(&std::fs::read(&meta_path)?)?;
+    meta["fidelity"] = json.clone();
+    std::fs::write(&meta_path, serde_json::to_vec_pretty(&meta)?)?;
+    println!("{}", serde_json::to_string_pretty(&json)?);
+    Ok(())
+}
+
+/// Whether the train/model subcommand's flag `id` was given on the command line (not
+/// its default): `--steps N` and `--steps=N` alike.
+fn given(id: &str) -> bool {
+    use clap::CommandFactory;
+    let m = Args::command().get_matches();
+    m.subcommand()
+        .and_then(|(_, sub)| sub.value_source(id))
+        .is_some_and(|s| s == clap::parser::ValueSource::CommandLine)
+}
+
 fn main() -> anyhow::Result<()> {
     gats_server::keep_freed_memory();
     tracing_subscriber::fmt()
@@ -113,14 +319,13 @@ fn main() -> anyhow::Result<()> {
         Cmd::Train {
             out,
             resume,
+            init_from,
             quiet,
             config,
         } => {
             let mut t = match resume {
                 Some(dir) => {
-                    let steps = std::env::args()
-                        .any(|a| a == "--steps")
-                        .then_some(config.steps);
+                    let steps = given("steps").then_some(config.steps);
                     Trainer::resume(&dir, &rom, steps)
                         .with_context(|| format!("resuming {}", dir.display()))?
                 }
@@ -130,7 +335,12 @@ fn main() -> anyhow::Result<()> {
                         config.replay_capacity,
                         (config.replay_capacity * 84 * 84) as f64 / (1u64 << 30) as f64
                     );
-                    Trainer::new(*config, &rom, &out)?
+                    let t = Trainer::new(*config, &rom, &out)?;
+                    if let Some(dir) = init_from {
+                        let nets = stages::warm_start(&t.agent, &dir)?;
+                        eprintln!("warm start from {}: {}", dir.display(), nets.join(", "));
+                    }
+                    t
                 }
             };
             let start = std::time::Instant::now();
@@ -149,49 +359,80 @@ fn main() -> anyhow::Result<()> {
                 last.join(" ")
             );
         }
+        Cmd::Collect {
+            out,
+            agent,
+            steps,
+            seed,
+            repeat_action_probability,
+            quiet,
+        } => {
+            let served = agent
+                .as_ref()
+                .map(|dir| gats_server::serve::model::ServedModel::load(dir))
+                .transpose()?;
+            let opts = gats_schemas::EnvOptions {
+                repeat_action_probability,
+                ..gats_schemas::EnvOptions::default()
+            };
+            let player = served
+                .as_ref()
+                .zip(agent.as_deref())
+                .map(|(m, p)| (&m.agent, p));
+            let info = stages::collect(&rom, player, opts, steps, seed, &out, quiet)?;
+            println!("{}", serde_json::to_string_pretty(&info)?);
+        }
+        Cmd::Model {
+            out,
+            data,
+            init_from,
+            resume,
+            updates,
+            log_every,
+            ckpt_every,
+            quiet,
+            config,
+        } => {
+            let mut stage = match (resume, data) {
+                (Some(dir), _) => {
+                    stages::ModelStage::resume(&dir, given("updates").then_some(updates))
+                        .with_context(|| format!("resuming {}", dir.display()))?
+                }
+                (None, Some(data)) => {
+                    stages::ModelStage::new(*config, &data, init_from.as_deref(), updates, &out)?
+                }
+                (None, None) => anyhow::bail!("--data or --resume is needed"),
+            };
+            let start = std::time::Instant::now();
+            stage.run(log_every, ckpt_every, quiet)?;
+            eprintln!(
+                "done: {} model updates in {:.0} s",
+                stage.updates,
+                start.elapsed().as_secs_f64()
+            );
+        }
         Cmd::Eval {
             model,
             episodes,
             max_steps,
             horizon,
             samples,
+            play_steps,
+            repeat_action_probability,
             seed,
-        } => {
-            // Only the nets eval uses, so an export directory (no target net, no critic)
-            // evaluates as well as a run.
-            use gats_server::serve::model::SERVED_NETS;
-            let ck = Checkpoint::load(&model, &SERVED_NETS, &[])?;
-            let cfg = ck.meta.config.clone();
-            let dev = device(cfg.device)?;
-            let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
-            let agent = Agent::new(&cfg, ck.meta.num_actions, &dev, &mut rng)?;
-            gats_server::serve::model::load_served_nets(&agent, &ck, &model)?;
-            let (held_out, eps) =
-                eval::collect(&agent, &rom, env_options(&cfg), episodes, max_steps, seed)?;
-            let f = eval::fidelity(&agent, &held_out, eps, horizon, samples, seed)?;
-            let (dir, run) = model_dirs(&model);
-            let mut csv = String::from("k,psnr_db,l1,copy_last_psnr_db\n");
-            for k in 0..horizon {
-                csv.push_str(&format!(
-                    "{},{:.3},{:.4},{:.3}\n",
-                    k + 1,
-                    f.psnr[k],
-                    f.l1[k],
-                    f.copy_psnr[k]
-                ));
-            }
-            std::fs::write(run.join("eval.csv"), csv)?;
-            if let Some(rows) = eval::rollout_strip(&agent, &held_out, horizon, &mut rng)? {
-                plot::frame_strip(&run.join("eval.png"), &rows, 84)?;
-            }
-            let json = serde_json::to_value(&f)?;
-            // Record the figures in the checkpoint's metadata (served by gats-serve's info).
-            let meta_path = dir.join("meta.json");
-            let mut meta: serde_json::Value = serde_json::from_slice(&std::fs::read(&meta_path)?)?;
-            meta["fidelity"] = json.clone();
-            std::fs::write(&meta_path, serde_json::to_vec_pretty(&meta)?)?;
-            println!("{}", serde_json::to_string_pretty(&json)?);
-        }
+        } => evaluate(
+            &model,
+            &rom,
+            EvalArgs {
+                episodes,
+                max_steps,
+                horizon,
+                samples,
+                play_steps,
+                repeat_action_probability,
+                seed,
+            },
+        )?,
         Cmd::Export { model, out, f32 } => {
             use gats_server::serve::model::SERVED_NETS;
             let ck = Checkpoint::load(&model, &SERVED_NETS, &[])?;
@@ -218,6 +459,8 @@ fn main() -> anyhow::Result<()> {
                 "frames.png",
                 "eval.png",
                 "eval.csv",
+                "eval_frames.png",
+                "eval_play.csv",
                 "metrics.csv",
                 "episodes.csv",
             ] {

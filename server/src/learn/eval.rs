@@ -1,12 +1,21 @@
-//! Fidelity of a learned model on held-out real trajectories: k-step self-fed rollout
-//! PSNR and L1 (k = 1..8), RP mistakes per episode, and the relative gap of Q on a
-//! generated vs the real next state.
+//! Fidelity of a learned model on held-out real trajectories, at the level of Pong's
+//! objects and of pixels, each figure beside the copy-the-synced-frame baseline:
+//! k-step self-fed rollouts (k = 1..=horizon) scored by ball centroid error, ball
+//! presence agreement, both paddles' vertical error, changed-pixel L1 and PSNR; RP
+//! mistakes per episode; the relative gap of Q on a generated vs the real next state;
+//! and long-horizon play statistics of the dream beside the real env's under one policy.
+//!
+//! The held-out play mixes the agent, a frame-based ball tracker and random actions
+//! ([`MixedPolicy`]), so that it has rallies, points to both sides and serves.
 
 use super::nets::{Agent, FRAMES, SIDE};
 use super::replay::{Replay, Taken};
-use crate::env::{AtariEnv, Rom};
+use crate::env::objects::{changed_pixel_l1, track, ObjectErrors};
+use crate::env::{AtariEnv, Objects, Rom};
 use crate::nets::rp::reward_class;
 use crate::nets::{one_hot, signed_frames};
+use crate::serve::dream::Dream;
+use crate::serve::model::ModelHandle;
 use candle_core::D;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
@@ -14,15 +23,38 @@ use serde::Serialize;
 
 const PIX: usize = SIDE * SIDE;
 
-/// The fidelity report.
+/// The fidelity report (`meta.json`'s `fidelity`): lists are per rollout step k = 1..,
+/// `copy_*` the same figure for copying the frame the rollout started from.
 #[derive(Debug, Clone, Serialize)]
 pub struct Fidelity {
-    /// Mean PSNR (dB) of the k-step self-fed prediction, k = 1..=horizon.
+    /// Median ball centroid error (px), over rollouts where both frames have a ball.
+    pub ball_px: Vec<f64>,
+    /// Copying's.
+    pub copy_ball_px: Vec<f64>,
+    /// Share of rollouts where the generated and the true frame agree on a ball.
+    pub ball_presence: Vec<f64>,
+    /// Copying's.
+    pub copy_ball_presence: Vec<f64>,
+    /// Median vertical error of the player's paddle (px).
+    pub player_px: Vec<f64>,
+    /// Copying's.
+    pub copy_player_px: Vec<f64>,
+    /// Median vertical error of the opponent's paddle (px).
+    pub opponent_px: Vec<f64>,
+    /// Copying's.
+    pub copy_opponent_px: Vec<f64>,
+    /// Mean L1 (0..255) over the pixels the true frame changed since the synced one.
+    pub changed_l1: Vec<f64>,
+    /// Copying's.
+    pub copy_changed_l1: Vec<f64>,
+    /// Mean PSNR (dB) of the k-step self-fed prediction.
     pub psnr: Vec<f64>,
     /// Mean L1 (pixel units, 0..255) likewise.
     pub l1: Vec<f64>,
-    /// Mean PSNR of "the next frame equals the last one", the floor a model must beat.
+    /// Mean PSNR of copying.
     pub copy_psnr: Vec<f64>,
+    /// Rollouts per k.
+    pub rollouts: usize,
     /// RP reward-class mistakes per held-out episode (on real next frames).
     pub rp_mistakes_per_episode: f64,
     /// RP mistakes per episode on generated next frames (what the planner sees).
@@ -38,8 +70,105 @@ pub struct Fidelity {
     pub transitions: usize,
 }
 
-/// Plays `episodes` held-out episodes with ε-greedy Q (ε = 0.05) from `seed` and stores
-/// them in a replay buffer.
+/// What the evaluation policy does for a stretch of steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    Agent,
+    Tracker,
+    Random,
+}
+
+/// Shares of the [`MixedPolicy`]'s stretches (they need not sum to 1: they are weights).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+pub struct Shares {
+    /// The agent's greedy Q.
+    pub agent: f64,
+    /// The ball tracker.
+    pub tracker: f64,
+    /// Uniform random actions.
+    pub random: f64,
+}
+
+impl Default for Shares {
+    fn default() -> Self {
+        Shares {
+            agent: 0.4,
+            tracker: 0.4,
+            random: 0.2,
+        }
+    }
+}
+
+/// The evaluation (and data collection) policy: in stretches of
+/// [`MixedPolicy::STRETCH`] steps, the agent's greedy Q, the ball tracker or uniform
+/// random actions ([`Shares`], by default 40 / 40 / 20 %); 5 % random actions within the
+/// first two. Rallies come from the tracker, points to both sides and serves from all
+/// three; the agent's share shows the states it visits itself.
+pub struct MixedPolicy {
+    rng: Pcg64,
+    shares: Shares,
+    mode: Mode,
+    left: u32,
+    num_actions: usize,
+}
+
+impl MixedPolicy {
+    /// Steps each mode lasts.
+    pub const STRETCH: u32 = 32;
+
+    /// A policy over `num_actions` actions with the default shares, its draws from `seed`.
+    pub fn new(num_actions: usize, seed: u64) -> Self {
+        Self::with_shares(num_actions, seed, Shares::default())
+    }
+
+    /// The same with other shares.
+    pub fn with_shares(num_actions: usize, seed: u64, shares: Shares) -> Self {
+        MixedPolicy {
+            rng: Pcg64::seed_from_u64(seed ^ 0x706f_6c69_6379),
+            shares,
+            mode: Mode::Random,
+            left: 0,
+            num_actions,
+        }
+    }
+
+    /// The action for the frame stack `obs`; `q` gives the agent's action values for it
+    /// (called only in the agent's stretches).
+    pub fn act(
+        &mut self,
+        obs: &[u8],
+        q: impl FnOnce(&[u8]) -> anyhow::Result<Vec<f32>>,
+    ) -> anyhow::Result<usize> {
+        if self.left == 0 {
+            let Shares {
+                agent,
+                tracker,
+                random,
+            } = self.shares;
+            let u = self.rng.gen::<f64>() * (agent + tracker + random);
+            self.mode = if u < agent {
+                Mode::Agent
+            } else if u < agent + tracker {
+                Mode::Tracker
+            } else {
+                Mode::Random
+            };
+            self.left = Self::STRETCH;
+        }
+        self.left -= 1;
+        if self.mode == Mode::Random || self.rng.gen_bool(0.05) {
+            return Ok(self.rng.gen_range(0..self.num_actions));
+        }
+        Ok(match self.mode {
+            Mode::Agent => crate::plan::argmax(&q(obs)?),
+            _ => track(&obs[obs.len() - PIX..], 1.0),
+        })
+    }
+}
+
+/// Plays held-out real Pong with [`MixedPolicy`] from `seed` until `episodes` end or
+/// `max_steps` pass, and stores it in a replay buffer; returns it with the episodes
+/// played (at least 1).
 pub fn collect(
     agent: &Agent,
     rom: &Rom,
@@ -49,18 +178,14 @@ pub fn collect(
     seed: u64,
 ) -> anyhow::Result<(Replay, u64)> {
     let mut env = AtariEnv::new(rom, opts)?;
-    let mut rng = Pcg64::seed_from_u64(seed);
+    let mut policy = MixedPolicy::new(agent.num_actions, seed);
     let mut replay = Replay::new((max_steps + episodes + 16).max(1100) as usize, SIDE, FRAMES);
     let (mut done_episodes, mut steps) = (0, 0);
     env.reset(Some(seed));
     replay.push_start(env.newest_frame());
     let mut obs = env.observation();
     while done_episodes < episodes && steps < max_steps {
-        let a = if rng.gen_bool(0.05) {
-            rng.gen_range(0..agent.num_actions)
-        } else {
-            crate::plan::argmax(&agent.q_values(&agent.q, &obs)?[0])
-        };
+        let a = policy.act(&obs, |o| Ok(agent.q_values(&agent.q, o)?.remove(0)))?;
         let s = env.step(a as i64)?;
         replay.push_step(
             Taken {
@@ -79,6 +204,129 @@ pub fn collect(
         env.write_observation(&mut obs);
     }
     Ok((replay, done_episodes.max(1)))
+}
+
+/// Long-horizon statistics of one run of play.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct PlayStats {
+    /// Agent steps played.
+    pub steps: u64,
+    /// Points the player (the agent's side) won per 1,000 steps.
+    pub player_points_per_1k: f64,
+    /// Points the opponent won per 1,000 steps.
+    pub opponent_points_per_1k: f64,
+    /// Mean steps from the start of a rally (an episode start or the last point) to its
+    /// point.
+    pub mean_rally_steps: f64,
+    /// Share of frames with a ball on the playfield.
+    pub ball_share: f64,
+    /// Episodes begun (resets).
+    pub episodes: u64,
+}
+
+#[derive(Default)]
+struct Tally {
+    steps: u64,
+    won: u64,
+    lost: u64,
+    rally: u64,
+    rallies: Vec<u64>,
+    ball: u64,
+    episodes: u64,
+}
+
+impl Tally {
+    fn start(&mut self) {
+        self.episodes += 1;
+        self.rally = 0;
+    }
+
+    fn step(&mut self, reward: f64, frame: &[u8]) {
+        self.steps += 1;
+        self.rally += 1;
+        self.ball += Objects::detect(frame).ball.is_some() as u64;
+        if reward != 0.0 {
+            if reward > 0.0 {
+                self.won += 1;
+            } else {
+                self.lost += 1;
+            }
+            self.rallies.push(self.rally);
+            self.rally = 0;
+        }
+    }
+
+    fn stats(&self) -> PlayStats {
+        let per_1k = |n: u64| n as f64 * 1000.0 / self.steps.max(1) as f64;
+        PlayStats {
+            steps: self.steps,
+            player_points_per_1k: per_1k(self.won),
+            opponent_points_per_1k: per_1k(self.lost),
+            mean_rally_steps: if self.rallies.is_empty() {
+                f64::NAN
+            } else {
+                self.rallies.iter().sum::<u64>() as f64 / self.rallies.len() as f64
+            },
+            ball_share: self.ball as f64 / self.steps.max(1) as f64,
+            episodes: self.episodes,
+        }
+    }
+}
+
+/// [`MixedPolicy`] for `steps` agent steps in the dream of `model` (reset from a real
+/// reset when a dreamed episode ends) and, with the same policy seed, in the real env:
+/// `(dream, real)`.
+pub fn long_horizon(
+    model: &ModelHandle,
+    rom: &Rom,
+    opts: gats_schemas::EnvOptions,
+    steps: u64,
+    seed: u64,
+) -> anyhow::Result<(PlayStats, PlayStats)> {
+    let n = model.num_actions();
+    let q = |o: &[u8]| -> anyhow::Result<Vec<f32>> {
+        Ok(model
+            .values(o.to_vec(), false)
+            .map_err(anyhow::Error::msg)?
+            .remove(0))
+    };
+
+    let mut dream = Dream::new(AtariEnv::new(rom, opts.clone())?, None);
+    let mut policy = MixedPolicy::new(n, seed);
+    let mut tally = Tally::default();
+    dream.reset(Some(seed));
+    tally.start();
+    while tally.steps < steps {
+        let a = policy.act(dream.observation(), q)?;
+        let s = dream
+            .step(a as i64, model, true)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let obs = dream.observation();
+        tally.step(s.reward, &obs[obs.len() - PIX..]);
+        if s.terminated || s.truncated {
+            dream.reset(None);
+            tally.start();
+        }
+    }
+    let dreamed = tally.stats();
+
+    let mut env = AtariEnv::new(rom, opts)?;
+    let mut policy = MixedPolicy::new(n, seed);
+    let mut tally = Tally::default();
+    env.reset(Some(seed));
+    tally.start();
+    let mut obs = env.observation();
+    while tally.steps < steps {
+        let a = policy.act(&obs, q)?;
+        let s = env.step(a as i64)?;
+        tally.step(s.reward, env.newest_frame());
+        if s.terminated || s.truncated {
+            env.reset(None);
+            tally.start();
+        }
+        env.write_observation(&mut obs);
+    }
+    Ok((dreamed, tally.stats()))
 }
 
 fn psnr(a: &[u8], b: &[u8]) -> f64 {
@@ -159,6 +407,59 @@ pub fn rollout_strip(
     Ok(Some(vec![real, gen, diff]))
 }
 
+/// The figures of one rollout step k, pooled over rollouts: `[model, copy]`.
+#[derive(Debug, Clone, Default)]
+struct AtK {
+    ball: [Vec<f32>; 2],
+    presence: [u64; 2],
+    player: [Vec<f32>; 2],
+    opponent: [Vec<f32>; 2],
+    changed: [(f64, u64); 2],
+    psnr: [f64; 2],
+    l1: f64,
+    n: [u64; 2],
+}
+
+impl AtK {
+    /// Adds the prediction `pred` (objects `found`) of the true frame `real` (objects
+    /// `truth`), rolled out from `synced`, as entry `i` (0 model, 1 copy).
+    fn add(
+        &mut self,
+        i: usize,
+        pred: &[u8],
+        found: &Objects,
+        real: &[u8],
+        truth: &Objects,
+        synced: &[u8],
+    ) {
+        let e: ObjectErrors = found.errors(truth);
+        self.ball[i].extend(e.ball_px);
+        self.presence[i] += e.ball_agree as u64;
+        self.player[i].extend(e.player_px);
+        self.opponent[i].extend(e.opponent_px);
+        let (sum, count) = changed_pixel_l1(pred, real, synced);
+        self.changed[i].0 += sum;
+        self.changed[i].1 += count;
+        self.psnr[i] += psnr(pred, real);
+        self.n[i] += 1;
+    }
+}
+
+/// The median of `v` (NaN when empty).
+fn median(v: &[f32]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = v.to_vec();
+    v.sort_by(f32::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m] as f64
+    } else {
+        (v[m - 1] as f64 + v[m] as f64) / 2.0
+    }
+}
+
 /// Evaluates `agent` on the held-out transitions in `replay` (`episodes` of them).
 pub fn fidelity(
     agent: &Agent,
@@ -172,24 +473,22 @@ pub fn fidelity(
     let starts = replay
         .sample(&mut rng, samples, horizon, 0.0)
         .ok_or_else(|| anyhow::anyhow!("held-out set too short for {horizon}-step rollouts"))?;
-    let (mut psnr_k, mut l1_k, mut copy_k) =
-        (vec![0.0; horizon], vec![0.0; horizon], vec![0.0; horizon]);
+    let mut at_k = vec![AtK::default(); horizon];
     for chunk in starts.chunks(16) {
         let gen = rollouts(agent, replay, chunk, horizon, &mut rng)?;
         for (g, &t) in gen.iter().zip(chunk) {
-            for k in 0..horizon {
+            let synced = replay.frame(t);
+            let copied = Objects::detect(synced);
+            for (k, acc) in at_k.iter_mut().enumerate() {
                 let real = replay.frame(t + k as u64 + 1);
-                psnr_k[k] += psnr(&g[k], real);
-                l1_k[k] += l1(&g[k], real);
-                copy_k[k] += psnr(replay.frame(t), real);
+                let truth = Objects::detect(real);
+                acc.add(0, &g[k], &Objects::detect(&g[k]), real, &truth, synced);
+                acc.add(1, synced, &copied, real, &truth, synced);
+                acc.l1 += l1(&g[k], real);
             }
         }
     }
-    let n = starts.len() as f64;
-    for v in [&mut psnr_k, &mut l1_k, &mut copy_k] {
-        v.iter_mut().for_each(|x| *x /= n);
-    }
-
+    let col = |f: fn(&AtK) -> f64| at_k.iter().map(f).collect::<Vec<f64>>();
     // RP mistakes and the Q gap over every stored transition.
     let all: Vec<u64> = (0..replay.len() as u64)
         .filter(|&t| replay.valid_sequence(t, 1))
@@ -247,9 +546,20 @@ pub fn fidelity(
         }
     }
     Ok(Fidelity {
-        psnr: psnr_k,
-        l1: l1_k,
-        copy_psnr: copy_k,
+        ball_px: col(|a| median(&a.ball[0])),
+        copy_ball_px: col(|a| median(&a.ball[1])),
+        ball_presence: col(|a| a.presence[0] as f64 / a.n[0].max(1) as f64),
+        copy_ball_presence: col(|a| a.presence[1] as f64 / a.n[1].max(1) as f64),
+        player_px: col(|a| median(&a.player[0])),
+        copy_player_px: col(|a| median(&a.player[1])),
+        opponent_px: col(|a| median(&a.opponent[0])),
+        copy_opponent_px: col(|a| median(&a.opponent[1])),
+        changed_l1: col(|a| a.changed[0].0 / a.changed[0].1.max(1) as f64),
+        copy_changed_l1: col(|a| a.changed[1].0 / a.changed[1].1.max(1) as f64),
+        psnr: col(|a| a.psnr[0] / a.n[0].max(1) as f64),
+        l1: col(|a| a.l1 / a.n[0].max(1) as f64),
+        copy_psnr: col(|a| a.psnr[1] / a.n[1].max(1) as f64),
+        rollouts: starts.len(),
         rp_mistakes_per_episode: mistakes[0] as f64 / episodes as f64,
         rp_mistakes_per_episode_generated: mistakes[1] as f64 / episodes as f64,
         rp_confusion: confusion,

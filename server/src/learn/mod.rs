@@ -6,6 +6,7 @@ pub mod nets;
 pub mod optim;
 pub mod plot;
 pub mod replay;
+pub mod stages;
 
 pub use config::Config;
 pub mod eval;

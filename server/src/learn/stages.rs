@@ -1,0 +1,474 @@
+//! The training recipe's stages besides Algorithm 1 (`train.rs`), each short enough for a
+//! 2-core machine and continued from small artifacts:
+//!
+//! - [`warm_start`]: nets of an exported model (or a run) copied into a fresh agent
+//!   (`gats-train train --init-from DIR`, `gats-train model --init-from DIR`);
+//! - [`collect`]: a dataset of real transitions played by [`MixedPolicy`] (the agent, the
+//!   ball tracker and random actions), reproducible from its seed and policy
+//!   (`gats-train collect`);
+//! - [`ModelStage`]: GDM + critic + RP + Q′ trained on such a dataset with Q frozen
+//!   (`gats-train model`), the same updates as Algorithm 1's model step, with progress,
+//!   CSV, PNG curves and exact resume.
+
+use super::eval::{MixedPolicy, Shares};
+use super::nets::{Agent, ModelStats, FRAMES, NET_NAMES, SIDE};
+use super::optim::Optim;
+use super::plot;
+use super::replay::{Replay, Taken};
+use super::train::{device, TrainResult};
+use super::Config;
+use crate::ckpt::{self, Checkpoint, Meta};
+use crate::env::{AtariEnv, Rom};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Copies every net of [`NET_NAMES`] that `dir` (an export, a run or a checkpoint
+/// directory) holds into `agent`; the target net takes Q's weights where `dir` has no
+/// target net of its own. Returns the names loaded; an error if `dir` has no Q.
+pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
+    let ck_dir = if dir.join("meta.json").exists() {
+        dir.to_path_buf()
+    } else {
+        ckpt::dir_of(dir)
+    };
+    let present: Vec<&'static str> = NET_NAMES
+        .iter()
+        .copied()
+        .filter(|n| ck_dir.join(format!("{n}.safetensors")).exists())
+        .collect();
+    if !present.contains(&"q") {
+        anyhow::bail!("{}: no q.safetensors to start from", ck_dir.display());
+    }
+    let ck = Checkpoint::load(&ck_dir, &present, &[])?;
+    for name in &present {
+        let vars = agent
+            .var_map(name)
+            .ok_or_else(|| anyhow::anyhow!("no net {name}"))?;
+        ckpt::load_into(vars, &ck.tensors[*name], name)
+            .map_err(|e| anyhow::anyhow!("warm start from {}: {e}", ck_dir.display()))?;
+    }
+    if !present.contains(&"q_target") {
+        agent.sync_target()?;
+    }
+    Ok(present)
+}
+
+/// How a dataset was made (`dataset.json` beside `dataset.bin`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct DatasetInfo {
+    /// Transitions stored.
+    pub steps: u64,
+    /// Actions of the env (the nets' output size).
+    pub num_actions: usize,
+    /// Seed of the env resets and the policy's draws.
+    pub seed: u64,
+    /// Sticky-action probability of the env.
+    pub repeat_action_probability: f64,
+    /// The agent whose Q the policy used (none: tracker and random only).
+    pub agent: Option<PathBuf>,
+    /// The policy's shares of agent, tracker and random stretches.
+    pub shares: Shares,
+    /// Episodes begun.
+    pub episodes: u64,
+    /// Points won by the player and by the opponent.
+    pub points: (u64, u64),
+    /// md5 of `dataset.bin`, checked by the stages that read it.
+    pub md5: String,
+}
+
+/// Plays `steps` real steps with [`MixedPolicy`] (`agent`'s Q in its agent stretches;
+/// without an agent those stretches go to the tracker) and writes `out/dataset.bin` (the
+/// transitions) and `out/dataset.json` ([`DatasetInfo`]).
+pub fn collect(
+    rom: &Rom,
+    agent: Option<(&Agent, &Path)>,
+    opts: gats_schemas::EnvOptions,
+    steps: u64,
+    seed: u64,
+    out: &Path,
+    quiet: bool,
+) -> TrainResult<DatasetInfo> {
+    let mut env = AtariEnv::new(rom, opts.clone())?;
+    let num_actions = env.num_actions();
+    let shares = if agent.is_some() {
+        Shares::default()
+    } else {
+        Shares {
+            agent: 0.0,
+            ..Shares::default()
+        }
+    };
+    let mut policy = MixedPolicy::with_shares(num_actions, seed, shares);
+    let mut replay = Replay::new(steps as usize + 1024, SIDE, FRAMES);
+    env.reset(Some(seed));
+    replay.push_start(env.newest_frame());
+    let mut obs = env.observation();
+    let (mut episodes, mut won, mut lost) = (1, 0, 0);
+    let bar = progress(steps, quiet, "steps");
+    for _ in 0..steps {
+        let a = policy.act(&obs, |o| match agent {
+            Some((agent, _)) => Ok(agent.q_values(&agent.q, o)?.remove(0)),
+            None => anyhow::bail!("no agent"),
+        })?;
+        let s = env.step(a as i64)?;
+        replay.push_step(
+            Taken {
+                action: a as u8,
+                reward: s.reward as f32,
+                terminal: s.terminated,
+            },
+            env.newest_frame(),
+        );
+        won += (s.reward > 0.0) as u64;
+        lost += (s.reward < 0.0) as u64;
+        if s.terminated || s.truncated {
+            episodes += 1;
+            env.reset(None);
+            replay.push_start(env.newest_frame());
+        }
+        env.write_observation(&mut obs);
+        bar.inc(1);
+    }
+    bar.finish();
+    std::fs::create_dir_all(out)?;
+    let bytes = replay.to_bytes();
+    std::fs::write(out.join("dataset.bin"), &bytes)?;
+    let info = DatasetInfo {
+        steps,
+        num_actions,
+        seed,
+        repeat_action_probability: opts.repeat_action_probability,
+        agent: agent.map(|(_, p)| p.to_path_buf()),
+        shares,
+        episodes,
+        points: (won, lost),
+        md5: format!("{:x}", md5::compute(&bytes)),
+    };
+    std::fs::write(out.join("dataset.json"), serde_json::to_vec_pretty(&info)?)?;
+    Ok(info)
+}
+
+/// Reads a dataset written by [`collect`], checking it against its md5.
+pub fn load_dataset(dir: &Path) -> TrainResult<(Replay, DatasetInfo)> {
+    let info: DatasetInfo = serde_json::from_slice(&std::fs::read(dir.join("dataset.json"))?)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join("dataset.json").display()))?;
+    let bytes = std::fs::read(dir.join("dataset.bin"))?;
+    let md5 = format!("{:x}", md5::compute(&bytes));
+    if md5 != info.md5 {
+        anyhow::bail!(
+            "{}: md5 {md5}, dataset.json says {}",
+            dir.join("dataset.bin").display(),
+            info.md5
+        );
+    }
+    let replay = Replay::from_bytes(&bytes).map_err(anyhow::Error::msg)?;
+    Ok((replay, info))
+}
+
+fn progress(len: u64, quiet: bool, unit: &str) -> indicatif::ProgressBar {
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(len)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{bar:30}} {{pos}}/{{len}} {unit} {{per_sec}} eta {{eta}} {{msg}}"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+/// What a model stage trains on and how far (`stage.json` in its checkpoints).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StageInfo {
+    /// The dataset directory.
+    pub data: PathBuf,
+    /// Its md5, checked on resume.
+    pub data_md5: String,
+    /// Where the nets started from.
+    pub init_from: Option<PathBuf>,
+    /// Model updates to reach.
+    pub updates: u64,
+}
+
+const MODEL_HEADER: &str = "update,gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss,self_fed,updates_per_s";
+
+/// GDM, critic, RP and Q′ trained on a fixed dataset with Q (and its target) frozen:
+/// [`Agent::model_update`] at `cfg.gan_batch` with the self-fed multi-step loss, on the
+/// scheduled-sampling ramp of `cfg.self_feed_ramp` updates.
+pub struct ModelStage {
+    /// Hyperparameters (the model ones are used).
+    pub cfg: Config,
+    /// The nets.
+    pub agent: Agent,
+    opts: Vec<Optim>,
+    data: Replay,
+    /// What it trains on.
+    pub info: StageInfo,
+    rng: Pcg64,
+    /// Updates done.
+    pub updates: u64,
+    wall_s: f64,
+    out: PathBuf,
+}
+
+impl ModelStage {
+    /// A fresh stage writing into `out`.
+    pub fn new(
+        cfg: Config,
+        data: &Path,
+        init_from: Option<&Path>,
+        updates: u64,
+        out: &Path,
+    ) -> TrainResult<ModelStage> {
+        cfg.validate().map_err(anyhow::Error::msg)?;
+        let (replay, dinfo) = load_dataset(data)?;
+        let dev = device(cfg.device)?;
+        let mut rng = Pcg64::seed_from_u64(cfg.seed);
+        let agent = Agent::new(&cfg, dinfo.num_actions, &dev, &mut rng)?;
+        if let Some(dir) = init_from {
+            warm_start(&agent, dir)?;
+        }
+        let opts = agent.optimisers(&cfg)?;
+        std::fs::create_dir_all(out)?;
+        std::fs::write(out.join("metrics.csv"), format!("{MODEL_HEADER}\n"))?;
+        Ok(ModelStage {
+            cfg,
+            agent,
+            opts,
+            data: replay,
+            info: StageInfo {
+                data: data.to_path_buf(),
+                data_md5: dinfo.md5,
+                init_from: init_from.map(Path::to_path_buf),
+                updates,
+            },
+            rng,
+            updates: 0,
+            wall_s: 0.0,
+            out: out.to_path_buf(),
+        })
+    }
+
+    /// Continues the stage saved in `out`, to `updates` in total if given.
+    pub fn resume(out: &Path, updates: Option<u64>) -> TrainResult<ModelStage> {
+        let ck = Checkpoint::load(
+            out,
+            &NET_NAMES
+                .iter()
+                .copied()
+                .chain(["optim"])
+                .collect::<Vec<_>>(),
+            &["stage.json"],
+        )?;
+        let mut info: StageInfo = serde_json::from_slice(&ck.blobs["stage.json"])?;
+        if let Some(u) = updates {
+            info.updates = u;
+        }
+        let (replay, dinfo) = load_dataset(&info.data)?;
+        if dinfo.md5 != info.data_md5 {
+            anyhow::bail!(
+                "{}: the dataset changed since this stage began",
+                info.data.display()
+            );
+        }
+        let cfg = ck.meta.config.clone();
+        let dev = device(cfg.device)?;
+        let agent = Agent::new(
+            &cfg,
+            ck.meta.num_actions,
+            &dev,
+            &mut Pcg64::seed_from_u64(0),
+        )?;
+        for (i, name) in NET_NAMES.iter().enumerate() {
+            ckpt::load_into(&agent.vars[i], &ck.tensors[*name], name)?;
+        }
+        let mut opts = agent.optimisers(&cfg)?;
+        for (i, (o, &s)) in opts.iter_mut().zip(&ck.meta.optim_steps).enumerate() {
+            o.load_state(&format!("o{i}"), &ck.tensors["optim"], s)?;
+        }
+        let m = &ck.meta;
+        truncate_rows(&out.join("metrics.csv"), m.model_updates)?;
+        Ok(ModelStage {
+            cfg,
+            agent,
+            opts,
+            data: replay,
+            info,
+            rng: m.rng.clone(),
+            updates: m.model_updates,
+            wall_s: m.wall_s,
+            out: out.to_path_buf(),
+        })
+    }
+
+    /// One model update; `None` if the dataset has no sequence long enough.
+    pub fn update(&mut self) -> TrainResult<Option<ModelStats>> {
+        let s = self.agent.model_update(
+            &mut self.opts,
+            &self.data,
+            &self.cfg,
+            self.updates,
+            &mut self.rng,
+        )?;
+        if s.is_some() {
+            self.updates += 1;
+        }
+        Ok(s)
+    }
+
+    /// Runs to `info.updates`, a metrics row every `log_every` updates and a checkpoint
+    /// (with curves) every `ckpt_every` (a multiple of `log_every`) and at the end.
+    pub fn run(&mut self, log_every: u64, ckpt_every: u64, quiet: bool) -> TrainResult<()> {
+        if log_every == 0 || ckpt_every == 0 || !ckpt_every.is_multiple_of(log_every) {
+            anyhow::bail!("--ckpt-every must be a positive multiple of --log-every");
+        }
+        let bar = progress(self.info.updates, quiet, "updates");
+        bar.set_position(self.updates);
+        let (sitting, wall0) = (Instant::now(), self.wall_s);
+        let mut window: Vec<ModelStats> = Vec::new();
+        let mut window_start = Instant::now();
+        while self.updates < self.info.updates {
+            let Some(s) = self.update()? else {
+                anyhow::bail!("the dataset has no {}-step sequence", self.cfg.rollout_len);
+            };
+            window.push(s);
+            bar.set_position(self.updates);
+            if self.updates.is_multiple_of(log_every) {
+                let mean = |f: fn(&ModelStats) -> f32| {
+                    let v: Vec<f64> = window
+                        .iter()
+                        .map(|x| f(x) as f64)
+                        .filter(|x| x.is_finite())
+                        .collect();
+                    v.iter().sum::<f64>() / v.len().max(1) as f64
+                };
+                let rate = window.len() as f64 / window_start.elapsed().as_secs_f64();
+                let mut f = std::fs::OpenOptions::new()
+                    .append(true)
+                    .open(self.out.join("metrics.csv"))?;
+                writeln!(
+                    f,
+                    "{},{:.6},{:.6},{:.6},{:.4},{:.6},{:.4},{:.3}",
+                    self.updates,
+                    mean(|x| x.l1),
+                    mean(|x| x.l2),
+                    mean(|x| x.w),
+                    mean(|x| x.rp_acc),
+                    mean(|x| x.qp_loss),
+                    self.cfg.self_feed(self.updates),
+                    rate
+                )?;
+                bar.set_message(format!("gdm l1 {:.4}", mean(|x| x.l1)));
+                window.clear();
+                window_start = Instant::now();
+            }
+            if self.updates.is_multiple_of(ckpt_every) || self.updates == self.info.updates {
+                self.wall_s = wall0 + sitting.elapsed().as_secs_f64();
+                self.checkpoint()?;
+                self.pictures()?;
+            }
+        }
+        bar.finish();
+        Ok(())
+    }
+
+    /// Writes the checkpoint: every net, the optimisers, the RNG, the stage's inputs.
+    pub fn checkpoint(&mut self) -> TrainResult<()> {
+        let mut tensors = std::collections::HashMap::new();
+        for (i, name) in NET_NAMES.iter().enumerate() {
+            tensors.insert(name.to_string(), ckpt::tensors_of(&self.agent.vars[i]));
+        }
+        let mut optim = std::collections::HashMap::new();
+        let mut optim_steps = Vec::new();
+        for (i, o) in self.opts.iter().enumerate() {
+            let (t, s) = o.state(&format!("o{i}"));
+            optim.extend(t);
+            optim_steps.push(s);
+        }
+        tensors.insert("optim".into(), optim);
+        let meta = Meta {
+            format: ckpt::FORMAT,
+            gats_version: env!("CARGO_PKG_VERSION").into(),
+            config: self.cfg.clone(),
+            num_actions: self.agent.num_actions,
+            step: 0,
+            episodes: 0,
+            model_updates: self.updates,
+            episode_return: 0.0,
+            episode_len: 0,
+            rng: self.rng.clone(),
+            optim_steps,
+            wall_s: self.wall_s,
+            fidelity: None,
+        };
+        let blobs = [(
+            "stage.json".to_string(),
+            serde_json::to_vec_pretty(&self.info)?,
+        )]
+        .into_iter()
+        .collect();
+        Checkpoint {
+            meta,
+            tensors,
+            blobs,
+        }
+        .save(&self.out)?;
+        Ok(())
+    }
+
+    /// `curves.png` from `metrics.csv`, and `frames.png`, a strip of 8-step rollouts.
+    pub fn pictures(&mut self) -> TrainResult<()> {
+        let text = std::fs::read_to_string(self.out.join("metrics.csv"))?;
+        let rows: Vec<Vec<f64>> = text
+            .lines()
+            .skip(1)
+            .map(|l| {
+                l.split(',')
+                    .map(|x| x.parse().unwrap_or(f64::NAN))
+                    .collect()
+            })
+            .collect();
+        let col = |i: usize| rows.iter().map(|r| (r[0], r[i])).collect::<Vec<_>>();
+        plot::line_chart(
+            &self.out.join("curves.png"),
+            "model update",
+            &[
+                ("GDM L1 (self-fed rollout mean)", col(1)),
+                ("critic Wasserstein estimate", col(3)),
+                ("RP accuracy (oversampled batches)", col(4)),
+                ("Q' TD loss", col(5)),
+            ],
+        )?;
+        let mut rng = Pcg64::seed_from_u64(self.cfg.seed ^ self.updates);
+        if let Some(rows) = super::eval::rollout_strip(&self.agent, &self.data, 8, &mut rng)? {
+            plot::frame_strip(&self.out.join("frames.png"), &rows, SIDE)?;
+        }
+        Ok(())
+    }
+}
+
+/// Drops rows of a CSV whose first column is past `last` (written after the checkpoint).
+fn truncate_rows(path: &Path, last: u64) -> TrainResult<()> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let kept: String = text
+        .lines()
+        .enumerate()
+        .filter(|(i, l)| {
+            *i == 0
+                || l.split(',')
+                    .next()
+                    .and_then(|x| x.parse::<u64>().ok())
+                    .is_some_and(|u| u <= last)
+        })
+        .map(|(_, l)| format!("{l}\n"))
+        .collect();
+    std::fs::write(path, kept)?;
+    Ok(())
+}

@@ -1,0 +1,226 @@
+//! The recipe's stages on tiny budgets: a collected dataset is reproducible from its seed,
+//! the model stage trains the model nets with Q frozen and resumes exactly, and both
+//! `train` and `model` warm-start from an exported model.
+
+use clap::Parser;
+use gats_schemas::EnvOptions;
+use gats_server::ckpt::Checkpoint;
+use gats_server::env::Rom;
+use gats_server::learn::nets::NET_NAMES;
+use gats_server::learn::stages::{self, ModelStage};
+use gats_server::learn::train::Trainer;
+use gats_server::learn::Config;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Parser)]
+struct Cli {
+    #[command(flatten)]
+    config: Config,
+}
+
+fn tiny() -> Config {
+    Cli::parse_from([
+        "gats-train",
+        "--steps",
+        "60",
+        "--seed",
+        "3",
+        "--learning-starts",
+        "40",
+        "--replay-capacity",
+        "1000",
+        "--batch-size",
+        "4",
+        "--gan-batch",
+        "2",
+        "--ngf",
+        "4",
+        "--model-freq",
+        "8",
+        "--log-every",
+        "20",
+        "--ckpt-every",
+        "60",
+        "--self-feed-ramp",
+        "4",
+    ])
+    .config
+}
+
+fn rom() -> Rom {
+    Rom::locate(None).expect("ROM: run scripts/setup")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gats-stages-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Every tensor of net `name` in the checkpoint or export at `dir`, as f32.
+fn net(dir: &Path, name: &str) -> HashMap<String, Vec<f32>> {
+    let ck = Checkpoint::load(dir, &[name], &[]).unwrap();
+    ck.tensors[name]
+        .iter()
+        .map(|(k, t)| {
+            let v = t.to_dtype(candle_core::DType::F32).unwrap();
+            (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap())
+        })
+        .collect()
+}
+
+fn gats_train(args: &[&str]) {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_gats-train"))
+        .args(["--rom", rom().path().to_str().unwrap()])
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "gats-train {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// A tiny trained run exported as gats-serve would load it.
+fn export() -> PathBuf {
+    let run = tmp("run");
+    Trainer::new(tiny(), &rom(), &run)
+        .unwrap()
+        .run(true)
+        .unwrap();
+    let out = tmp("export");
+    gats_train(&[
+        "export",
+        "--model",
+        run.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    out
+}
+
+#[test]
+fn stages_chain_from_an_export() {
+    let rom = rom();
+    let exported = export();
+    let opts = EnvOptions {
+        repeat_action_probability: 0.0,
+        ..EnvOptions::default()
+    };
+
+    // collect: the same seed and policy give the same dataset, byte for byte.
+    let (d1, d2) = (tmp("data1"), tmp("data2"));
+    let a = stages::collect(&rom, None, opts.clone(), 300, 8, &d1, true).unwrap();
+    let b = stages::collect(&rom, None, opts.clone(), 300, 8, &d2, true).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(a.steps, 300);
+    assert_eq!(a.shares.agent, 0.0, "no agent: no agent stretches");
+    let (replay, info) = stages::load_dataset(&d1).unwrap();
+    assert_eq!(info, a);
+    assert!(replay.len() >= 300);
+    // A damaged dataset is refused with its file named.
+    let bin = d2.join("dataset.bin");
+    let mut bytes = std::fs::read(&bin).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&bin, bytes).unwrap();
+    let err = stages::load_dataset(&d2)
+        .err()
+        .expect("damaged dataset accepted");
+    assert!(err.to_string().contains("dataset.bin"), "{err}");
+
+    // model: from the export, 6 updates; Q stays the export's, the GDM moves.
+    let (m1, m2) = (tmp("model1"), tmp("model2"));
+    let mut whole = ModelStage::new(tiny(), &d1, Some(&exported), 6, &m1).unwrap();
+    whole.run(1, 3, true).unwrap();
+    assert_eq!(whole.updates, 6);
+    assert_eq!(
+        net(&m1, "q"),
+        net(&exported, "q"),
+        "Q is frozen in the model stage"
+    );
+    assert_ne!(net(&m1, "gdm"), net(&exported, "gdm"), "the GDM trained");
+    let csv = std::fs::read_to_string(m1.join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 7, "header + a row per update: {csv}");
+    assert!(m1.join("curves.png").exists() && m1.join("frames.png").exists());
+
+    // The same stage stopped at 3 and resumed to 6 ends with the same nets.
+    let mut first = ModelStage::new(tiny(), &d1, Some(&exported), 3, &m2).unwrap();
+    first.run(1, 3, true).unwrap();
+    drop(first);
+    let mut second = ModelStage::resume(&m2, Some(6)).unwrap();
+    assert_eq!(second.updates, 3);
+    second.run(1, 3, true).unwrap();
+    for name in NET_NAMES {
+        assert_eq!(
+            net(&m1, name),
+            net(&m2, name),
+            "{name} differs after resume"
+        );
+    }
+    // The same rows, but for the wall-clock rate in the last column.
+    let rows = |dir: &Path| -> Vec<String> {
+        let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        csv.lines()
+            .map(|l| l[..l.rfind(',').unwrap()].to_string())
+            .collect()
+    };
+    assert_eq!(rows(&m1), rows(&m2));
+    assert!(ModelStage::new(tiny(), &d1, None, 2, &tmp("bad"))
+        .unwrap()
+        .run(2, 3, true)
+        .is_err());
+
+    // train --init-from: the run starts from the export's Q (its target net too).
+    let warm = tmp("warm");
+    gats_train(&[
+        "train",
+        "--depth",
+        "0",
+        "--ngf",
+        "4",
+        "--steps",
+        "20",
+        "--learning-starts",
+        "100",
+        "--replay-capacity",
+        "1000",
+        "--log-every",
+        "10",
+        "--ckpt-every",
+        "20",
+        "--init-from",
+        exported.to_str().unwrap(),
+        "--out",
+        warm.to_str().unwrap(),
+    ]);
+    assert_eq!(net(&warm, "q"), net(&exported, "q"));
+    assert_eq!(net(&warm, "q_target"), net(&exported, "q"));
+    // The export of a model stage serves: export it and collect with its agent.
+    let served = tmp("served");
+    gats_train(&[
+        "export",
+        "--model",
+        m1.to_str().unwrap(),
+        "--out",
+        served.to_str().unwrap(),
+    ]);
+    let d3 = tmp("data3");
+    gats_train(&[
+        "collect",
+        "--agent",
+        served.to_str().unwrap(),
+        "--steps",
+        "100",
+        "--quiet",
+        "--out",
+        d3.to_str().unwrap(),
+    ]);
+    let (_, info) = stages::load_dataset(&d3).unwrap();
+    assert!(info.shares.agent > 0.0 && info.agent.is_some());
+    for d in [exported, d1, d2, d3, m1, m2, warm, served, tmp("run")] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
