@@ -110,6 +110,10 @@ def test_paired_env_steps_real_and_dream_together(env_kwargs: dict[str, str]) ->
         assert info["steps_since_sync"] == t + 1
         assert 0.0 <= info["l1"] <= 1.0 and info["psnr"] > 0
         assert isinstance(info["reward_agree"], bool)
+        assert isinstance(info["ball_agree"], bool) and isinstance(info["copy_ball_agree"], bool)
+        for key in ("ball_px", "player_px", "opponent_px", "changed_l1"):
+            for k in (key, f"copy_{key}"):
+                assert info[k] is None or 0.0 <= info[k] <= 255.0
     # A perfect copy of the real frames after a resync: the stacks agree.
     synced = paired.resync()
     assert np.array_equal(synced, p_obs)
@@ -118,6 +122,31 @@ def test_paired_env_steps_real_and_dream_together(env_kwargs: dict[str, str]) ->
     assert np.array_equal(info["dream_obs"][:3], p_obs[1:])
     paired.close()
     real.close()
+
+
+def test_shipped_dream_tracks_the_ball_better_than_copying(env_kwargs: dict[str, str]) -> None:
+    # A held-out paired run, resynced every 8 steps: 4 steps after a sync the dream's ball
+    # is nearer the real one than the ball of the synced frame is (copying, the floor).
+    paired = gats_client.PairedPongEnv(**env_kwargs)
+    paired.reset(seed=424_242)
+    rng = np.random.default_rng(424_242)
+    model, copy = [], []
+    action = 0
+    for t in range(480):
+        if t % 6 == 0:
+            action = int(rng.choice([0, 2, 3]))
+        _, _, terminated, truncated, info = paired.step(action)
+        if info["steps_since_sync"] == 4 and info["ball_px"] is not None:
+            if info["copy_ball_px"] is not None:
+                model.append(info["ball_px"])
+                copy.append(info["copy_ball_px"])
+        if terminated or truncated:
+            paired.reset()
+        elif info["steps_since_sync"] == 8:
+            paired.resync()
+    paired.close()
+    assert len(model) >= 20, f"too few rollouts with a ball: {len(model)}"
+    assert float(np.median(model)) < float(np.median(copy)), (np.median(model), np.median(copy))
 
 
 def test_plan_answers_for_an_obs_and_for_an_env(env_kwargs: dict[str, str]) -> None:

@@ -293,6 +293,38 @@ pub struct PairedInfo {
     pub reward_agree: bool,
     /// Dream steps since the last reset or resync.
     pub steps_since_sync: u64,
+    /// Pong's objects in the dream's newest frame against the real one, and the same
+    /// for copying the frame of the last sync (the baseline a model must beat).
+    #[serde(default)]
+    pub objects: Option<ObjectFigures>,
+}
+
+/// Object-level errors of the dream's newest frame against the real one (`ball_px`, …)
+/// and of copying the frame of the last sync (`copy_*`). `None` where a figure is not
+/// defined: a ball error needs a ball in both frames, a paddle error both paddles, the
+/// changed-pixel L1 a pixel that changed since the sync.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ObjectFigures {
+    /// Distance between the ball centres, px of the 84×84 frame.
+    pub ball_px: Option<f64>,
+    /// Both frames have a ball, or neither has.
+    pub ball_agree: bool,
+    /// Vertical error of the player's paddle, px.
+    pub player_px: Option<f64>,
+    /// Vertical error of the opponent's paddle, px.
+    pub opponent_px: Option<f64>,
+    /// Mean absolute error (0..255) over the pixels the real frame changed since the sync.
+    pub changed_l1: Option<f64>,
+    /// Copying's ball error.
+    pub copy_ball_px: Option<f64>,
+    /// Copying's ball presence agreement.
+    pub copy_ball_agree: bool,
+    /// Copying's player paddle error.
+    pub copy_player_px: Option<f64>,
+    /// Copying's opponent paddle error.
+    pub copy_opponent_px: Option<f64>,
+    /// Copying's changed-pixel L1.
+    pub copy_changed_l1: Option<f64>,
 }
 
 /// Reply to `env/<id>/reset`.

@@ -130,8 +130,13 @@ class PairedPongEnv(RealPongEnv):
     side-by-side player). Observations, rewards and flags are the real env's, so any agent
     runs unchanged; ``info`` adds ``dream_obs`` (the dream's frame stack), ``dream_reward``,
     ``dream_terminated``, ``reward_probs``, ``l1`` and ``psnr`` of the newest frames,
-    ``reward_agree`` and ``steps_since_sync``. ``resync()`` restarts the dream from the
-    current real frames.
+    ``reward_agree`` and ``steps_since_sync``, and Pong's objects in the dream's newest
+    frame against the real one: ``ball_px`` (ball centre distance, px of the 84x84
+    frame), ``ball_agree``, ``player_px``, ``opponent_px`` (paddle rows), ``changed_l1``
+    (L1 over the pixels that changed since the sync), each beside ``copy_*``, the same
+    figure for copying the synced frame; ``None`` where undefined (no ball in one of the
+    frames, no pixel changed). ``resync()`` restarts the dream from the current real
+    frames.
     """
 
     kind = "paired"
@@ -140,7 +145,9 @@ class PairedPongEnv(RealPongEnv):
         obs, reward, terminated, truncated, info = super().step(action)
         paired = info.pop("paired", None)
         if paired is not None:
+            objects = paired.pop("objects", None) or {}
             info.update(paired)
+            info.update(objects)
             info["dream_obs"] = protocol.to_array(paired["dream_obs"])
         return obs, reward, terminated, truncated, info
 

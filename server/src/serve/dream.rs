@@ -2,9 +2,10 @@
 //! beside the real emulator.
 
 use super::model::{draw_noise, DreamIn, ModelHandle};
-use crate::env::{AtariEnv, EnvError};
+use crate::env::objects::changed_pixel_l1;
+use crate::env::{AtariEnv, EnvError, Objects};
 use crate::learn::nets::{FRAMES, PIX};
-use gats_schemas::{PairedInfo, StepInfo};
+use gats_schemas::{ObjectFigures, PairedInfo, StepInfo};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
@@ -39,6 +40,8 @@ pub struct Dream {
     /// The real env: reset source; in paired sessions, stepped with the same actions.
     pub real: AtariEnv,
     stack: Vec<u8>,
+    /// The real frame the dream last started from (reset or resync): what copying predicts.
+    synced: Vec<u8>,
     rng: Pcg64,
     horizon: Option<u64>,
     steps: u64,
@@ -56,6 +59,30 @@ fn clipped(r: f64) -> f64 {
         -1.0
     } else {
         0.0
+    }
+}
+
+/// The dream's newest frame `dream` and copying `synced` held against the real frame.
+fn object_figures(dream: &[u8], real: &[u8], synced: &[u8]) -> ObjectFigures {
+    let truth = Objects::detect(real);
+    let figures = |pred: &[u8]| {
+        let e = Objects::detect(pred).errors(&truth);
+        let (sum, n) = changed_pixel_l1(pred, real, synced);
+        (e, (n > 0).then(|| sum / n as f64))
+    };
+    let px = |v: Option<f32>| v.map(f64::from);
+    let ((m, m_l1), (c, c_l1)) = (figures(dream), figures(synced));
+    ObjectFigures {
+        ball_px: px(m.ball_px),
+        ball_agree: m.ball_agree,
+        player_px: px(m.player_px),
+        opponent_px: px(m.opponent_px),
+        changed_l1: m_l1,
+        copy_ball_px: px(c.ball_px),
+        copy_ball_agree: c.ball_agree,
+        copy_player_px: px(c.player_px),
+        copy_opponent_px: px(c.opponent_px),
+        copy_changed_l1: c_l1,
     }
 }
 
@@ -77,6 +104,7 @@ impl Dream {
         Dream {
             real,
             stack: Vec::new(),
+            synced: Vec::new(),
             rng: Pcg64::seed_from_u64(0),
             horizon,
             steps: 0,
@@ -95,6 +123,7 @@ impl Dream {
             self.rng = Pcg64::seed_from_u64(s ^ 0x6761_7473_6472_6561);
         }
         self.stack = self.real.observation();
+        self.synced = self.real.newest_frame().to_vec();
         self.steps = 0;
         self.since_sync = 0;
         self.episode_return = 0.0;
@@ -107,6 +136,7 @@ impl Dream {
             return Err(EnvError::NeedsReset("the env was never reset"));
         }
         self.stack = self.real.observation();
+        self.synced = self.real.newest_frame().to_vec();
         self.since_sync = 0;
         self.phase = 1;
         Ok(())
@@ -215,6 +245,7 @@ impl Dream {
             },
             reward_agree: step.reward == clipped(real_reward),
             steps_since_sync: self.since_sync,
+            objects: Some(object_figures(d, r, &self.synced)),
         }
     }
 
