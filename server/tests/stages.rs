@@ -150,9 +150,19 @@ fn stages_chain_from_an_export() {
     let mut first = ModelStage::new(tiny(), &d1, Some(&exported), 3, &m2).unwrap();
     first.run(1, 3, true).unwrap();
     drop(first);
-    let mut second = ModelStage::resume(&m2, Some(6)).unwrap();
-    assert_eq!(second.updates, 3);
-    second.run(1, 3, true).unwrap();
+    assert_eq!(ModelStage::resume(&m2, None).unwrap().updates, 3);
+    // Resumed from the command line, --updates raising the total.
+    gats_train(&[
+        "model",
+        "--resume",
+        m2.to_str().unwrap(),
+        "--updates=6",
+        "--row-every",
+        "1",
+        "--save-every",
+        "3",
+        "--quiet",
+    ]);
     for name in NET_NAMES {
         assert_eq!(
             net(&m1, name),

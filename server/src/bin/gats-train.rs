@@ -93,12 +93,13 @@ enum Cmd {
         /// Model updates in total.
         #[arg(long, default_value_t = 1500)]
         updates: u64,
-        /// Updates between metric rows.
+        /// Model updates between metric rows.
         #[arg(long, default_value_t = 10)]
-        log_every: u64,
-        /// Updates between checkpoints (with curves and a frame strip).
+        row_every: u64,
+        /// Model updates between checkpoints (with curves and a frame strip); a multiple
+        /// of --row-every.
         #[arg(long, default_value_t = 100)]
-        ckpt_every: u64,
+        save_every: u64,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
@@ -388,8 +389,8 @@ fn main() -> anyhow::Result<()> {
             init_from,
             resume,
             updates,
-            log_every,
-            ckpt_every,
+            row_every,
+            save_every,
             quiet,
             config,
         } => {
@@ -404,7 +405,7 @@ fn main() -> anyhow::Result<()> {
                 (None, None) => anyhow::bail!("--data or --resume is needed"),
             };
             let start = std::time::Instant::now();
-            stage.run(log_every, ckpt_every, quiet)?;
+            stage.run(row_every, save_every, quiet)?;
             eprintln!(
                 "done: {} model updates in {:.0} s",
                 stage.updates,

@@ -327,7 +327,7 @@ impl ModelStage {
     /// (with curves) every `ckpt_every` (a multiple of `log_every`) and at the end.
     pub fn run(&mut self, log_every: u64, ckpt_every: u64, quiet: bool) -> TrainResult<()> {
         if log_every == 0 || ckpt_every == 0 || !ckpt_every.is_multiple_of(log_every) {
-            anyhow::bail!("--ckpt-every must be a positive multiple of --log-every");
+            anyhow::bail!("--save-every must be a positive multiple of --row-every");
         }
         let bar = progress(self.info.updates, quiet, "updates");
         bar.set_position(self.updates);
