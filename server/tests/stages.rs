@@ -126,9 +126,7 @@ fn stages_chain_from_an_export() {
     let mid = bytes.len() / 2;
     bytes[mid] ^= 0xff;
     std::fs::write(&bin, bytes).unwrap();
-    let err = stages::load_dataset(&d2)
-        .err()
-        .expect("damaged dataset accepted");
+    let err = stages::load_dataset(&d2).expect_err("damaged dataset accepted");
     assert!(err.to_string().contains("dataset.bin"), "{err}");
 
     // model: from the export, 6 updates; Q stays the export's, the GDM moves.
@@ -136,6 +134,10 @@ fn stages_chain_from_an_export() {
     let mut whole = ModelStage::new(tiny(), &d1, Some(&exported), 6, &m1).unwrap();
     whole.run(1, 3, true).unwrap();
     assert_eq!(whole.updates, 6);
+    assert_eq!(
+        whole.cfg.repeat_action_probability, 0.0,
+        "the data's sticky setting"
+    );
     assert_eq!(
         net(&m1, "q"),
         net(&exported, "q"),

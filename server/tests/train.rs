@@ -260,4 +260,25 @@ fn eval_runs_on_an_exported_model() {
     assert!((0.0..=1.0).contains(&presence), "{presence}");
     assert_eq!(f["real_steps"].as_u64(), Some(40));
     assert_eq!(f["dream_steps"].as_u64(), Some(40));
+
+    // play: real episodes on the planner of depth 1, capped, one CSV row each.
+    ok(&[
+        "play",
+        "--model",
+        out_s,
+        "--depth",
+        "1",
+        "--episodes",
+        "2",
+        "--max-episode-steps",
+        "30",
+    ]);
+    let csv = std::fs::read_to_string(out.join("play_depth1.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    assert!(
+        rows[0].starts_with("9001,1,q,0.25,") && rows[0].ends_with(",30"),
+        "{csv}"
+    );
+    assert!(rows[1].starts_with("9002,"), "{csv}");
 }

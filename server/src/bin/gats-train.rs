@@ -137,6 +137,31 @@ enum Cmd {
         #[arg(long, default_value_t = 1_000_003)]
         seed: u64,
     },
+    /// Plays real Pong episodes greedily on the learned model's planner (depth 0: on the
+    /// value net alone) and reports their returns; writes play_depth<H>.csv beside the model.
+    Play {
+        /// A run, checkpoint or export directory.
+        #[arg(long)]
+        model: PathBuf,
+        /// Planning depth H (0: greedy on the value net).
+        #[arg(long, default_value_t = 0)]
+        depth: usize,
+        /// Value the leaves with Q′ (as gats-serve's plan queries do) instead of Q.
+        #[arg(long)]
+        q_prime: bool,
+        /// Episodes, reset seeds --seed, --seed + 1, ….
+        #[arg(long, default_value_t = 10)]
+        episodes: u64,
+        /// First reset seed (kept apart from training seeds).
+        #[arg(long, default_value_t = 9001)]
+        seed: u64,
+        /// Sticky-action probability (v5: 0.25).
+        #[arg(long, default_value_t = 0.25)]
+        repeat_action_probability: f64,
+        /// Truncate each episode after this many agent steps.
+        #[arg(long)]
+        max_episode_steps: Option<u64>,
+    },
     /// Writes the nets gats-serve needs (Q, Q′, GDM, RP) as f16 safetensors with the
     /// metadata and the run's curves, CSVs and frame strips: a servable model directory.
     Export {
@@ -434,6 +459,58 @@ fn main() -> anyhow::Result<()> {
                 seed,
             },
         )?,
+        Cmd::Play {
+            model,
+            depth,
+            q_prime,
+            episodes,
+            seed,
+            repeat_action_probability,
+            max_episode_steps,
+        } => {
+            let served = gats_server::serve::model::ServedModel::load(&model)?;
+            let opts = gats_schemas::EnvOptions {
+                repeat_action_probability,
+                max_episode_steps,
+                ..gats_schemas::EnvOptions::default()
+            };
+            let bar = indicatif::ProgressBar::new_spinner();
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{spinner} {pos} steps {per_sec} {msg}")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+            );
+            bar.set_message(format!("{episodes} episodes at depth {depth}"));
+            let spec = eval::PlaySpec {
+                depth,
+                use_q_prime: q_prime,
+                episodes,
+                seed,
+            };
+            let played = eval::play(&served.agent, &rom, opts, spec, || bar.inc(1))?;
+            bar.finish_and_clear();
+            let (_, run) = model_dirs(&model);
+            let mut csv = String::from("seed,depth,leaves,sticky,return,steps\n");
+            for e in &played {
+                csv.push_str(&format!(
+                    "{},{depth},{},{repeat_action_probability},{},{}\n",
+                    e.seed,
+                    if q_prime { "q_prime" } else { "q" },
+                    e.ret,
+                    e.steps
+                ));
+            }
+            std::fs::write(run.join(format!("play_depth{depth}.csv")), csv)?;
+            let mean = played.iter().map(|e| e.ret).sum::<f64>() / played.len().max(1) as f64;
+            println!(
+                "depth {depth}: mean return {mean:+.2} over {} episodes ({})",
+                played.len(),
+                played
+                    .iter()
+                    .map(|e| format!("{:+}", e.ret))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
+        }
         Cmd::Export { model, out, f32 } => {
             use gats_server::serve::model::SERVED_NETS;
             let ck = Checkpoint::load(&model, &SERVED_NETS, &[])?;

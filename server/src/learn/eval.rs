@@ -568,3 +568,90 @@ pub fn fidelity(
         transitions: all.len(),
     })
 }
+
+/// One real episode played by [`play`].
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct Episode {
+    /// The reset seed.
+    pub seed: u64,
+    /// Undiscounted return (Pong: points won minus points lost).
+    pub ret: f64,
+    /// Agent steps.
+    pub steps: u64,
+}
+
+/// How [`play`] plays.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlaySpec {
+    /// Planning depth (0: argmax of the leaf values alone).
+    pub depth: usize,
+    /// Leaves valued by Q′ (true) or Q.
+    pub use_q_prime: bool,
+    /// Episodes to play.
+    pub episodes: u64,
+    /// Reset seed of the first episode; the others follow it.
+    pub seed: u64,
+}
+
+/// Plays `spec.episodes` real episodes, seeds `seed, seed + 1, …`, greedily on the
+/// planner of `spec.depth` over the learned model. `on_step` is called after every step
+/// (for progress).
+pub fn play(
+    agent: &Agent,
+    rom: &Rom,
+    opts: gats_schemas::EnvOptions,
+    spec: PlaySpec,
+    mut on_step: impl FnMut(),
+) -> anyhow::Result<Vec<Episode>> {
+    let PlaySpec {
+        depth,
+        use_q_prime,
+        episodes,
+        seed,
+    } = spec;
+    use super::nets::Learned;
+    use crate::blocks::{Planner, World};
+    let mut env = AtariEnv::new(rom, opts)?;
+    let mut rng = Pcg64::seed_from_u64(seed ^ 0x706c_6179);
+    let mut out = Vec::new();
+    for e in 0..episodes {
+        env.reset(Some(seed + e));
+        let (mut ret, mut steps) = (0.0, 0);
+        loop {
+            let obs = env.observation();
+            let action = if depth == 0 {
+                let net = if use_q_prime {
+                    &agent.q_prime
+                } else {
+                    &agent.q
+                };
+                crate::plan::argmax(&agent.q_values(net, &obs)?[0])
+            } else {
+                let blocks = || Learned { agent, use_q_prime };
+                let (mut d, mut r, mut v) = (blocks(), blocks(), blocks());
+                let mut world = World {
+                    dynamics: &mut d,
+                    reward: &mut r,
+                    value: &mut v,
+                    gamma: 0.99,
+                };
+                crate::plan::FullTree { depth }
+                    .plan(&obs, &mut world, &mut rng)?
+                    .action
+            };
+            let s = env.step(action as i64)?;
+            ret += s.reward;
+            steps += 1;
+            on_step();
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+        out.push(Episode {
+            seed: seed + e,
+            ret,
+            steps,
+        });
+    }
+    Ok(out)
+}

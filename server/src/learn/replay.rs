@@ -413,8 +413,8 @@ mod tests {
         // Three steps within the episode.
         assert_eq!(r.n_step_return(0, 3, g), (0.0 + 0.5 * 1.0 + 0.0, 3, false));
         // Stops at the terminal step, with no bootstrap.
-        assert_eq!(r.n_step_return(1, 5, g), (1.0 + 0.25 * -1.0, 3, true));
-        // Stops at the end of a truncated episode (its last frame has no transition).
+        assert_eq!(r.n_step_return(1, 5, g), (1.0 - 0.25, 3, true)); // +1, 0, γ²·(−1)
+                                                                     // Stops at the end of a truncated episode (its last frame has no transition).
         assert_eq!(r.n_step_return(5, 3, g), (1.0, 1, false));
         // Stops at the newest frame.
         assert_eq!(r.n_step_return(7, 3, g), (0.5, 2, false));

@@ -229,6 +229,11 @@ impl ModelStage {
     ) -> TrainResult<ModelStage> {
         cfg.validate().map_err(anyhow::Error::msg)?;
         let (replay, dinfo) = load_dataset(data)?;
+        // The model models the Pong its data was played in.
+        let cfg = Config {
+            repeat_action_probability: dinfo.repeat_action_probability,
+            ..cfg
+        };
         let dev = device(cfg.device)?;
         let mut rng = Pcg64::seed_from_u64(cfg.seed);
         let agent = Agent::new(&cfg, dinfo.num_actions, &dev, &mut rng)?;
