@@ -7,7 +7,7 @@ use gats_schemas::EnvOptions;
 use gats_server::ckpt::Checkpoint;
 use gats_server::env::Rom;
 use gats_server::learn::nets::NET_NAMES;
-use gats_server::learn::stages::{self, ModelStage};
+use gats_server::learn::stages::{self, ModelStage, StageInputs};
 use gats_server::learn::train::Trainer;
 use gats_server::learn::Config;
 use std::collections::HashMap;
@@ -131,7 +131,13 @@ fn stages_chain_from_an_export() {
 
     // model: from the export, 6 updates; Q stays the export's, the GDM moves.
     let (m1, m2) = (tmp("model1"), tmp("model2"));
-    let mut whole = ModelStage::new(tiny(), &d1, Some(&exported), 6, &m1).unwrap();
+    let inputs = |updates| StageInputs {
+        data: &d1,
+        init_from: Some(&exported),
+        q_from: None,
+        updates,
+    };
+    let mut whole = ModelStage::new(tiny(), inputs(6), &m1).unwrap();
     whole.run(1, 3, true).unwrap();
     assert_eq!(whole.updates, 6);
     assert_eq!(
@@ -149,7 +155,7 @@ fn stages_chain_from_an_export() {
     assert!(m1.join("curves.png").exists() && m1.join("frames.png").exists());
 
     // The same stage stopped at 3 and resumed to 6 ends with the same nets.
-    let mut first = ModelStage::new(tiny(), &d1, Some(&exported), 3, &m2).unwrap();
+    let mut first = ModelStage::new(tiny(), inputs(3), &m2).unwrap();
     first.run(1, 3, true).unwrap();
     drop(first);
     assert_eq!(ModelStage::resume(&m2, None).unwrap().updates, 3);
@@ -180,7 +186,11 @@ fn stages_chain_from_an_export() {
             .collect()
     };
     assert_eq!(rows(&m1), rows(&m2));
-    assert!(ModelStage::new(tiny(), &d1, None, 2, &tmp("bad"))
+    let no_init = StageInputs {
+        init_from: None,
+        ..inputs(2)
+    };
+    assert!(ModelStage::new(tiny(), no_init, &tmp("bad"))
         .unwrap()
         .run(2, 3, true)
         .is_err());
@@ -210,6 +220,69 @@ fn stages_chain_from_an_export() {
     ]);
     assert_eq!(net(&warm, "q"), net(&exported, "q"));
     assert_eq!(net(&warm, "q_target"), net(&exported, "q"));
+
+    // model --q-from: the model nets from one place, Q (and Q′'s start) from a value run
+    // that has learned (its Q is no longer the export's).
+    let learned = tmp("learned");
+    gats_train(&[
+        "train",
+        "--depth",
+        "0",
+        "--ngf",
+        "4",
+        "--steps",
+        "20",
+        "--learning-starts",
+        "8",
+        "--train-freq",
+        "1",
+        "--batch-size",
+        "4",
+        "--replay-capacity",
+        "1000",
+        "--log-every",
+        "10",
+        "--ckpt-every",
+        "20",
+        "--init-from",
+        exported.to_str().unwrap(),
+        "--out",
+        learned.to_str().unwrap(),
+    ]);
+    assert_ne!(net(&learned, "q"), net(&exported, "q"));
+    let m3 = tmp("model3");
+    gats_train(&[
+        "model",
+        "--data",
+        d1.to_str().unwrap(),
+        "--init-from",
+        exported.to_str().unwrap(),
+        "--q-from",
+        learned.to_str().unwrap(),
+        "--updates",
+        "2",
+        "--row-every",
+        "1",
+        "--save-every",
+        "2",
+        "--ngf",
+        "4",
+        "--gan-batch",
+        "2",
+        "--quiet",
+        "--out",
+        m3.to_str().unwrap(),
+    ]);
+    assert_eq!(net(&m3, "q"), net(&learned, "q"));
+    assert_eq!(net(&m3, "q_target"), net(&learned, "q"));
+    assert_ne!(
+        net(&m3, "q_prime"),
+        net(&learned, "q"),
+        "Q′ fine-tuned from Q"
+    );
+    for d in [m3, learned] {
+        let _ = std::fs::remove_dir_all(d);
+    }
     // The export of a model stage serves: export it and collect with its agent.
     let served = tmp("served");
     gats_train(&[

@@ -87,8 +87,12 @@ enum Cmd {
         /// Start the nets from an exported model or a run (its Q is the frozen Q).
         #[arg(long)]
         init_from: Option<PathBuf>,
+        /// Then take Q from this export or run instead (a value stage's), copied into the
+        /// target net and into Q′, which the stage fine-tunes on generated frames.
+        #[arg(long)]
+        q_from: Option<PathBuf>,
         /// Continue the stage in this directory (--updates may raise the total).
-        #[arg(long, conflicts_with_all = ["data", "init_from"])]
+        #[arg(long, conflicts_with_all = ["data", "init_from", "q_from"])]
         resume: Option<PathBuf>,
         /// Model updates in total.
         #[arg(long, default_value_t = 1500)]
@@ -412,6 +416,7 @@ fn main() -> anyhow::Result<()> {
             out,
             data,
             init_from,
+            q_from,
             resume,
             updates,
             row_every,
@@ -425,7 +430,13 @@ fn main() -> anyhow::Result<()> {
                         .with_context(|| format!("resuming {}", dir.display()))?
                 }
                 (None, Some(data)) => {
-                    stages::ModelStage::new(*config, &data, init_from.as_deref(), updates, &out)?
+                    let inputs = stages::StageInputs {
+                        data: &data,
+                        init_from: init_from.as_deref(),
+                        q_from: q_from.as_deref(),
+                        updates,
+                    };
+                    stages::ModelStage::new(*config, inputs, &out)?
                 }
                 (None, None) => anyhow::bail!("--data or --resume is needed"),
             };

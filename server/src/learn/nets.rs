@@ -156,11 +156,19 @@ impl Agent {
 
     /// Copies Q into the target net.
     pub fn sync_target(&self) -> Result<()> {
-        let src = self.vars[0]
+        self.copy_net("q", "q_target")
+    }
+
+    /// Copies the weights of net `from` into net `to` (two nets of one architecture).
+    pub fn copy_net(&self, from: &str, to: &str) -> Result<()> {
+        let (Some(from), Some(to)) = (self.var_map(from), self.var_map(to)) else {
+            return Err(candle_core::Error::Msg(format!("no nets {from} and {to}")));
+        };
+        let src = from
             .data()
             .lock()
             .map_err(|_| candle_core::Error::Msg("poisoned".into()))?;
-        let dst = self.vars[1]
+        let dst = to
             .data()
             .lock()
             .map_err(|_| candle_core::Error::Msg("poisoned".into()))?;

@@ -30,11 +30,7 @@ use std::time::Instant;
 /// directory) holds into `agent`; the target net takes Q's weights where `dir` has no
 /// target net of its own. Returns the names loaded; an error if `dir` has no Q.
 pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
-    let ck_dir = if dir.join("meta.json").exists() {
-        dir.to_path_buf()
-    } else {
-        ckpt::dir_of(dir)
-    };
+    let ck_dir = checkpoint_dir(dir);
     let present: Vec<&'static str> = NET_NAMES
         .iter()
         .copied()
@@ -55,6 +51,16 @@ pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
         agent.sync_target()?;
     }
     Ok(present)
+}
+
+/// The directory holding the nets: `dir` itself (an export or a checkpoint) or a run's
+/// `ckpt/`.
+fn checkpoint_dir(dir: &Path) -> PathBuf {
+    if dir.join("meta.json").exists() {
+        dir.to_path_buf()
+    } else {
+        ckpt::dir_of(dir)
+    }
 }
 
 /// How a dataset was made (`dataset.json` beside `dataset.bin`).
@@ -184,6 +190,20 @@ fn progress(len: u64, quiet: bool, unit: &str) -> indicatif::ProgressBar {
     bar
 }
 
+/// What a new model stage starts from.
+#[derive(Debug, Clone, Copy)]
+pub struct StageInputs<'a> {
+    /// A dataset directory ([`collect`]).
+    pub data: &'a Path,
+    /// Every net from this export or run ([`warm_start`]).
+    pub init_from: Option<&'a Path>,
+    /// Then Q from this export or run, copied into its target net and into Q′ (which the
+    /// stage fine-tunes on generated frames): a model stage after a value stage.
+    pub q_from: Option<&'a Path>,
+    /// Model updates to reach.
+    pub updates: u64,
+}
+
 /// What a model stage trains on and how far (`stage.json` in its checkpoints).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct StageInfo {
@@ -193,6 +213,10 @@ pub struct StageInfo {
     pub data_md5: String,
     /// Where the nets started from.
     pub init_from: Option<PathBuf>,
+    /// Where the frozen Q came from (Q′ and the target net start from it too), if not
+    /// from `init_from`.
+    #[serde(default)]
+    pub q_from: Option<PathBuf>,
     /// Model updates to reach.
     pub updates: u64,
 }
@@ -220,13 +244,13 @@ pub struct ModelStage {
 
 impl ModelStage {
     /// A fresh stage writing into `out`.
-    pub fn new(
-        cfg: Config,
-        data: &Path,
-        init_from: Option<&Path>,
-        updates: u64,
-        out: &Path,
-    ) -> TrainResult<ModelStage> {
+    pub fn new(cfg: Config, inputs: StageInputs, out: &Path) -> TrainResult<ModelStage> {
+        let StageInputs {
+            data,
+            init_from,
+            q_from,
+            updates,
+        } = inputs;
         cfg.validate().map_err(anyhow::Error::msg)?;
         let (replay, dinfo) = load_dataset(data)?;
         // The model models the Pong its data was played in.
@@ -240,6 +264,12 @@ impl ModelStage {
         if let Some(dir) = init_from {
             warm_start(&agent, dir)?;
         }
+        if let Some(dir) = q_from {
+            let ck = Checkpoint::load(&checkpoint_dir(dir), &["q"], &[])?;
+            ckpt::load_into(&agent.vars[0], &ck.tensors["q"], "q")?;
+            agent.sync_target()?;
+            agent.copy_net("q", "q_prime")?;
+        }
         let opts = agent.optimisers(&cfg)?;
         std::fs::create_dir_all(out)?;
         std::fs::write(out.join("metrics.csv"), format!("{MODEL_HEADER}\n"))?;
@@ -252,6 +282,7 @@ impl ModelStage {
                 data: data.to_path_buf(),
                 data_md5: dinfo.md5,
                 init_from: init_from.map(Path::to_path_buf),
+                q_from: q_from.map(Path::to_path_buf),
                 updates,
             },
             rng,
