@@ -136,10 +136,10 @@ def test_shipped_dream_tracks_the_ball_better_than_copying(env_kwargs: dict[str,
         if t % 6 == 0:
             action = int(rng.choice([0, 2, 3]))
         _, _, terminated, truncated, info = paired.step(action)
-        if info["steps_since_sync"] == 4 and info["ball_px"] is not None:
-            if info["copy_ball_px"] is not None:
-                model.append(info["ball_px"])
-                copy.append(info["copy_ball_px"])
+        has_both = info["ball_px"] is not None and info["copy_ball_px"] is not None
+        if info["steps_since_sync"] == 4 and has_both:
+            model.append(info["ball_px"])
+            copy.append(info["copy_ball_px"])
         if terminated or truncated:
             paired.reset()
         elif info["steps_since_sync"] == 8:
