@@ -115,32 +115,7 @@ enum Cmd {
     /// RP mistakes, the Q gap, and long-horizon play in the dream beside the real env.
     /// Writes eval.csv (per step k), eval_play.csv (dream vs real), eval.png (the errors
     /// against k), eval_frames.png (a rollout) and the figures into meta.json.
-    Eval {
-        /// A run, checkpoint or export directory.
-        #[arg(long)]
-        model: PathBuf,
-        /// Held-out episodes to play.
-        #[arg(long, default_value_t = 2)]
-        episodes: u64,
-        /// Cap on held-out agent steps.
-        #[arg(long, default_value_t = 4000)]
-        max_steps: u64,
-        /// Rollout horizon (steps after a sync).
-        #[arg(long, default_value_t = 16)]
-        horizon: usize,
-        /// Rollout start points.
-        #[arg(long, default_value_t = 256)]
-        samples: usize,
-        /// Agent steps of long-horizon play in the dream and in the real env (0: none).
-        #[arg(long, default_value_t = 5000)]
-        play_steps: u64,
-        /// Sticky-action probability of the held-out play [default: the model's own].
-        #[arg(long)]
-        repeat_action_probability: Option<f64>,
-        /// Seed of the held-out episodes (kept apart from training seeds).
-        #[arg(long, default_value_t = 1_000_003)]
-        seed: u64,
-    },
+    Eval(EvalArgs),
     /// Plays real Pong episodes greedily on the learned model's planner (depth 0: on the
     /// value net alone) and reports their returns; writes play_depth<H>.csv beside the model.
     Play {
@@ -201,18 +176,37 @@ fn model_dirs(model: &Path) -> (PathBuf, PathBuf) {
 }
 
 /// What `gats-train eval` measures.
+#[derive(Debug, clap::Args)]
 struct EvalArgs {
+    /// A run, checkpoint or export directory.
+    #[arg(long)]
+    model: PathBuf,
+    /// Held-out episodes to play.
+    #[arg(long, default_value_t = 2)]
     episodes: u64,
+    /// Cap on held-out agent steps.
+    #[arg(long, default_value_t = 4000)]
     max_steps: u64,
+    /// Rollout horizon (steps after a sync).
+    #[arg(long, default_value_t = 16)]
     horizon: usize,
+    /// Rollout start points.
+    #[arg(long, default_value_t = 256)]
     samples: usize,
+    /// Agent steps of long-horizon play in the dream and in the real env (0: none).
+    #[arg(long, default_value_t = 5000)]
     play_steps: u64,
+    /// Sticky-action probability of the held-out play [default: the model's own].
+    #[arg(long)]
     repeat_action_probability: Option<f64>,
+    /// Seed of the held-out episodes (kept apart from training seeds).
+    #[arg(long, default_value_t = 1_000_003)]
     seed: u64,
 }
 
 /// `gats-train eval`: see [`Cmd::Eval`].
-fn evaluate(model: &Path, rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
+fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
+    let model = a.model.as_path();
     use gats_server::serve::model::{ModelHandle, ServedModel};
     // The nets gats-serve loads, loaded as it loads them: an export directory (no target
     // net, no critic) evaluates as well as a run.
@@ -448,28 +442,7 @@ fn main() -> anyhow::Result<()> {
                 start.elapsed().as_secs_f64()
             );
         }
-        Cmd::Eval {
-            model,
-            episodes,
-            max_steps,
-            horizon,
-            samples,
-            play_steps,
-            repeat_action_probability,
-            seed,
-        } => evaluate(
-            &model,
-            &rom,
-            EvalArgs {
-                episodes,
-                max_steps,
-                horizon,
-                samples,
-                play_steps,
-                repeat_action_probability,
-                seed,
-            },
-        )?,
+        Cmd::Eval(args) => evaluate(&rom, args)?,
         Cmd::Play {
             model,
             depth,

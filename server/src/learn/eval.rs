@@ -166,6 +166,60 @@ impl MixedPolicy {
     }
 }
 
+/// What [`record`] played.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Recorded {
+    /// Agent steps.
+    pub steps: u64,
+    /// Episodes that ended.
+    pub ended: u64,
+    /// Points won by the player.
+    pub won: u64,
+    /// Points won by the opponent.
+    pub lost: u64,
+}
+
+/// Plays real Pong with `policy` (`q` gives the agent's values) from a reset with `seed`
+/// into `replay`, resetting when an episode ends, until `enough` says so (it sees the
+/// tally before each step); `on_step` runs after each step (progress).
+pub fn record(
+    env: &mut AtariEnv,
+    policy: &mut MixedPolicy,
+    q: impl Fn(&[u8]) -> anyhow::Result<Vec<f32>>,
+    replay: &mut Replay,
+    seed: u64,
+    mut enough: impl FnMut(&Recorded) -> bool,
+    mut on_step: impl FnMut(),
+) -> anyhow::Result<Recorded> {
+    let mut tally = Recorded::default();
+    env.reset(Some(seed));
+    replay.push_start(env.newest_frame());
+    let mut obs = env.observation();
+    while !enough(&tally) {
+        let a = policy.act(&obs, &q)?;
+        let s = env.step(a as i64)?;
+        replay.push_step(
+            Taken {
+                action: a as u8,
+                reward: s.reward as f32,
+                terminal: s.terminated,
+            },
+            env.newest_frame(),
+        );
+        tally.steps += 1;
+        tally.won += (s.reward > 0.0) as u64;
+        tally.lost += (s.reward < 0.0) as u64;
+        if s.terminated || s.truncated {
+            tally.ended += 1;
+            env.reset(None);
+            replay.push_start(env.newest_frame());
+        }
+        env.write_observation(&mut obs);
+        on_step();
+    }
+    Ok(tally)
+}
+
 /// Plays held-out real Pong with [`MixedPolicy`] from `seed` until `episodes` end or
 /// `max_steps` pass, and stores it in a replay buffer; returns it with the episodes
 /// played (at least 1).
@@ -180,30 +234,10 @@ pub fn collect(
     let mut env = AtariEnv::new(rom, opts)?;
     let mut policy = MixedPolicy::new(agent.num_actions, seed);
     let mut replay = Replay::new((max_steps + episodes + 16).max(1100) as usize, SIDE, FRAMES);
-    let (mut done_episodes, mut steps) = (0, 0);
-    env.reset(Some(seed));
-    replay.push_start(env.newest_frame());
-    let mut obs = env.observation();
-    while done_episodes < episodes && steps < max_steps {
-        let a = policy.act(&obs, |o| Ok(agent.q_values(&agent.q, o)?.remove(0)))?;
-        let s = env.step(a as i64)?;
-        replay.push_step(
-            Taken {
-                action: a as u8,
-                reward: s.reward as f32,
-                terminal: s.terminated,
-            },
-            env.newest_frame(),
-        );
-        steps += 1;
-        if s.terminated || s.truncated {
-            done_episodes += 1;
-            env.reset(None);
-            replay.push_start(env.newest_frame());
-        }
-        env.write_observation(&mut obs);
-    }
-    Ok((replay, done_episodes.max(1)))
+    let q = |o: &[u8]| Ok(agent.q_values(&agent.q, o)?.remove(0));
+    let enough = |t: &Recorded| t.ended >= episodes || t.steps >= max_steps;
+    let played = record(&mut env, &mut policy, q, &mut replay, seed, enough, || {})?;
+    Ok((replay, played.ended.max(1)))
 }
 
 /// Long-horizon statistics of one run of play.

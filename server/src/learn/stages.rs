@@ -10,12 +10,12 @@
 //!   (`gats-train model`), the same updates as Algorithm 1's model step, with progress,
 //!   CSV, PNG curves and exact resume.
 
-use super::eval::{MixedPolicy, Shares};
+use super::eval::{record, MixedPolicy, Shares};
 use super::nets::{Agent, ModelStats, FRAMES, NET_NAMES, SIDE};
 use super::optim::Optim;
 use super::plot;
-use super::replay::{Replay, Taken};
-use super::train::{device, TrainResult};
+use super::replay::Replay;
+use super::train::{device, learning_state, load_learning_state, TrainResult};
 use super::Config;
 use crate::ckpt::{self, Checkpoint, Meta};
 use crate::env::{AtariEnv, Rom};
@@ -110,35 +110,20 @@ pub fn collect(
     };
     let mut policy = MixedPolicy::with_shares(num_actions, seed, shares);
     let mut replay = Replay::new(steps as usize + 1024, SIDE, FRAMES);
-    env.reset(Some(seed));
-    replay.push_start(env.newest_frame());
-    let mut obs = env.observation();
-    let (mut episodes, mut won, mut lost) = (1, 0, 0);
+    let q = |o: &[u8]| match agent {
+        Some((agent, _)) => Ok(agent.q_values(&agent.q, o)?.remove(0)),
+        None => anyhow::bail!("no agent"),
+    };
     let bar = progress(steps, quiet, "steps");
-    for _ in 0..steps {
-        let a = policy.act(&obs, |o| match agent {
-            Some((agent, _)) => Ok(agent.q_values(&agent.q, o)?.remove(0)),
-            None => anyhow::bail!("no agent"),
-        })?;
-        let s = env.step(a as i64)?;
-        replay.push_step(
-            Taken {
-                action: a as u8,
-                reward: s.reward as f32,
-                terminal: s.terminated,
-            },
-            env.newest_frame(),
-        );
-        won += (s.reward > 0.0) as u64;
-        lost += (s.reward < 0.0) as u64;
-        if s.terminated || s.truncated {
-            episodes += 1;
-            env.reset(None);
-            replay.push_start(env.newest_frame());
-        }
-        env.write_observation(&mut obs);
-        bar.inc(1);
-    }
+    let played = record(
+        &mut env,
+        &mut policy,
+        q,
+        &mut replay,
+        seed,
+        |t| t.steps >= steps,
+        || bar.inc(1),
+    )?;
     bar.finish();
     std::fs::create_dir_all(out)?;
     let bytes = replay.to_bytes();
@@ -150,8 +135,8 @@ pub fn collect(
         repeat_action_probability: opts.repeat_action_probability,
         agent: agent.map(|(_, p)| p.to_path_buf()),
         shares,
-        episodes,
-        points: (won, lost),
+        episodes: played.ended + 1,
+        points: (played.won, played.lost),
         md5: format!("{:x}", md5::compute(&bytes)),
     };
     std::fs::write(out.join("dataset.json"), serde_json::to_vec_pretty(&info)?)?;
@@ -322,13 +307,7 @@ impl ModelStage {
             &dev,
             &mut Pcg64::seed_from_u64(0),
         )?;
-        for (i, name) in NET_NAMES.iter().enumerate() {
-            ckpt::load_into(&agent.vars[i], &ck.tensors[*name], name)?;
-        }
-        let mut opts = agent.optimisers(&cfg)?;
-        for (i, (o, &s)) in opts.iter_mut().zip(&ck.meta.optim_steps).enumerate() {
-            o.load_state(&format!("o{i}"), &ck.tensors["optim"], s)?;
-        }
+        let opts = load_learning_state(&agent, &cfg, &ck)?;
         let m = &ck.meta;
         truncate_rows(&out.join("metrics.csv"), m.model_updates)?;
         Ok(ModelStage {
@@ -417,18 +396,7 @@ impl ModelStage {
 
     /// Writes the checkpoint: every net, the optimisers, the RNG, the stage's inputs.
     pub fn checkpoint(&mut self) -> TrainResult<()> {
-        let mut tensors = std::collections::HashMap::new();
-        for (i, name) in NET_NAMES.iter().enumerate() {
-            tensors.insert(name.to_string(), ckpt::tensors_of(&self.agent.vars[i]));
-        }
-        let mut optim = std::collections::HashMap::new();
-        let mut optim_steps = Vec::new();
-        for (i, o) in self.opts.iter().enumerate() {
-            let (t, s) = o.state(&format!("o{i}"));
-            optim.extend(t);
-            optim_steps.push(s);
-        }
-        tensors.insert("optim".into(), optim);
+        let (tensors, optim_steps) = learning_state(&self.agent, &self.opts);
         let meta = Meta {
             format: ckpt::FORMAT,
             gats_version: env!("CARGO_PKG_VERSION").into(),

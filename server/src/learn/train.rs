@@ -159,14 +159,7 @@ impl Trainer {
         let mut throwaway = Pcg64::seed_from_u64(0);
         let mut env = AtariEnv::new(rom, env_options(&cfg))?;
         let agent = Agent::new(&cfg, ck.meta.num_actions, &dev, &mut throwaway)?;
-        for (i, name) in NET_NAMES.iter().enumerate() {
-            ckpt::load_into(&agent.vars[i], &ck.tensors[*name], name)?;
-        }
-        let mut opts = agent.optimisers(&cfg)?;
-        let optim = &ck.tensors["optim"];
-        for (i, (o, &s)) in opts.iter_mut().zip(&ck.meta.optim_steps).enumerate() {
-            o.load_state(&format!("o{i}"), optim, s)?;
-        }
+        let opts = load_learning_state(&agent, &cfg, &ck)?;
         env.load_state(&ck.blobs["env.bin"])
             .map_err(anyhow::Error::msg)?;
         let replay = Replay::from_bytes(&ck.blobs["replay.bin"]).map_err(anyhow::Error::msg)?;
@@ -392,18 +385,7 @@ impl Trainer {
 
     /// Writes the checkpoint (weights, optimiser state, env state, replay, metadata).
     pub fn checkpoint(&mut self) -> TrainResult<()> {
-        let mut tensors = std::collections::HashMap::new();
-        for (i, name) in NET_NAMES.iter().enumerate() {
-            tensors.insert(name.to_string(), ckpt::tensors_of(&self.agent.vars[i]));
-        }
-        let mut optim = std::collections::HashMap::new();
-        let mut optim_steps = Vec::new();
-        for (i, o) in self.opts.iter().enumerate() {
-            let (t, s) = o.state(&format!("o{i}"));
-            optim.extend(t);
-            optim_steps.push(s);
-        }
-        tensors.insert("optim".into(), optim);
+        let (tensors, optim_steps) = learning_state(&self.agent, &self.opts);
         let blobs = [
             ("env.bin".to_string(), self.env.save_state()),
             ("replay.bin".to_string(), self.replay.to_bytes()),
@@ -505,6 +487,48 @@ impl Trainer {
         }
         Ok(())
     }
+}
+
+/// The nets' weights by [`NET_NAMES`] and the optimisers' state (`optim`), with their
+/// step counts: what a checkpoint keeps of the learning.
+pub(crate) fn learning_state(
+    agent: &Agent,
+    opts: &[Optim],
+) -> (
+    std::collections::HashMap<String, std::collections::HashMap<String, candle_core::Tensor>>,
+    Vec<u64>,
+) {
+    let mut tensors = std::collections::HashMap::new();
+    for (i, name) in NET_NAMES.iter().enumerate() {
+        tensors.insert(name.to_string(), ckpt::tensors_of(&agent.vars[i]));
+    }
+    let mut optim = std::collections::HashMap::new();
+    let mut optim_steps = Vec::new();
+    for (i, o) in opts.iter().enumerate() {
+        let (t, s) = o.state(&format!("o{i}"));
+        optim.extend(t);
+        optim_steps.push(s);
+    }
+    tensors.insert("optim".into(), optim);
+    (tensors, optim_steps)
+}
+
+/// Puts [`learning_state`] from `ck` back: the nets into `agent`, and its optimisers,
+/// made for `cfg`, with their state and step counts.
+pub(crate) fn load_learning_state(
+    agent: &Agent,
+    cfg: &Config,
+    ck: &Checkpoint,
+) -> TrainResult<Vec<Optim>> {
+    for (i, name) in NET_NAMES.iter().enumerate() {
+        ckpt::load_into(&agent.vars[i], &ck.tensors[*name], name)?;
+    }
+    let mut opts = agent.optimisers(cfg)?;
+    let optim = &ck.tensors["optim"];
+    for (i, (o, &s)) in opts.iter_mut().zip(&ck.meta.optim_steps).enumerate() {
+        o.load_state(&format!("o{i}"), optim, s)?;
+    }
+    Ok(opts)
 }
 
 fn read_metrics(path: &Path) -> TrainResult<Vec<Vec<f64>>> {
