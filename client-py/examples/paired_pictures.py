@@ -33,6 +33,10 @@ def tile(real: np.ndarray, dream: np.ndarray, scale: int, axis: int = 1) -> np.n
     return np.kron(panel, np.ones((scale, scale, 1), np.uint8))
 
 
+def nan_if_none(x: float | None) -> float:
+    return float("nan") if x is None else float(x)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--endpoint", default=None, help="default: $GATS_ENDPOINT or tcp/127.0.0.1:7447")
@@ -71,6 +75,11 @@ def main() -> None:
                 "reward": float(reward),
                 "dream_reward": info["dream_reward"],
                 "reward_agree": int(info["reward_agree"]),
+                # Object-level: NaN where undefined (no ball in one of the frames).
+                "ball_px": nan_if_none(info["ball_px"]),
+                "copy_ball_px": nan_if_none(info["copy_ball_px"]),
+                "player_px": nan_if_none(info["player_px"]),
+                "copy_player_px": nan_if_none(info["copy_player_px"]),
             }
         )
         panels.append(tile(real, dream, 2))
@@ -92,11 +101,18 @@ def main() -> None:
     sep = np.full((strip[0].shape[0], 1, 3), 255, np.uint8)
     cols = [c for col in strip for c in (col, sep)]
     Image.fromarray(np.concatenate(cols, axis=1)).save(args.out / "paired.png")
-    by_k: dict[int, list[float]] = {}
-    for r in rows:
-        by_k.setdefault(int(r["since_sync"]), []).append(r["psnr"])
     print(f"{len(rows)} paired steps in {secs:.1f} s; wrote {args.out}/paired.gif, paired.png, paired.csv")
-    print("mean PSNR by steps since sync:", {k: round(float(np.mean(v)), 1) for k, v in sorted(by_k.items())})
+    summaries = [
+        ("psnr", "mean PSNR (dB)"),
+        ("ball_px", "median ball error (px)"),
+        ("copy_ball_px", "copying's"),
+    ]
+    for key, how in summaries:
+        by_k: dict[int, list[float]] = {}
+        for r in rows:
+            by_k.setdefault(int(r["since_sync"]), []).append(r[key])
+        stat = np.nanmean if key == "psnr" else np.nanmedian
+        print(f"{how} by steps since sync:", {k: round(float(stat(v)), 1) for k, v in sorted(by_k.items())})
     agree = np.mean([r["reward_agree"] for r in rows])
     print(f"reward agreement {agree:.3f}")
 
