@@ -274,6 +274,9 @@ fn stages_chain_from_an_export() {
         m3.to_str().unwrap(),
     ]);
     assert_eq!(net(&m3, "q"), net(&learned, "q"));
+    // Its checkpoint counts the agent steps behind its Q: the value run's 20.
+    let meta = Checkpoint::load(&m3, &[], &[]).unwrap().meta;
+    assert_eq!((meta.step, meta.model_updates), (20, 2));
     assert_eq!(net(&m3, "q_target"), net(&learned, "q"));
     assert_ne!(
         net(&m3, "q_prime"),

@@ -223,8 +223,20 @@ pub struct ModelStage {
     rng: Pcg64,
     /// Updates done.
     pub updates: u64,
+    /// Agent steps behind the nets it started from (recorded as the checkpoint's `step`).
+    pub agent_steps: u64,
     wall_s: f64,
     out: PathBuf,
+}
+
+/// The agent steps its Q was trained for: the `step` of the `q_from` checkpoint, else of
+/// `init_from`'s (0 where neither can be read).
+fn agent_steps(info: &StageInfo) -> u64 {
+    [&info.q_from, &info.init_from]
+        .into_iter()
+        .flatten()
+        .find_map(|dir| Checkpoint::load(&checkpoint_dir(dir), &[], &[]).ok())
+        .map_or(0, |ck| ck.meta.step)
 }
 
 impl ModelStage {
@@ -258,18 +270,20 @@ impl ModelStage {
         let opts = agent.optimisers(&cfg)?;
         std::fs::create_dir_all(out)?;
         std::fs::write(out.join("metrics.csv"), format!("{MODEL_HEADER}\n"))?;
+        let info = StageInfo {
+            data: data.to_path_buf(),
+            data_md5: dinfo.md5,
+            init_from: init_from.map(Path::to_path_buf),
+            q_from: q_from.map(Path::to_path_buf),
+            updates,
+        };
         Ok(ModelStage {
             cfg,
             agent,
             opts,
             data: replay,
-            info: StageInfo {
-                data: data.to_path_buf(),
-                data_md5: dinfo.md5,
-                init_from: init_from.map(Path::to_path_buf),
-                q_from: q_from.map(Path::to_path_buf),
-                updates,
-            },
+            agent_steps: agent_steps(&info),
+            info,
             rng,
             updates: 0,
             wall_s: 0.0,
@@ -315,6 +329,7 @@ impl ModelStage {
             agent,
             opts,
             data: replay,
+            agent_steps: agent_steps(&info).max(m.step),
             info,
             rng: m.rng.clone(),
             updates: m.model_updates,
@@ -402,7 +417,7 @@ impl ModelStage {
             gats_version: env!("CARGO_PKG_VERSION").into(),
             config: self.cfg.clone(),
             num_actions: self.agent.num_actions,
-            step: 0,
+            step: self.agent_steps,
             episodes: 0,
             model_updates: self.updates,
             episode_return: 0.0,
