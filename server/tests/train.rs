@@ -232,7 +232,7 @@ fn eval_runs_on_an_exported_model() {
         .skip(1)
         .map(|l| &l[..l.find(',').unwrap()])
         .collect();
-    assert_eq!(envs, ["dream", "real"], "{play}");
+    assert_eq!(envs, ["dream", "dream_argmax_reward", "real"], "{play}");
     assert!(out.join("eval.png").exists() && out.join("eval_frames.png").exists());
     let meta: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("meta.json")).unwrap()).unwrap();

@@ -292,11 +292,15 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
     let mut json = serde_json::to_value(&f)?;
     if a.play_steps > 0 {
         let handle = ModelHandle::spawn(ServedModel::load(model)?)?;
-        let (dream, real) = eval::long_horizon(&handle, rom, opts.clone(), a.play_steps, a.seed)?;
+        let played = eval::long_horizon(&handle, rom, opts.clone(), a.play_steps, a.seed)?;
         let mut csv = String::from(
             "env,steps,player_points_per_1k,opponent_points_per_1k,mean_rally_steps,ball_share,episodes\n",
         );
-        for (name, p) in [("dream", dream), ("real", real)] {
+        for (name, p) in [
+            ("dream", played.dream),
+            ("dream_argmax_reward", played.dream_argmax),
+            ("real", played.real),
+        ] {
             csv.push_str(&format!(
                 "{name},{},{:.3},{:.3},{:.2},{:.4},{}\n",
                 p.steps,

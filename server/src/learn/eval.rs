@@ -12,7 +12,7 @@ use super::nets::{Agent, FRAMES, SIDE};
 use super::replay::{Replay, Taken};
 use crate::env::objects::{changed_pixel_l1, track, ObjectErrors};
 use crate::env::{AtariEnv, Objects, Rom};
-use crate::nets::rp::reward_class;
+use crate::nets::rp::{reward_class, REWARD_CLASSES};
 use crate::nets::{one_hot, signed_frames};
 use crate::serve::dream::Dream;
 use crate::serve::model::ModelHandle;
@@ -307,16 +307,27 @@ impl Tally {
     }
 }
 
+/// Long-horizon play in the dream and in the real env under one policy.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LongHorizon {
+    /// The dream as served: rewards drawn from the RP's probabilities.
+    pub dream: PlayStats,
+    /// The same dream scored with the RP's most likely reward instead (the frames, and so
+    /// the play, are the same): what a dream that took the argmax would count.
+    pub dream_argmax: PlayStats,
+    /// The real env.
+    pub real: PlayStats,
+}
+
 /// [`MixedPolicy`] for `steps` agent steps in the dream of `model` (reset from a real
-/// reset when a dreamed episode ends) and, with the same policy seed, in the real env:
-/// `(dream, real)`.
+/// reset when a dreamed episode ends) and, with the same policy seed, in the real env.
 pub fn long_horizon(
     model: &ModelHandle,
     rom: &Rom,
     opts: gats_schemas::EnvOptions,
     steps: u64,
     seed: u64,
-) -> anyhow::Result<(PlayStats, PlayStats)> {
+) -> anyhow::Result<LongHorizon> {
     let n = model.num_actions();
     let q = |o: &[u8]| -> anyhow::Result<Vec<f32>> {
         Ok(model
@@ -327,23 +338,28 @@ pub fn long_horizon(
 
     let mut dream = Dream::new(AtariEnv::new(rom, opts.clone())?, None);
     let mut policy = MixedPolicy::new(n, seed);
-    let mut tally = Tally::default();
+    let (mut tally, mut argmax) = (Tally::default(), Tally::default());
     dream.reset(Some(seed));
     tally.start();
+    argmax.start();
     while tally.steps < steps {
         let a = policy.act(dream.observation(), q)?;
         let s = dream
             .step(a as i64, model, true)
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let obs = dream.observation();
-        tally.step(s.reward, &obs[obs.len() - PIX..]);
+        let frame = &obs[obs.len() - PIX..];
+        tally.step(s.reward, frame);
+        let likeliest = crate::plan::argmax(&s.probs);
+        argmax.step(REWARD_CLASSES[likeliest] as f64, frame);
         if s.terminated || s.truncated {
             dream.reset(None);
             tally.start();
+            argmax.start();
         }
     }
-    let dreamed = tally.stats();
 
+    let dreamed = tally.stats();
     let mut env = AtariEnv::new(rom, opts)?;
     let mut policy = MixedPolicy::new(n, seed);
     let mut tally = Tally::default();
@@ -360,7 +376,11 @@ pub fn long_horizon(
         }
         env.write_observation(&mut obs);
     }
-    Ok((dreamed, tally.stats()))
+    Ok(LongHorizon {
+        dream: dreamed,
+        dream_argmax: argmax.stats(),
+        real: tally.stats(),
+    })
 }
 
 fn psnr(a: &[u8], b: &[u8]) -> f64 {
