@@ -467,16 +467,12 @@ impl Trainer {
         let metrics = read_metrics(&self.out.join("metrics.csv"))?;
         let col = |i: usize| metrics.iter().map(|r| (r[0], r[i])).collect::<Vec<_>>();
         let returns: Vec<(f64, f64)> = self.returns.iter().map(|&(s, r)| (s as f64, r)).collect();
-        plot::line_chart(
-            &self.out.join("curves.png"),
-            "agent step",
-            &[
-                ("episode return", returns),
-                ("q loss", col(1)),
-                ("gdm l1", col(2)),
-                ("rp accuracy", col(5)),
-            ],
-        )?;
+        let mut panels = vec![("episode return", returns), ("Q loss (Huber TD)", col(1))];
+        if self.cfg.depth > 0 {
+            // No model is trained at H = 0: its panels would stay empty.
+            panels.extend([("GDM L1", col(2)), ("RP accuracy", col(5))]);
+        }
+        plot::line_chart(&self.out.join("curves.png"), "agent step", &panels)?;
         if self.cfg.depth > 0 {
             // Its own RNG: drawing pictures must not change the training run.
             let mut rng = Pcg64::seed_from_u64(self.cfg.seed ^ self.step);
