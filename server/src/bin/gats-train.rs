@@ -117,7 +117,8 @@ enum Cmd {
     /// against k), eval_frames.png (a rollout) and the figures into meta.json.
     Eval(EvalArgs),
     /// Plays real Pong episodes greedily on the learned model's planner (depth 0: on the
-    /// value net alone) and reports their returns; writes play_depth<H>.csv beside the model.
+    /// value net alone) and reports their returns; writes play_depth<H>.csv (with Q′
+    /// leaves: play_depth<H>_qprime.csv) beside the model.
     Play {
         /// A run, checkpoint or export directory.
         #[arg(long)]
@@ -487,7 +488,8 @@ fn main() -> anyhow::Result<()> {
                     e.steps
                 ));
             }
-            std::fs::write(run.join(format!("play_depth{depth}.csv")), csv)?;
+            let leaves = if q_prime { "_qprime" } else { "" };
+            std::fs::write(run.join(format!("play_depth{depth}{leaves}.csv")), csv)?;
             let mean = played.iter().map(|e| e.ret).sum::<f64>() / played.len().max(1) as f64;
             println!(
                 "depth {depth}: mean return {mean:+.2} over {} episodes ({})",
