@@ -15,7 +15,7 @@ use super::nets::{Agent, ModelStats, FRAMES, NET_NAMES, SIDE};
 use super::optim::Optim;
 use super::plot;
 use super::replay::Replay;
-use super::train::{device, learning_state, load_learning_state, TrainResult};
+use super::train::{device, learning_state, load_learning_state, stats_mean, TrainResult};
 use super::Config;
 use crate::ckpt::{self, Checkpoint, Meta};
 use crate::env::{AtariEnv, Rom};
@@ -371,14 +371,7 @@ impl ModelStage {
             window.push(s);
             bar.set_position(self.updates);
             if self.updates.is_multiple_of(log_every) {
-                let mean = |f: fn(&ModelStats) -> f32| {
-                    let v: Vec<f64> = window
-                        .iter()
-                        .map(|x| f(x) as f64)
-                        .filter(|x| x.is_finite())
-                        .collect();
-                    v.iter().sum::<f64>() / v.len().max(1) as f64
-                };
+                let mean = |f: fn(&ModelStats) -> f32| stats_mean(&window, f);
                 let rate = window.len() as f64 / window_start.elapsed().as_secs_f64();
                 let mut f = std::fs::OpenOptions::new()
                     .append(true)

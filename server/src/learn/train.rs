@@ -350,15 +350,7 @@ impl Trainer {
 
     fn log_row(&mut self) -> TrainResult<()> {
         let w = std::mem::take(&mut self.window);
-        let m = |f: fn(&ModelStats) -> f32| {
-            let v: Vec<f64> = w
-                .model
-                .iter()
-                .map(|x| f(x) as f64)
-                .filter(|x| x.is_finite())
-                .collect();
-            mean((v.iter().sum(), v.len() as u32))
-        };
+        let m = |f: fn(&ModelStats) -> f32| stats_mean(&w.model, f);
         let sps = w
             .start
             .map_or(f64::NAN, |s| w.steps as f64 / s.elapsed().as_secs_f64());
@@ -483,6 +475,17 @@ impl Trainer {
         }
         Ok(())
     }
+}
+
+/// The mean of one figure over a window of model updates, its non-finite values left out
+/// (NaN when none is left).
+pub(crate) fn stats_mean(window: &[ModelStats], f: fn(&ModelStats) -> f32) -> f64 {
+    let v: Vec<f64> = window
+        .iter()
+        .map(|x| f(x) as f64)
+        .filter(|x| x.is_finite())
+        .collect();
+    mean((v.iter().sum(), v.len() as u32))
 }
 
 /// The nets' weights by [`NET_NAMES`] and the optimisers' state (`optim`), with their
