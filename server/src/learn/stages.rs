@@ -15,7 +15,9 @@ use super::nets::{Agent, ModelStats, FRAMES, NET_NAMES, SIDE};
 use super::optim::Optim;
 use super::plot;
 use super::replay::Replay;
-use super::train::{device, learning_state, load_learning_state, stats_mean, TrainResult};
+use super::train::{
+    device, learning_state, load_learning_state, model_columns, stats_mean, TrainResult,
+};
 use super::Config;
 use crate::ckpt::{self, Checkpoint, Meta};
 use crate::env::{AtariEnv, Rom};
@@ -371,24 +373,19 @@ impl ModelStage {
             window.push(s);
             bar.set_position(self.updates);
             if self.updates.is_multiple_of(log_every) {
-                let mean = |f: fn(&ModelStats) -> f32| stats_mean(&window, f);
                 let rate = window.len() as f64 / window_start.elapsed().as_secs_f64();
                 let mut f = std::fs::OpenOptions::new()
                     .append(true)
                     .open(self.out.join("metrics.csv"))?;
                 writeln!(
                     f,
-                    "{},{:.6},{:.6},{:.6},{:.4},{:.6},{:.4},{:.3}",
+                    "{},{},{:.4},{:.3}",
                     self.updates,
-                    mean(|x| x.l1),
-                    mean(|x| x.l2),
-                    mean(|x| x.w),
-                    mean(|x| x.rp_acc),
-                    mean(|x| x.qp_loss),
+                    model_columns(&window),
                     self.cfg.self_feed(self.updates),
                     rate
                 )?;
-                bar.set_message(format!("gdm l1 {:.4}", mean(|x| x.l1)));
+                bar.set_message(format!("gdm l1 {:.4}", stats_mean(&window, |x| x.l1)));
                 window.clear();
                 window_start = Instant::now();
             }

@@ -350,7 +350,6 @@ impl Trainer {
 
     fn log_row(&mut self) -> TrainResult<()> {
         let w = std::mem::take(&mut self.window);
-        let m = |f: fn(&ModelStats) -> f32| stats_mean(&w.model, f);
         let sps = w
             .start
             .map_or(f64::NAN, |s| w.steps as f64 / s.elapsed().as_secs_f64());
@@ -359,14 +358,10 @@ impl Trainer {
             .open(self.out.join("metrics.csv"))?;
         writeln!(
             f,
-            "{},{:.6},{:.6},{:.6},{:.6},{:.4},{:.6},{:.3},{:.1},{:.4},{}",
+            "{},{:.6},{},{:.3},{:.1},{:.4},{}",
             self.step,
             mean(w.q_loss),
-            m(|x| x.l1),
-            m(|x| x.l2),
-            m(|x| x.w),
-            m(|x| x.rp_acc),
-            m(|x| x.qp_loss),
+            model_columns(&w.model),
             mean(w.planner_us) / 1e3,
             sps,
             self.cfg.epsilon(self.step),
@@ -486,6 +481,20 @@ pub(crate) fn stats_mean(window: &[ModelStats], f: fn(&ModelStats) -> f32) -> f6
         .filter(|x| x.is_finite())
         .collect();
     mean((v.iter().sum(), v.len() as u32))
+}
+
+/// The model columns of a metrics row, `gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss`: their means
+/// over a window of model updates.
+pub(crate) fn model_columns(window: &[ModelStats]) -> String {
+    let m = |f: fn(&ModelStats) -> f32| stats_mean(window, f);
+    format!(
+        "{:.6},{:.6},{:.6},{:.4},{:.6}",
+        m(|x| x.l1),
+        m(|x| x.l2),
+        m(|x| x.w),
+        m(|x| x.rp_acc),
+        m(|x| x.qp_loss)
+    )
 }
 
 /// The nets' weights by [`NET_NAMES`] and the optimisers' state (`optim`), with their
