@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -90,6 +89,3 @@ def server() -> Iterator[Server]:
 @pytest.fixture(scope="module")
 def env_kwargs(server: Server) -> dict[str, str]:
     return {"endpoint": server.endpoint, "namespace": server.namespace}
-
-
-sys.path.insert(0, str(ROOT / "client-py" / "src"))

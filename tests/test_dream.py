@@ -108,7 +108,10 @@ def test_paired_env_steps_real_and_dream_together(env_kwargs: dict[str, str]) ->
         assert np.array_equal(p_obs, r_obs) and p_r == r_r and p_term == r_term
         assert info["dream_obs"].shape == (4, 84, 84)
         assert info["steps_since_sync"] == t + 1
-        assert 0.0 <= info["l1"] <= 1.0 and info["psnr"] > 0
+        # The pixel figures are those of the newest real and dream frames.
+        diff = np.abs(p_obs[-1].astype(np.float64) - info["dream_obs"][-1].astype(np.float64)) / 255.0
+        assert info["l1"] == pytest.approx(diff.mean(), abs=1e-9)
+        assert (info["psnr"] >= 99.0) == (diff.max() == 0.0)
         assert isinstance(info["reward_agree"], bool)
         assert isinstance(info["ball_agree"], bool) and isinstance(info["copy_ball_agree"], bool)
         for key in ("ball_px", "player_px", "opponent_px", "changed_l1"):
@@ -199,10 +202,10 @@ def obs_body(shape: list[int], dtype: str = "uint8", n: int | None = None) -> di
     ("key", "body", "code", "word"),
     [
         ("plan", {"obs": obs_body([4, 84, 83])}, "invalid_argument", "shape"),
-        ("plan", {"obs": obs_body([4, 84, 84], "float32")}, "invalid_argument", "uint8"),
+        ("plan", {"obs": obs_body([4, 84, 84], "float32")}, "bad_request", "uint8"),
         ("plan", {"obs": obs_body([4, 84, 84], n=100)}, "invalid_argument", "bytes"),
         ("plan", {"obs": obs_body([4, 84, 84]), "depth": 99}, "invalid_argument", "maximum"),
-        ("plan", {"obs": obs_body([4, 84, 84]), "planner": "mcts"}, "invalid_argument", "planner"),
+        ("plan", {"obs": obs_body([4, 84, 84]), "planner": "mcts"}, "bad_request", "mcts"),
         ("plan", {"obs": obs_body([4, 84, 84]), "gamma": 2.0}, "invalid_argument", "gamma"),
         ("plan", {"depth": 1}, "invalid_argument", "exactly one"),
         ("plan", {"env_id": 999999}, "unknown_env", "999999"),

@@ -3,9 +3,12 @@ each byte-for-byte, and the client's request builders produce exactly those byte
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import msgpack
+import numpy as np
 import pytest
 
 from gats_client import protocol
@@ -19,12 +22,27 @@ def test_vectors_exist() -> None:
     assert {"create_request_default", "step_request", "step_reply", "batch_request", "error_body"} <= names
 
 
+def observations(value: Any) -> Iterator[dict[str, Any]]:
+    """Every ``Observation`` map inside a decoded message."""
+    if isinstance(value, dict):
+        if {"shape", "dtype", "data"} <= set(value):
+            yield value
+        for v in value.values():
+            yield from observations(v)
+    elif isinstance(value, list):
+        for v in value:
+            yield from observations(v)
+
+
 @pytest.mark.parametrize("path", FILES, ids=[f.stem for f in FILES])
-def test_decode_reencode_is_byte_identical(path: Path) -> None:
-    raw = path.read_bytes()
-    value = protocol.decode(raw)
-    assert isinstance(value, dict)
-    assert protocol.encode(value) == raw
+def test_every_message_is_a_map_and_its_frames_are_bin_of_their_shape(path: Path) -> None:
+    value = protocol.decode(path.read_bytes())
+    assert isinstance(value, dict) and all(isinstance(k, str) for k in value)
+    for obs in observations(value):
+        # Frames travel as MessagePack bin (serde_bytes), not as arrays of ints.
+        assert isinstance(obs["data"], bytes)
+        assert len(obs["data"]) == int(np.prod(obs["shape"])) and obs["dtype"] == "uint8"
+        assert protocol.to_array(obs).shape == tuple(obs["shape"])
 
 
 def golden(name: str) -> bytes:
@@ -63,3 +81,37 @@ def test_error_bodies_map_to_exception_classes() -> None:
     e = errors.from_body(body)
     assert isinstance(e, errors.InvalidAction) and "Discrete(6)" in str(e)
     assert isinstance(errors.from_body({"code": "unknown_env", "message": "x"}), errors.UnknownSession)
+
+
+def test_defaults_are_the_schemas() -> None:
+    # One source of truth for the defaults both sides assume: schemas/src/keys.rs.
+    keys = (VECTORS.parent / "src" / "keys.rs").read_text()
+    assert f'DEFAULT_ENDPOINT: &str = "{protocol.DEFAULT_ENDPOINT}"' in keys
+    assert f'DEFAULT_NAMESPACE: &str = "{protocol.DEFAULT_NAMESPACE}"' in keys
+
+
+def test_plan_request_encodes_to_the_golden_bytes() -> None:
+    obs = protocol.to_array(protocol.decode(golden("plan_request"))["obs"])
+    body = protocol.plan_request(obs, depth=2, planner="uct", simulations=20, seed=4)
+    assert protocol.encode(body) == golden("plan_request")
+    reply = protocol.decode(golden("plan_reply"))
+    assert reply["planner"] == "tree" and reply["values"][2] == 1.0
+
+
+def test_paired_info_flattens_to_the_wire_names() -> None:
+    from gats_client.env import flatten_paired
+
+    step = protocol.decode(golden("paired_step_reply"))
+    nested = step["info"]["paired"]
+    flat = flatten_paired(step["info"])
+    assert "paired" not in flat and "objects" not in flat
+    expected = (set(nested) - {"objects"}) | set(nested["objects"])
+    assert expected <= set(flat)
+    assert flat["dream_obs"].shape == (4, 2, 3)
+    assert flat["ball_px"] == 1.5 and flat["opponent_px"] is None and flat["copy_ball_agree"] is False
+    assert flat["steps_since_sync"] == 3 and flat["reward_probs"] == [0.25, 0.5, 0.25]
+
+
+def test_info_reply_names_the_model_kind() -> None:
+    info = protocol.decode(golden("info_reply_model"))
+    assert info["model"]["kind"] == "emulator" and info["env_kinds"] == ["real", "dream", "paired"]

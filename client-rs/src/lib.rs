@@ -22,8 +22,7 @@ pub mod blocking;
 
 pub use gats_schemas;
 
-/// The endpoint `gats-serve` listens on by default.
-pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+pub use gats_schemas::DEFAULT_ENDPOINT;
 
 /// Everything that can go wrong in a request.
 #[derive(Debug, thiserror::Error)]
@@ -247,7 +246,7 @@ pub fn plan_request(obs: Option<Observation>, env_id: Option<u64>, depth: u32) -
         env_id,
         depth,
         gamma: 0.99,
-        planner: "tree".into(),
+        planner: gats_schemas::PlannerKind::Tree,
         simulations: 64,
         seed: None,
     }

@@ -7,6 +7,10 @@ pub const ROOT: &str = "gats";
 /// Namespace used when none is given.
 pub const DEFAULT_NAMESPACE: &str = "default";
 
+/// Where a server listens and a client connects unless told otherwise (the Python
+/// client's `DEFAULT_ENDPOINT` is the same, checked by its tests against this file).
+pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
 /// Checks that a namespace is one plain key chunk: non-empty, no `/`, no wildcards,
 /// none of the characters Zenoh reserves.
 pub fn validate_namespace(ns: &str) -> Result<(), String> {

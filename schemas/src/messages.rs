@@ -25,6 +25,67 @@ impl EnvKind {
     }
 }
 
+/// A planner the server can run (`plan` requests, training configs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlannerKind {
+    /// The full tree of depth H (the paper's planner).
+    #[default]
+    #[serde(alias = "Tree")]
+    Tree,
+    /// UCT with a budget of expansions, depth-limited to H.
+    #[serde(alias = "Uct")]
+    Uct,
+}
+
+impl PlannerKind {
+    /// Every kind, in wire-name order.
+    pub const ALL: [PlannerKind; 2] = [PlannerKind::Tree, PlannerKind::Uct];
+
+    /// The wire name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PlannerKind::Tree => "tree",
+            PlannerKind::Uct => "uct",
+        }
+    }
+}
+
+impl std::fmt::Display for PlannerKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for PlannerKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        PlannerKind::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| format!("unknown planner {s:?}; use \"tree\" or \"uct\""))
+    }
+}
+
+/// The element type of an array on the wire (NumPy's name). Frames are bytes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Dtype {
+    /// `numpy.uint8`.
+    #[default]
+    Uint8,
+}
+
+impl Dtype {
+    /// The wire (and NumPy) name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Dtype::Uint8 => "uint8",
+        }
+    }
+}
+
 /// Error codes of the typed error body. See PROTOCOL.md for when each is sent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -116,6 +177,10 @@ pub struct InfoReply {
 /// What `info` says about the served model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelInfo {
+    /// What steps the dream: `"nets"` (the learned GDM + RP, Q′ at the leaves),
+    /// `"emulator"` (the real game: an exact dream) or `"copy"` (the last frame again).
+    #[serde(default = "nets_kind")]
+    pub kind: String,
     /// Where it was loaded from.
     pub path: String,
     /// gats version that trained it.
@@ -135,6 +200,10 @@ pub struct ModelInfo {
     /// Fidelity figures of `gats-train eval` (PSNR per step, RP mistakes, Q gap), if run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fidelity: Option<std::collections::BTreeMap<String, f64>>,
+}
+
+fn nets_kind() -> String {
+    "nets".into()
 }
 
 /// Options of a real Atari env. Names and defaults are those of ale-py's
@@ -202,8 +271,8 @@ pub struct BoxSpace {
     pub high: f64,
     /// Shape, outermost first.
     pub shape: Vec<u32>,
-    /// NumPy dtype name, e.g. `"uint8"`.
-    pub dtype: String,
+    /// Element type.
+    pub dtype: Dtype,
 }
 
 /// A Gymnasium `Discrete(n)` space.
@@ -242,8 +311,8 @@ pub struct ResetRequest {
 pub struct Observation {
     /// Shape, outermost first.
     pub shape: Vec<u32>,
-    /// NumPy dtype name; `"uint8"`.
-    pub dtype: String,
+    /// Element type.
+    pub dtype: Dtype,
     /// The elements, `shape.iter().product()` of them.
     #[serde(with = "serde_bytes")]
     pub data: Vec<u8>,
@@ -451,8 +520,8 @@ pub struct PlanRequest {
     #[serde(default = "default_gamma")]
     pub gamma: f64,
     /// `"tree"` (full tree, the paper's) or `"uct"`.
-    #[serde(default = "default_planner")]
-    pub planner: String,
+    #[serde(default)]
+    pub planner: PlannerKind,
     /// UCT simulations (ignored by the full tree).
     #[serde(default = "default_simulations")]
     pub simulations: u32,
@@ -466,9 +535,6 @@ fn default_depth() -> u32 {
 }
 fn default_gamma() -> f64 {
     0.99
-}
-fn default_planner() -> String {
-    "tree".into()
 }
 fn default_simulations() -> u32 {
     64
@@ -490,5 +556,5 @@ pub struct PlanReply {
     /// Depth planned.
     pub depth: u32,
     /// Planner used.
-    pub planner: String,
+    pub planner: PlannerKind,
 }

@@ -38,7 +38,7 @@ fn obs(shape: &[u32]) -> Observation {
     let n: u32 = shape.iter().product();
     Observation {
         shape: shape.to_vec(),
-        dtype: "uint8".into(),
+        dtype: Dtype::Uint8,
         data: (0..n).map(|i| (i * 37 % 256) as u8).collect(),
     }
 }
@@ -106,7 +106,7 @@ fn golden_vectors_match() {
                     low: 0.0,
                     high: 255.0,
                     shape: vec![4, 84, 84],
-                    dtype: "uint8".into(),
+                    dtype: Dtype::Uint8,
                 },
                 action_space: DiscreteSpace { n: 6 },
                 action_meanings: ["NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"]
@@ -166,6 +166,92 @@ fn golden_vectors_match() {
                         error: Some(ErrorBody::new(ErrorCode::UnknownEnv, "no env 2")),
                     },
                 ],
+            },
+        ),
+        check(
+            "plan_request",
+            PlanRequest {
+                obs: Some(obs(&[4, 2, 2])),
+                env_id: None,
+                depth: 2,
+                gamma: 0.99,
+                planner: PlannerKind::Uct,
+                simulations: 20,
+                seed: Some(4),
+            },
+        ),
+        check(
+            "plan_reply",
+            PlanReply {
+                action: 2,
+                values: vec![0.5, -0.25, 1.0, 0.0, 0.125, -1.0],
+                leaves: 36,
+                model_calls: 2,
+                time_ms: 12.5,
+                depth: 2,
+                planner: PlannerKind::Tree,
+            },
+        ),
+        check(
+            "paired_step_reply",
+            StepReply {
+                obs: obs(&[4, 2, 3]),
+                reward: 0.0,
+                terminated: false,
+                truncated: false,
+                info: StepInfo {
+                    reward_probs: Some([0.25, 0.5, 0.25]),
+                    p_terminal: Some(0.125),
+                    paired: Some(PairedInfo {
+                        dream_obs: obs(&[4, 2, 3]),
+                        dream_reward: -1.0,
+                        dream_terminated: false,
+                        reward_probs: [0.25, 0.5, 0.25],
+                        l1: 0.5,
+                        psnr: 30.0,
+                        reward_agree: false,
+                        steps_since_sync: 3,
+                        objects: Some(ObjectFigures {
+                            ball_px: Some(1.5),
+                            ball_agree: true,
+                            player_px: Some(0.0),
+                            opponent_px: None,
+                            changed_l1: Some(12.0),
+                            copy_ball_px: Some(6.0),
+                            copy_ball_agree: false,
+                            copy_player_px: Some(2.0),
+                            copy_opponent_px: Some(1.0),
+                            copy_changed_l1: None,
+                        }),
+                    }),
+                    ..info()
+                },
+            },
+        ),
+        check(
+            "info_reply_model",
+            InfoReply {
+                server: "gats-serve".into(),
+                server_version: "0.1.0".into(),
+                protocol_version: PROTOCOL_VERSION,
+                namespace: "default".into(),
+                env_kinds: vec![EnvKind::Real, EnvKind::Dream, EnvKind::Paired],
+                sessions: 0,
+                max_sessions: 64,
+                idle_timeout_s: 300.0,
+                max_payload_bytes: 1 << 20,
+                model: Some(ModelInfo {
+                    kind: "emulator".into(),
+                    path: "emulator".into(),
+                    gats_version: "0.1.0".into(),
+                    train_steps: 0,
+                    model_updates: 0,
+                    wall_s: 0.0,
+                    train_depth: 0,
+                    ngf: 0,
+                    max_plan_depth: 3,
+                    fidelity: None,
+                }),
             },
         ),
         check(

@@ -2,10 +2,14 @@
 //! JSON metadata (versions, config, step, RNG state), and for training runs the env state
 //! and the replay buffer in compact form. Written to a temporary directory and renamed
 //! into place, so a crash never leaves a half-written checkpoint.
+//!
+//! The metadata's type is the reader's: a training run reads everything resume needs
+//! (`learn::Meta`), a server only what serving needs (`nets::ServedMeta`), from the same
+//! `meta.json`. Every kind has the field `format` ([`FORMAT`]).
 
-use crate::learn::config::Config;
 use candle_core::Tensor;
-use serde::{Deserialize, Serialize};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -47,66 +51,10 @@ fn invalid(path: &Path, message: impl Into<String>) -> CkptError {
     }
 }
 
-/// The metadata of a checkpoint.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Meta {
-    /// [`FORMAT`].
-    pub format: u32,
-    /// gats version that wrote it.
-    pub gats_version: String,
-    /// The run's configuration.
-    pub config: Config,
-    /// Number of actions of the nets.
-    pub num_actions: usize,
-    /// Agent steps done.
-    pub step: u64,
-    /// Episodes finished.
-    pub episodes: u64,
-    /// Model (GDM/RP/Q′) updates done.
-    pub model_updates: u64,
-    /// Return and length of the episode in progress.
-    pub episode_return: f64,
-    /// Length of the episode in progress.
-    pub episode_len: u64,
-    /// The trainer's RNG, exactly (hex of its MessagePack form: JSON numbers would lose
-    /// the 128-bit state).
-    #[serde(with = "rng_hex")]
-    pub rng: rand_pcg::Pcg64,
-    /// Optimiser step counts, in order.
-    pub optim_steps: Vec<u64>,
-    /// Wall seconds of training so far (all sittings).
-    pub wall_s: f64,
-    /// Fidelity figures, once `gats-train eval` has run on it.
-    #[serde(default)]
-    pub fidelity: Option<serde_json::Value>,
-}
-
-mod rng_hex {
-    use serde::{de::Error, Deserialize, Deserializer, Serializer};
-
-    pub fn serialize<S: Serializer>(rng: &rand_pcg::Pcg64, s: S) -> Result<S::Ok, S::Error> {
-        let bytes = rmp_serde::to_vec(rng).map_err(serde::ser::Error::custom)?;
-        s.serialize_str(&bytes.iter().map(|b| format!("{b:02x}")).collect::<String>())
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<rand_pcg::Pcg64, D::Error> {
-        let hex = String::deserialize(d)?;
-        let bytes = (0..hex.len())
-            .step_by(2)
-            .map(|i| {
-                hex.get(i..i + 2)
-                    .and_then(|h| u8::from_str_radix(h, 16).ok())
-            })
-            .collect::<Option<Vec<u8>>>()
-            .ok_or_else(|| D::Error::custom("rng is not hex"))?;
-        rmp_serde::from_slice(&bytes).map_err(D::Error::custom)
-    }
-}
-
 /// Contents of a checkpoint: named tensor groups (file stem → tensors), blobs, metadata.
-pub struct Checkpoint {
+pub struct Checkpoint<M> {
     /// Metadata.
-    pub meta: Meta,
+    pub meta: M,
     /// `<stem>.safetensors` contents.
     pub tensors: HashMap<String, HashMap<String, Tensor>>,
     /// Other files (env state, replay), by file name.
@@ -118,7 +66,7 @@ pub fn dir_of(run: &Path) -> PathBuf {
     run.join("ckpt")
 }
 
-impl Checkpoint {
+impl<M: Serialize + DeserializeOwned> Checkpoint<M> {
     /// Writes atomically to `<run>/ckpt`.
     pub fn save(&self, run: &Path) -> Result<(), CkptError> {
         std::fs::create_dir_all(run).map_err(io(run))?;
@@ -155,7 +103,7 @@ impl Checkpoint {
 
     /// Reads `dir` (a checkpoint directory, or a run directory holding `ckpt/`). With
     /// `blobs`, also the named blob files (a missing one is an error).
-    pub fn load(dir: &Path, stems: &[&str], blobs: &[&str]) -> Result<Checkpoint, CkptError> {
+    pub fn load(dir: &Path, stems: &[&str], blobs: &[&str]) -> Result<Checkpoint<M>, CkptError> {
         let mut dir = dir.to_path_buf();
         if !dir.join("meta.json").exists() {
             for candidate in [dir_of(&dir), dir.join("ckpt.old")] {
@@ -167,17 +115,20 @@ impl Checkpoint {
         }
         let p = dir.join("meta.json");
         let bytes = std::fs::read(&p).map_err(io(&p))?;
-        let meta: Meta = serde_json::from_slice(&bytes)
-            .map_err(|e| invalid(&p, format!("not gats metadata: {e}")))?;
-        if meta.format != FORMAT {
-            return Err(invalid(
-                &p,
-                format!(
-                    "checkpoint format {} (this gats reads {FORMAT})",
-                    meta.format
-                ),
-            ));
+        let json: serde_json::Value =
+            serde_json::from_slice(&bytes).map_err(|e| invalid(&p, format!("not JSON: {e}")))?;
+        match json.get("format").and_then(serde_json::Value::as_u64) {
+            Some(f) if f == u64::from(FORMAT) => {}
+            Some(f) => {
+                return Err(invalid(
+                    &p,
+                    format!("checkpoint format {f} (this gats reads {FORMAT})"),
+                ))
+            }
+            None => return Err(invalid(&p, "not gats metadata: no format")),
         }
+        let meta: M = serde_json::from_value(json)
+            .map_err(|e| invalid(&p, format!("not gats metadata: {e}")))?;
         let mut tensors = HashMap::new();
         for stem in stems {
             let p = dir.join(format!("{stem}.safetensors"));
@@ -249,29 +200,4 @@ pub fn tensors_of(vars: &candle_nn::VarMap) -> HashMap<String, Tensor> {
     data.iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use rand::{Rng, SeedableRng};
-
-    #[derive(Serialize, Deserialize)]
-    struct R {
-        #[serde(with = "rng_hex")]
-        rng: rand_pcg::Pcg64,
-    }
-
-    #[test]
-    fn rng_state_survives_json_exactly() {
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
-        for _ in 0..13 {
-            rng.gen::<u64>();
-        }
-        let json = serde_json::to_string(&R { rng: rng.clone() }).unwrap();
-        let mut back: R = serde_json::from_str(&json).unwrap();
-        let a: Vec<u64> = (0..5).map(|_| rng.gen()).collect();
-        let b: Vec<u64> = (0..5).map(|_| back.rng.gen()).collect();
-        assert_eq!(a, b);
-    }
 }

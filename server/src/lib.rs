@@ -1,15 +1,23 @@
-//! gats-server: the environments gats serves and the Zenoh service that serves them.
+//! gats-server: GATS as a learned simulator, in layers (each uses only those above it):
 //!
-//! - [`env`]: the real ALE Pong env with Gymnasium's Atari semantics.
-//! - [`serve`]: sessions, request handling and the Zenoh queryable.
+//! - [`env`]: the real ALE Pong env with Gymnasium's Atari semantics, the object
+//!   detector. No nets.
+//! - [`plan`]: the paper's blocks as traits (`Dynamics`, `RewardModel`, `ValueFn`,
+//!   `WorldModel`, `Planner`), the planners, the emulator oracle, copying.
+//! - [`nets`] and [`ckpt`]: the candle nets, their shapes, the served bundle and its
+//!   loading.
+//! - [`sim`]: what a server hosts: the `Simulator` trait, its three built-in models
+//!   (nets, emulator, copy) and the dream env over any of them.
+//! - [`serve`]: session kinds behind a trait, a thin router, Zenoh. Never uses [`learn`].
+//! - [`learn`]: the trainer (replay, optimisers, Algorithm 1, eval, recipe stages, plots).
 
-pub mod blocks;
 pub mod ckpt;
 pub mod env;
 pub mod learn;
 pub mod nets;
 pub mod plan;
 pub mod serve;
+pub mod sim;
 
 /// Keeps freed memory mapped instead of returning it to the OS within milliseconds
 /// (mimalloc's default purge delay): a training or serving step frees and reallocates the

@@ -244,7 +244,18 @@ fn rust_client_dreams_pairs_and_plans_on_the_shipped_model() {
     let p = s.info.paired.expect("paired steps carry the dream");
     assert_eq!(p.dream_obs.data.len(), s.obs.data.len());
     assert_eq!(p.steps_since_sync, 1);
-    assert!(p.l1 >= 0.0 && p.psnr > 0.0);
+    // The figures describe the two frames they came with.
+    let newest = |d: &[u8]| d[d.len() - 84 * 84..].to_vec();
+    let (real, dream) = (newest(&s.obs.data), newest(&p.dream_obs.data));
+    let l1 = real
+        .iter()
+        .zip(&dream)
+        .map(|(&a, &b)| (a as f64 - b as f64).abs() / 255.0)
+        .sum::<f64>()
+        / real.len() as f64;
+    assert!((p.l1 - l1).abs() < 1e-9, "l1 {} vs {l1}", p.l1);
+    assert_eq!(p.psnr >= 99.0, real == dream);
+    assert!(p.objects.is_some(), "paired steps carry the object figures");
     client.resync(paired.env_id()).unwrap();
 
     let obs = s.obs.clone();

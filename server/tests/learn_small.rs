@@ -8,6 +8,7 @@ use gats_server::env::{AtariEnv, Rom};
 use gats_server::learn::nets::{Agent, FRAMES, SIDE};
 use gats_server::learn::replay::{Replay, Taken};
 use gats_server::learn::Config;
+use gats_server::nets::Leaf;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
@@ -88,7 +89,7 @@ fn rollout_errors(
         replay.write_stack(t, &mut s);
         for k in 0..h {
             let a = replay.taken(t + k as u64).unwrap().action as usize;
-            s = agent.generate(&s, &[a], rng).unwrap();
+            s = agent.generate_stacks(&s, &[a], rng).unwrap();
         }
         let gen = &s[(FRAMES - 1) * SIDE * SIDE..];
         let (real, first) = (replay.frame(t + h as u64), replay.frame(t));
@@ -291,7 +292,7 @@ fn dqn_solves_a_tiny_deterministic_corridor() {
     }
     for u in 0..300 {
         agent
-            .q_update(&mut opts[0], &replay, &cfg, &mut rng)
+            .q_update(&mut opts.q, &replay, &cfg, &mut rng)
             .unwrap();
         if u % 25 == 24 {
             agent.sync_target().unwrap();
@@ -301,7 +302,7 @@ fn dqn_solves_a_tiny_deterministic_corridor() {
     let mut v = Vec::new();
     for pos in 0..4 {
         let stack: Vec<u8> = (0..FRAMES).flat_map(|_| corridor_frame(pos)).collect();
-        let q = agent.q_values(&agent.q, &stack).unwrap().remove(0);
+        let q = agent.q_values(Leaf::Q, &stack).unwrap().remove(0);
         assert!(q[1] > q[0], "cell {pos}: Q = {q:?}, should prefer right");
         v.push(q[1]);
     }

@@ -4,12 +4,12 @@
 
 use clap::Parser;
 use gats_schemas::EnvOptions;
-use gats_server::ckpt::Checkpoint;
 use gats_server::env::Rom;
 use gats_server::learn::nets::NET_NAMES;
 use gats_server::learn::stages::{self, ModelStage, StageInputs};
 use gats_server::learn::train::Trainer;
 use gats_server::learn::Config;
+use gats_server::learn::RunCheckpoint;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -60,7 +60,7 @@ fn tmp(name: &str) -> PathBuf {
 
 /// Every tensor of net `name` in the checkpoint or export at `dir`, as f32.
 fn net(dir: &Path, name: &str) -> HashMap<String, Vec<f32>> {
-    let ck = Checkpoint::load(dir, &[name], &[]).unwrap();
+    let ck = RunCheckpoint::load(dir, &[name], &[]).unwrap();
     ck.tensors[name]
         .iter()
         .map(|(k, t)| {
@@ -275,7 +275,7 @@ fn stages_chain_from_an_export() {
     ]);
     assert_eq!(net(&m3, "q"), net(&learned, "q"));
     // Its checkpoint counts the agent steps behind its Q: the value run's 20.
-    let meta = Checkpoint::load(&m3, &[], &[]).unwrap().meta;
+    let meta = RunCheckpoint::load(&m3, &[], &[]).unwrap().meta;
     assert_eq!((meta.step, meta.model_updates), (20, 2));
     assert_eq!(net(&m3, "q_target"), net(&learned, "q"));
     assert_ne!(

@@ -2,11 +2,13 @@
 //! identical nets, and a resumed run continues exactly as the uninterrupted one.
 
 use clap::Parser;
-use gats_server::ckpt::{self, Checkpoint};
+use gats_server::ckpt;
 use gats_server::env::Rom;
 use gats_server::learn::nets::{Agent, NET_NAMES};
 use gats_server::learn::train::Trainer;
 use gats_server::learn::Config;
+use gats_server::learn::RunCheckpoint;
+use gats_server::nets::Leaf;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use std::path::{Path, PathBuf};
@@ -64,7 +66,7 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn weights(dir: &Path) -> Vec<Vec<f32>> {
-    let ck = Checkpoint::load(dir, &NET_NAMES, &[]).unwrap();
+    let ck = RunCheckpoint::load(dir, &NET_NAMES, &[]).unwrap();
     let mut out = Vec::new();
     for name in NET_NAMES {
         let mut t: Vec<_> = ck.tensors[name].iter().collect();
@@ -139,7 +141,7 @@ fn checkpoint_loads_back_to_identical_outputs() {
     let dir = tmp("ck");
     let mut t = Trainer::new(tiny(50), &rom, &dir).unwrap();
     t.run(true).unwrap();
-    let ck = Checkpoint::load(&dir, &NET_NAMES, &[]).unwrap();
+    let ck = RunCheckpoint::load(&dir, &NET_NAMES, &[]).unwrap();
     let mut rng = Pcg64::seed_from_u64(99);
     let loaded = Agent::new(
         &ck.meta.config,
@@ -155,22 +157,22 @@ fn checkpoint_loads_back_to_identical_outputs() {
     assert!(t.replay.write_stack(30, &mut states));
     assert!(t.replay.write_stack(31, &mut states));
     assert_eq!(
-        t.agent.q_values(&t.agent.q, &states).unwrap(),
-        loaded.q_values(&loaded.q, &states).unwrap()
+        t.agent.q_values(Leaf::Q, &states).unwrap(),
+        loaded.q_values(Leaf::Q, &states).unwrap()
     );
     let g1 = t
         .agent
-        .generate(&states, &[1, 2], &mut Pcg64::seed_from_u64(5))
+        .generate_stacks(&states, &[1, 2], &mut Pcg64::seed_from_u64(5))
         .unwrap();
     let g2 = loaded
-        .generate(&states, &[1, 2], &mut Pcg64::seed_from_u64(5))
+        .generate_stacks(&states, &[1, 2], &mut Pcg64::seed_from_u64(5))
         .unwrap();
     assert_eq!(g1, g2);
     // A truncated weight file is refused with its name, not a panic.
     let q = ckpt::dir_of(&dir).join("q.safetensors");
     let bytes = std::fs::read(&q).unwrap();
     std::fs::write(&q, &bytes[..bytes.len() / 3]).unwrap();
-    let err = Checkpoint::load(&dir, &NET_NAMES, &[])
+    let err = RunCheckpoint::load(&dir, &NET_NAMES, &[])
         .err()
         .expect("truncated file accepted");
     assert!(err.to_string().contains("q.safetensors"), "{err}");

@@ -125,6 +125,22 @@ class DreamPongEnv(RealPongEnv):
     kind = "dream"
 
 
+def flatten_paired(info: dict[str, Any]) -> dict[str, Any]:
+    """A paired step's ``info`` as Gymnasium likes it, flat: the fields of
+    ``info.paired`` (``PairedInfo``) and of its ``objects`` (``ObjectFigures``) become
+    top-level keys under their wire names, ``dream_obs`` a numpy array. The Rust client
+    keeps the nested ``PairedInfo``; the names are the same."""
+    out = dict(info)
+    paired = out.pop("paired", None)
+    if paired is not None:
+        paired = dict(paired)
+        objects = paired.pop("objects", None) or {}
+        out.update(paired)
+        out.update(objects)
+        out["dream_obs"] = protocol.to_array(paired["dream_obs"])
+    return out
+
+
 class PairedPongEnv(RealPongEnv):
     """Real Pong with the dream stepped beside it on the same actions (as SimPLe's
     side-by-side player). Observations, rewards and flags are the real env's, so any agent
@@ -143,13 +159,7 @@ class PairedPongEnv(RealPongEnv):
 
     def step(self, action: Any) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = super().step(action)
-        paired = info.pop("paired", None)
-        if paired is not None:
-            objects = paired.pop("objects", None) or {}
-            info.update(paired)
-            info.update(objects)
-            info["dream_obs"] = protocol.to_array(paired["dream_obs"])
-        return obs, reward, terminated, truncated, info
+        return obs, reward, terminated, truncated, flatten_paired(info)
 
     def resync(self) -> Obs:
         """The dream restarts from the real env's current frames; returns them."""

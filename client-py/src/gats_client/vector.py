@@ -25,6 +25,27 @@ from .errors import GatsError, from_body
 ArrayU8 = npt.NDArray[np.uint8]
 
 
+def stack_infos(infos: list[dict[str, Any]]) -> dict[str, Any]:
+    """Gymnasium's vector info layout: ``infos[key]`` holds one entry per sub-env and
+    ``infos["_" + key]`` says which sub-envs have it. A key that only some sub-envs
+    report (one resets while another steps) or that one reports as ``None`` is masked
+    off there, its entry filled with zeros of the others' shape."""
+    keys: list[str] = []
+    for info in infos:
+        keys.extend(k for k in info if k not in keys)
+    out: dict[str, Any] = {}
+    for key in keys:
+        mask = np.array([info.get(key) is not None for info in infos], dtype=bool)
+        present = [np.asarray(info[key]) for info in infos if info.get(key) is not None]
+        if not present:
+            continue
+        fill = np.zeros_like(present[0])
+        rows = [np.asarray(info[key]) if m else fill for info, m in zip(infos, mask, strict=True)]
+        out[key] = np.stack(rows)
+        out[f"_{key}"] = mask
+    return out
+
+
 class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt.NDArray[Any]]):
     """``num_envs`` real Pong sessions; keywords as :class:`gats_client.RealPongEnv`."""
 
@@ -79,11 +100,7 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
 
     def _collect(self, results: list[dict[str, Any]]) -> tuple[ArrayU8, dict[str, Any]]:
         obs = np.stack([protocol.to_array(r["obs"]) for r in results])
-        infos: dict[str, Any] = {}
-        for key in results[0]["info"]:
-            infos[key] = np.array([r["info"][key] for r in results])
-            infos[f"_{key}"] = np.ones(self.num_envs, dtype=bool)
-        return obs, infos
+        return obs, stack_infos([r["info"] for r in results])
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None

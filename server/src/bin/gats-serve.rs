@@ -6,7 +6,9 @@
 
 use clap::Parser;
 use gats_server::env::Rom;
+use gats_server::plan::oracle::Emulator;
 use gats_server::serve::{self, Limits, Service, ZenohOptions};
+use gats_server::sim::{CopySim, EmulatorSim, NetSim, Simulator};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -40,9 +42,10 @@ struct Args {
     /// Largest request payload accepted, in bytes.
     #[arg(long, default_value_t = 1 << 20)]
     max_payload_bytes: usize,
-    /// The learned model (a `gats-train export` directory or a training run) for dream
-    /// and paired sessions and plan queries [default: $GATS_MODEL, else the shipped
-    /// models/pong].
+    /// The model for dream and paired sessions and plan queries: a `gats-train export`
+    /// directory or a training run (the learned nets), `emulator` (the real game: an exact
+    /// dream, plans by the oracle) or `copy` (the last frame again: the baseline)
+    /// [default: $GATS_MODEL, else the shipped models/pong].
     #[arg(long, conflicts_with = "no_model")]
     model: Option<PathBuf>,
     /// Serve real envs only, without a learned model.
@@ -94,7 +97,6 @@ async fn main() -> anyhow::Result<()> {
         listen: (!args.listen.is_empty()).then_some(args.listen),
         connect: args.connect,
     })?;
-    let mut service = Service::new(&args.namespace, rom, limits);
     let model = match (&args.model, args.no_model) {
         (_, true) => None,
         (Some(p), false) => Some(p.clone()),
@@ -106,19 +108,40 @@ async fn main() -> anyhow::Result<()> {
             found
         }
     };
-    if let Some(path) = model {
-        let t = std::time::Instant::now();
-        let m = gats_server::serve::model::ServedModel::load(&path)
-            .map_err(|e| anyhow::anyhow!("cannot load the model: {e}"))?;
-        tracing::info!(
-            "model {} loaded in {:.1} s: trained {} steps, ngf {}",
-            path.display(),
-            t.elapsed().as_secs_f64(),
-            m.meta.step,
-            m.meta.config.ngf
-        );
-        service = service.with_model(m, args.max_plan_depth)?;
+    let depth = args.max_plan_depth;
+    match model.as_ref().and_then(|p| p.to_str()) {
+        Some("emulator") => {
+            let emu = Emulator::new(&rom, Default::default())?;
+            let service = Service::new(&args.namespace, rom, limits);
+            run(service.with_model(EmulatorSim(emu), depth)?, config).await
+        }
+        Some("copy") => {
+            let sim = CopySim::new(
+                gats_server::env::AtariEnv::new(&rom, Default::default())?.num_actions(),
+            );
+            let service = Service::new(&args.namespace, rom, limits);
+            run(service.with_model(sim, depth)?, config).await
+        }
+        _ => {
+            let service = Service::<NetSim>::new(&args.namespace, rom, limits);
+            let Some(path) = model else {
+                return run(service, config).await;
+            };
+            let t = std::time::Instant::now();
+            let sim =
+                NetSim::load(&path).map_err(|e| anyhow::anyhow!("cannot load the model: {e}"))?;
+            tracing::info!(
+                "model {} loaded in {:.1} s: trained {} steps, ngf {}",
+                path.display(),
+                t.elapsed().as_secs_f64(),
+                sim.meta().step,
+                sim.meta().config.nets.ngf
+            );
+            run(service.with_model(sim, depth)?, config).await
+        }
     }
-    let service = Arc::new(service);
-    serve::serve(service, config, serve::shutdown_signal()).await
+}
+
+async fn run<S: Simulator>(service: Service<S>, config: zenoh::Config) -> anyhow::Result<()> {
+    serve::serve(Arc::new(service), config, serve::shutdown_signal()).await
 }

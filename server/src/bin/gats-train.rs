@@ -10,10 +10,12 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use gats_server::ckpt::Checkpoint;
 use gats_server::env::Rom;
 use gats_server::learn::train::{env_options, Trainer};
+use gats_server::learn::RunCheckpoint;
 use gats_server::learn::{eval, plot, stages, Config};
+use gats_server::nets::{Leaf, Nets};
+use gats_server::sim::NetSim;
 use rand::SeedableRng;
 use std::path::{Path, PathBuf};
 
@@ -208,16 +210,15 @@ struct EvalArgs {
 /// `gats-train eval`: see [`Cmd::Eval`].
 fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
     let model = a.model.as_path();
-    use gats_server::serve::model::{ModelHandle, ServedModel};
     // The nets gats-serve loads, loaded as it loads them: an export directory (no target
     // net, no critic) evaluates as well as a run.
-    let served = ServedModel::load(model)?;
-    let cfg = served.meta.config.clone();
+    let (nets, _) = Nets::load(model)?;
+    let cfg = RunCheckpoint::load(model, &[], &[])?.meta.config;
     let mut opts = env_options(&cfg);
     if let Some(p) = a.repeat_action_probability {
         opts.repeat_action_probability = p;
     }
-    let agent = &served.agent;
+    let agent = &nets;
     let (held_out, eps) = eval::collect(agent, rom, opts.clone(), a.episodes, a.max_steps, a.seed)?;
     let f = eval::fidelity(agent, &held_out, eps, a.horizon, a.samples, a.seed)?;
     let (dir, run) = model_dirs(model);
@@ -292,8 +293,14 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
     }
     let mut json = serde_json::to_value(&f)?;
     if a.play_steps > 0 {
-        let handle = ModelHandle::spawn(ServedModel::load(model)?)?;
-        let played = eval::long_horizon(&handle, rom, opts.clone(), a.play_steps, a.seed)?;
+        let sim = NetSim::load(model)?;
+        let q = |o: &[u8]| -> anyhow::Result<Vec<f32>> {
+            let mut v = sim
+                .values(o.to_vec(), Leaf::Q)
+                .map_err(anyhow::Error::msg)?;
+            Ok(v.remove(0))
+        };
+        let played = eval::long_horizon(&sim, q, rom, opts.clone(), a.play_steps, a.seed)?;
         let mut csv = String::from(
             "env,steps,player_points_per_1k,opponent_points_per_1k,mean_rally_steps,ball_share,episodes\n",
         );
@@ -396,10 +403,7 @@ fn main() -> anyhow::Result<()> {
             repeat_action_probability,
             quiet,
         } => {
-            let served = agent
-                .as_ref()
-                .map(|dir| gats_server::serve::model::ServedModel::load(dir))
-                .transpose()?;
+            let served = agent.as_ref().map(|dir| Nets::load(dir)).transpose()?;
             let opts = gats_schemas::EnvOptions {
                 repeat_action_probability,
                 ..gats_schemas::EnvOptions::default()
@@ -407,7 +411,7 @@ fn main() -> anyhow::Result<()> {
             let player = served
                 .as_ref()
                 .zip(agent.as_deref())
-                .map(|(m, p)| (&m.agent, p));
+                .map(|((nets, _), p)| (nets, p));
             let info = stages::collect(&rom, player, opts, steps, seed, &out, quiet)?;
             println!("{}", serde_json::to_string_pretty(&info)?);
         }
@@ -457,7 +461,7 @@ fn main() -> anyhow::Result<()> {
             repeat_action_probability,
             max_episode_steps,
         } => {
-            let served = gats_server::serve::model::ServedModel::load(&model)?;
+            let (nets, _) = Nets::load(&model)?;
             let opts = gats_schemas::EnvOptions {
                 repeat_action_probability,
                 max_episode_steps,
@@ -471,11 +475,11 @@ fn main() -> anyhow::Result<()> {
             bar.set_message(format!("{episodes} episodes at depth {depth}"));
             let spec = eval::PlaySpec {
                 depth,
-                use_q_prime: q_prime,
+                leaf: if q_prime { Leaf::QPrime } else { Leaf::Q },
                 episodes,
                 seed,
             };
-            let played = eval::play(&served.agent, &rom, opts, spec, || bar.inc(1))?;
+            let played = eval::play(&nets, &rom, opts, spec, || bar.inc(1))?;
             bar.finish_and_clear();
             let (_, run) = model_dirs(&model);
             let mut csv = String::from("seed,depth,leaves,sticky,return,steps\n");
@@ -502,8 +506,8 @@ fn main() -> anyhow::Result<()> {
             );
         }
         Cmd::Export { model, out, f32 } => {
-            use gats_server::serve::model::SERVED_NETS;
-            let ck = Checkpoint::load(&model, &SERVED_NETS, &[])?;
+            use gats_server::nets::bundle::SERVED_NETS;
+            let ck = RunCheckpoint::load(&model, &SERVED_NETS, &[])?;
             std::fs::create_dir_all(&out)?;
             let dtype = if f32 {
                 candle_core::DType::F32

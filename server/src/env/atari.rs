@@ -355,11 +355,6 @@ impl AtariEnv {
         [self.rams[1], self.rams[0]]
     }
 
-    /// The emulator, for planners that clone and restore its state.
-    pub fn ale_mut(&mut self) -> &mut Ale {
-        &mut self.ale
-    }
-
     /// Saves the env's state (≈ 3 µs for the emulator plus the frame buffers).
     pub fn snapshot(&mut self) -> EnvSnapshot {
         EnvSnapshot {
@@ -414,6 +409,11 @@ impl AtariEnv {
     pub fn newest_frame(&self) -> &[u8] {
         let k = self.stack.len();
         &self.stack[(self.head + k - 1) % k]
+    }
+
+    /// Whether the env has been reset at least once (its frames mean something).
+    pub fn was_reset(&self) -> bool {
+        self.phase != Phase::NeverReset
     }
 
     /// Whether the episode has ended (terminated or truncated).

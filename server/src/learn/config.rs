@@ -5,13 +5,14 @@
 use super::optim::OptimKind;
 use serde::{Deserialize, Serialize};
 
-/// Which planner picks the behaviour action.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-pub enum PlannerKind {
-    /// Full tree of depth H (the paper's).
-    Tree,
-    /// UCT with `--uct-simulations` expansions, depth-limited to H.
-    Uct,
+pub use gats_schemas::PlannerKind;
+
+/// `--planner`: the wire names of [`PlannerKind`] (tree: the paper's full tree of depth
+/// H; uct: UCT with `--uct-simulations` expansions, depth-limited to H).
+fn planner_parser() -> impl clap::builder::TypedValueParser<Value = PlannerKind> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(PlannerKind::ALL.map(PlannerKind::as_str))
+        .map(|s| s.parse::<PlannerKind>().expect("a possible value"))
 }
 
 /// Where the nets run.
@@ -48,7 +49,7 @@ pub struct Config {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Planner kind.
-    #[arg(long, value_enum, default_value_t = PlannerKind::Tree)]
+    #[arg(long, value_parser = planner_parser(), default_value_t = PlannerKind::Tree)]
     pub planner: PlannerKind,
     /// UCT expansions per decision.
     #[arg(long, default_value_t = 64)]
@@ -195,6 +196,16 @@ impl Config {
     pub fn epsilon(&self, t: u64) -> f64 {
         let f = (t as f64 / self.eps_decay_steps.max(1) as f64).min(1.0);
         self.eps_start + f * (self.eps_end - self.eps_start)
+    }
+
+    /// The part of the config that shapes the served nets.
+    pub fn net_config(&self) -> crate::nets::NetConfig {
+        crate::nets::NetConfig {
+            ngf: self.ngf,
+            gdm_residual: self.gdm_residual,
+            gdm_delta_scale: self.gdm_delta_scale,
+            gdm_noise_std: self.gdm_noise_std,
+        }
     }
 
     /// Share of self-fed GDM inputs after `updates` model updates.

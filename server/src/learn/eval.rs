@@ -8,14 +8,14 @@
 //! The held-out play mixes the agent, a frame-based ball tracker and random actions
 //! ([`MixedPolicy`]), so that it has rallies, points to both sides and serves.
 
-use super::nets::{Agent, FRAMES, SIDE};
 use super::replay::{Replay, Taken};
 use crate::env::objects::{changed_pixel_l1, track, ObjectErrors};
 use crate::env::{AtariEnv, Objects, Rom};
 use crate::nets::rp::{reward_class, REWARD_CLASSES};
 use crate::nets::{one_hot, signed_frames};
-use crate::serve::dream::Dream;
-use crate::serve::model::ModelHandle;
+use crate::nets::{Leaf, Nets, FRAMES, SIDE};
+use crate::sim::dream::{l1_psnr, AfterEnd};
+use crate::sim::{Dream, Simulator};
 use candle_core::D;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
@@ -224,7 +224,7 @@ pub fn record(
 /// `max_steps` pass, and stores it in a replay buffer; returns it with the episodes
 /// played (at least 1).
 pub fn collect(
-    agent: &Agent,
+    nets: &Nets,
     rom: &Rom,
     opts: gats_schemas::EnvOptions,
     episodes: u64,
@@ -232,9 +232,9 @@ pub fn collect(
     seed: u64,
 ) -> anyhow::Result<(Replay, u64)> {
     let mut env = AtariEnv::new(rom, opts)?;
-    let mut policy = MixedPolicy::new(agent.num_actions, seed);
+    let mut policy = MixedPolicy::new(nets.num_actions, seed);
     let mut replay = Replay::new((max_steps + episodes + 16).max(1100) as usize, SIDE, FRAMES);
-    let q = |o: &[u8]| Ok(agent.q_values(&agent.q, o)?.remove(0));
+    let q = |o: &[u8]| Ok(nets.q_values(Leaf::Q, o)?.remove(0));
     let enough = |t: &Recorded| t.ended >= episodes || t.steps >= max_steps;
     let played = record(&mut env, &mut policy, q, &mut replay, seed, enough, || {})?;
     Ok((replay, played.ended.max(1)))
@@ -319,41 +319,35 @@ pub struct LongHorizon {
     pub real: PlayStats,
 }
 
-/// [`MixedPolicy`] for `steps` agent steps in the dream of `model` (reset from a real
-/// reset when a dreamed episode ends) and, with the same policy seed, in the real env.
-pub fn long_horizon(
-    model: &ModelHandle,
+/// [`MixedPolicy`] for `steps` agent steps in the dream of `sim` (reset from a real
+/// reset when a dreamed episode ends) and, with the same policy seed, in the real env;
+/// the policy's agent part acts greedily on `q` (values of a frame stack).
+pub fn long_horizon<S: Simulator>(
+    sim: &S,
+    q: impl Fn(&[u8]) -> anyhow::Result<Vec<f32>> + Copy,
     rom: &Rom,
     opts: gats_schemas::EnvOptions,
     steps: u64,
     seed: u64,
 ) -> anyhow::Result<LongHorizon> {
-    let n = model.num_actions();
-    let q = |o: &[u8]| -> anyhow::Result<Vec<f32>> {
-        Ok(model
-            .values(o.to_vec(), false)
-            .map_err(anyhow::Error::msg)?
-            .remove(0))
-    };
-
-    let mut dream = Dream::new(AtariEnv::new(rom, opts.clone())?, None);
+    let n = sim.num_actions();
+    let mut dream: Dream<S> = Dream::new(AtariEnv::new(rom, opts.clone())?, None);
     let mut policy = MixedPolicy::new(n, seed);
     let (mut tally, mut argmax) = (Tally::default(), Tally::default());
-    dream.reset(Some(seed));
+    dream.reset(Some(seed), sim);
     tally.start();
     argmax.start();
     while tally.steps < steps {
-        let a = policy.act(dream.observation(), q)?;
+        let a = policy.act(&dream.observation(sim)?, q)?;
         let s = dream
-            .step(a as i64, model, true)
+            .step(a as i64, sim, AfterEnd::Refuse)
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        let obs = dream.observation();
-        let frame = &obs[obs.len() - PIX..];
-        tally.step(s.reward, frame);
+        let frame = dream.newest_frame(sim)?;
+        tally.step(s.reward, &frame);
         let likeliest = crate::plan::argmax(&s.probs);
-        argmax.step(REWARD_CLASSES[likeliest] as f64, frame);
+        argmax.step(REWARD_CLASSES[likeliest] as f64, &frame);
         if s.terminated || s.truncated {
-            dream.reset(None);
+            dream.reset(None, sim);
             tally.start();
             argmax.start();
         }
@@ -383,32 +377,10 @@ pub fn long_horizon(
     })
 }
 
-fn psnr(a: &[u8], b: &[u8]) -> f64 {
-    let mse = a
-        .iter()
-        .zip(b)
-        .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
-        .sum::<f64>()
-        / a.len() as f64;
-    if mse == 0.0 {
-        99.0
-    } else {
-        10.0 * (255.0f64 * 255.0 / mse).log10()
-    }
-}
-
-fn l1(a: &[u8], b: &[u8]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(&x, &y)| (x as f64 - y as f64).abs())
-        .sum::<f64>()
-        / a.len() as f64
-}
-
 /// Self-fed GDM rollouts of `horizon` steps from `starts` with the real actions:
 /// per start, the generated frames.
 fn rollouts(
-    agent: &Agent,
+    nets: &Nets,
     replay: &Replay,
     starts: &[u64],
     horizon: usize,
@@ -424,7 +396,7 @@ fn rollouts(
             .iter()
             .map(|&t| replay.taken(t + k as u64).map_or(0, |x| x.action as usize))
             .collect();
-        states = agent.generate(&states, &acts, rng)?;
+        states = nets.generate_stacks(&states, &acts, rng)?;
         for (i, o) in out.iter_mut().enumerate() {
             let st = &states[(i + 1) * FRAMES * PIX - PIX..(i + 1) * FRAMES * PIX];
             o.push(st.to_vec());
@@ -436,7 +408,7 @@ fn rollouts(
 /// Rows real | generated | 3×|difference| of one `horizon`-step rollout from a random
 /// start in `replay`, for a PNG strip; `None` if no such sequence is stored yet.
 pub fn rollout_strip(
-    agent: &Agent,
+    nets: &Nets,
     replay: &Replay,
     horizon: usize,
     rng: &mut Pcg64,
@@ -444,7 +416,7 @@ pub fn rollout_strip(
     let Some(ts) = replay.sample(rng, 1, horizon, 0.0) else {
         return Ok(None);
     };
-    let gen = rollouts(agent, replay, &ts, horizon, rng)?.remove(0);
+    let gen = rollouts(nets, replay, &ts, horizon, rng)?.remove(0);
     let real: Vec<Vec<u8>> = (1..=horizon)
         .map(|k| replay.frame(ts[0] + k as u64).to_vec())
         .collect();
@@ -494,7 +466,7 @@ impl AtK {
         let (sum, count) = changed_pixel_l1(pred, real, synced);
         self.changed[i].0 += sum;
         self.changed[i].1 += count;
-        self.psnr[i] += psnr(pred, real);
+        self.psnr[i] += l1_psnr(pred, real).1;
         self.n[i] += 1;
     }
 }
@@ -516,7 +488,7 @@ fn median(v: &[f32]) -> f64 {
 
 /// Evaluates `agent` on the held-out transitions in `replay` (`episodes` of them).
 pub fn fidelity(
-    agent: &Agent,
+    nets: &Nets,
     replay: &Replay,
     episodes: u64,
     horizon: usize,
@@ -529,7 +501,7 @@ pub fn fidelity(
         .ok_or_else(|| anyhow::anyhow!("held-out set too short for {horizon}-step rollouts"))?;
     let mut at_k = vec![AtK::default(); horizon];
     for chunk in starts.chunks(16) {
-        let gen = rollouts(agent, replay, chunk, horizon, &mut rng)?;
+        let gen = rollouts(nets, replay, chunk, horizon, &mut rng)?;
         for (g, &t) in gen.iter().zip(chunk) {
             let synced = replay.frame(t);
             let copied = Objects::detect(synced);
@@ -538,7 +510,7 @@ pub fn fidelity(
                 let truth = Objects::detect(real);
                 acc.add(0, &g[k], &Objects::detect(&g[k]), real, &truth, synced);
                 acc.add(1, synced, &copied, real, &truth, synced);
-                acc.l1 += l1(&g[k], real);
+                acc.l1 += l1_psnr(&g[k], real).0 * 255.0;
             }
         }
     }
@@ -563,20 +535,20 @@ pub fn fidelity(
             .collect();
         let acts: Vec<usize> = taken.iter().map(|x| x.action as usize).collect();
         let m = chunk.len();
-        let dev = &agent.dev;
+        let dev = &nets.dev;
         let x = signed_frames(&s, m, FRAMES, SIDE, dev)?;
-        let a = one_hot(&acts, agent.num_actions, dev)?;
+        let a = one_hot(&acts, nets.num_actions, dev)?;
         let real_next: Vec<u8> = chunk
             .iter()
             .flat_map(|&t| replay.frame(t + 1).iter().copied())
             .collect();
-        let gen = agent.generate(&s, &acts, &mut rng)?;
+        let gen = nets.generate_stacks(&s, &acts, &mut rng)?;
         let gen_next: Vec<u8> = gen
             .chunks(FRAMES * PIX)
             .flat_map(|c| c[(FRAMES - 1) * PIX..].iter().copied())
             .collect();
         for (i, next) in [&real_next, &gen_next].into_iter().enumerate() {
-            let (logits, _) = agent
+            let (logits, _) = nets
                 .rp
                 .forward(&x, &signed_frames(next, m, 1, SIDE, dev)?, &a)?;
             let pred: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
@@ -590,8 +562,8 @@ pub fn fidelity(
                 }
             }
         }
-        let q_real = agent.q_values(&agent.q, &s_next)?;
-        let q_gen = agent.q_values(&agent.q, &gen)?;
+        let q_real = nets.q_values(Leaf::Q, &s_next)?;
+        let q_gen = nets.q_values(Leaf::Q, &gen)?;
         for (r, g) in q_real.iter().zip(&q_gen) {
             for (a, b) in r.iter().zip(g) {
                 gap += (a - b).abs() as f64;
@@ -639,8 +611,8 @@ pub struct Episode {
 pub struct PlaySpec {
     /// Planning depth (0: argmax of the leaf values alone).
     pub depth: usize,
-    /// Leaves valued by Q′ (true) or Q.
-    pub use_q_prime: bool,
+    /// Which Q values the leaves take.
+    pub leaf: Leaf,
     /// Episodes to play.
     pub episodes: u64,
     /// Reset seed of the first episode; the others follow it.
@@ -648,23 +620,29 @@ pub struct PlaySpec {
 }
 
 /// Plays `spec.episodes` real episodes, seeds `seed, seed + 1, …`, greedily on the
-/// planner of `spec.depth` over the learned model. `on_step` is called after every step
-/// (for progress).
+/// full-tree planner of `spec.depth` over the learned model. `on_step` is called after
+/// every step (for progress).
 pub fn play(
-    agent: &Agent,
+    nets: &Nets,
     rom: &Rom,
     opts: gats_schemas::EnvOptions,
     spec: PlaySpec,
     mut on_step: impl FnMut(),
 ) -> anyhow::Result<Vec<Episode>> {
+    use crate::plan::{AnyPlanner, Planner, PlannerKind, World};
     let PlaySpec {
         depth,
-        use_q_prime,
+        leaf,
         episodes,
         seed,
     } = spec;
-    use super::nets::Learned;
-    use crate::blocks::{Planner, World};
+    let planner = AnyPlanner::new(PlannerKind::Tree, depth, 1)?;
+    let values = nets.leaves(leaf);
+    let world = World {
+        model: nets,
+        value: &values,
+        gamma: 0.99,
+    };
     let mut env = AtariEnv::new(rom, opts)?;
     let mut rng = Pcg64::seed_from_u64(seed ^ 0x706c_6179);
     let mut out = Vec::new();
@@ -672,27 +650,7 @@ pub fn play(
         env.reset(Some(seed + e));
         let (mut ret, mut steps) = (0.0, 0);
         loop {
-            let obs = env.observation();
-            let action = if depth == 0 {
-                let net = if use_q_prime {
-                    &agent.q_prime
-                } else {
-                    &agent.q
-                };
-                crate::plan::argmax(&agent.q_values(net, &obs)?[0])
-            } else {
-                let blocks = || Learned { agent, use_q_prime };
-                let (mut d, mut r, mut v) = (blocks(), blocks(), blocks());
-                let mut world = World {
-                    dynamics: &mut d,
-                    reward: &mut r,
-                    value: &mut v,
-                    gamma: 0.99,
-                };
-                crate::plan::FullTree { depth }
-                    .plan(&obs, &mut world, &mut rng)?
-                    .action
-            };
+            let action = planner.plan(&env.observation(), &world, &mut rng)?.action;
             let s = env.step(action as i64)?;
             ret += s.reward;
             steps += 1;

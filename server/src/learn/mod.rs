@@ -2,6 +2,8 @@
 //! training loop (Algorithm 1), evaluation, and pictures.
 
 pub mod config;
+pub mod meta;
+pub mod metrics;
 pub mod nets;
 pub mod optim;
 pub mod plot;
@@ -9,5 +11,6 @@ pub mod replay;
 pub mod stages;
 
 pub use config::Config;
+pub use meta::{Meta, RunCheckpoint};
 pub mod eval;
 pub mod train;

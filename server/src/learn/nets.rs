@@ -1,51 +1,75 @@
 //! The set of networks of one GATS agent, each in its own var map, and the update
-//! steps that train them. Also the learned model as the planner's blocks.
+//! steps that train them. The served nets (Q, Q′, GDM, RP) are a [`Nets`] the agent
+//! holds (and derefs to); the target net and the critic are the trainer's alone.
 
 use super::config::Config;
 use super::optim::Optim;
 use super::replay::Replay;
-use crate::blocks::{BlockResult, Dynamics, RewardModel, RewardPrediction, ValueFn};
+use crate::nets::bundle::{NetVars, Nets};
 use crate::nets::critic::Critic;
-use crate::nets::gdm::{Gdm, GdmConfig};
 use crate::nets::q::QNet;
-use crate::nets::rp::{reward_class, RewardPredictor};
+use crate::nets::rp::reward_class;
 use crate::nets::sn::SN_SUFFIX;
-use crate::nets::{noise, one_hot, seeded_init, signed_frames, to_u8_frames, unit_frames};
+use crate::nets::{noise, one_hot, seeded_init, signed_frames, unit_frames};
+pub use crate::nets::{Leaf, FRAMES, PIX, SIDE};
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{VarBuilder, VarMap};
 use rand::Rng;
 use rand_pcg::Pcg64;
 
-/// Frames per state and frame side, fixed by the nets' shapes.
-pub const FRAMES: usize = 4;
-/// Frame side.
-pub const SIDE: usize = 84;
-/// Pixels of one frame.
-pub const PIX: usize = SIDE * SIDE;
-
 /// Names of the var maps, also their checkpoint file stems.
 pub const NET_NAMES: [&str; 6] = ["q", "q_target", "q_prime", "gdm", "critic", "rp"];
 
+/// One optimiser per trained net (the target net is copied, never trained).
+pub struct Optimisers {
+    /// Q's (the configured kind and lr).
+    pub q: Optim,
+    /// Q′'s (Adam at the model lr, as below).
+    pub q_prime: Optim,
+    /// The generator's.
+    pub gdm: Optim,
+    /// The critic's.
+    pub critic: Optim,
+    /// The reward predictor's.
+    pub rp: Optim,
+}
+
+impl Optimisers {
+    /// In checkpoint order (their state is saved as `o0`..`o4` in this order).
+    pub fn in_order(&self) -> [&Optim; 5] {
+        [&self.q, &self.q_prime, &self.gdm, &self.critic, &self.rp]
+    }
+
+    /// In checkpoint order, to load into.
+    pub fn in_order_mut(&mut self) -> [&mut Optim; 5] {
+        [
+            &mut self.q,
+            &mut self.q_prime,
+            &mut self.gdm,
+            &mut self.critic,
+            &mut self.rp,
+        ]
+    }
+}
+
 /// All networks of an agent.
 pub struct Agent {
-    /// Device of every tensor.
-    pub dev: Device,
-    /// Number of actions.
-    pub num_actions: usize,
-    /// Var maps by [`NET_NAMES`] order.
+    /// The served nets: Q, Q′ (trained on generated frames), the GDM, the RP.
+    pub nets: Nets,
+    /// Var maps by [`NET_NAMES`] order (the served nets' maps are shared with `nets`).
     pub vars: Vec<VarMap>,
-    /// Q.
-    pub q: QNet,
     /// Target Q.
     pub q_target: QNet,
-    /// Q′, trained on generated frames.
-    pub q_prime: QNet,
-    /// The generator.
-    pub gdm: Gdm,
     /// The critic.
     pub critic: Critic,
-    /// The reward predictor.
-    pub rp: RewardPredictor,
+}
+
+impl std::ops::Deref for Agent {
+    type Target = Nets;
+
+    fn deref(&self) -> &Nets {
+        &self.nets
+    }
 }
 
 /// Losses and figures of one model update.
@@ -100,22 +124,19 @@ impl Agent {
     pub fn new(cfg: &Config, num_actions: usize, dev: &Device, rng: &mut Pcg64) -> Result<Agent> {
         let vars: Vec<VarMap> = NET_NAMES.iter().map(|_| VarMap::new()).collect();
         let vb = |i: usize| VarBuilder::from_varmap(&vars[i], DType::F32, dev);
-        let q = QNet::new(FRAMES, num_actions, vb(0))?;
-        let q_target = QNet::new(FRAMES, num_actions, vb(1))?;
-        let q_prime = QNet::new(FRAMES, num_actions, vb(2))?;
-        let gdm = Gdm::new(
-            GdmConfig {
-                ngf: cfg.ngf,
-                frames: FRAMES,
-                num_actions,
-                residual: cfg.gdm_residual,
-                delta_scale: cfg.gdm_delta_scale,
-                noise_std: cfg.gdm_noise_std,
+        let nets = Nets::new(
+            &cfg.net_config(),
+            num_actions,
+            dev,
+            NetVars {
+                q: vars[0].clone(),
+                q_prime: vars[2].clone(),
+                gdm: vars[3].clone(),
+                rp: vars[5].clone(),
             },
-            vb(3),
         )?;
+        let q_target = QNet::new(FRAMES, num_actions, vb(1))?;
         let critic = Critic::new(cfg.ngf, FRAMES, num_actions, vb(4))?;
-        let rp = RewardPredictor::new(FRAMES, num_actions, vb(5))?;
         for v in &vars {
             seeded_init(v, rng)?;
         }
@@ -132,15 +153,10 @@ impl Agent {
             }
         }
         let agent = Agent {
-            dev: dev.clone(),
-            num_actions,
+            nets,
             vars,
-            q,
             q_target,
-            q_prime,
-            gdm,
             critic,
-            rp,
         };
         agent.sync_target()?;
         Ok(agent)
@@ -181,7 +197,7 @@ impl Agent {
     }
 
     /// Optimisers: Q with the configured kind and lr; the model nets with Adam at the model lr.
-    pub fn optimisers(&self, cfg: &Config) -> Result<Vec<Optim>> {
+    pub fn optimisers(&self, cfg: &Config) -> Result<Optimisers> {
         let make = |i: usize, kind, lr| {
             let data = self.vars[i]
                 .data()
@@ -193,20 +209,13 @@ impl Agent {
         let model = |i: usize| {
             Ok::<_, candle_core::Error>(make(i, Adam, cfg.model_lr)?.with_eps(cfg.model_adam_eps))
         };
-        Ok(vec![
-            make(0, cfg.optimizer, cfg.lr)?,
-            model(2)?,
-            model(3)?,
-            model(4)?,
-            model(5)?,
-        ])
-    }
-
-    /// Q values of stacked u8 states `(n · FRAMES · 84²)`.
-    pub fn q_values(&self, net: &QNet, states: &[u8]) -> Result<Vec<Vec<f32>>> {
-        let n = states.len() / (FRAMES * PIX);
-        net.forward(&unit_frames(states, n, FRAMES, SIDE, &self.dev)?)?
-            .to_vec2::<f32>()
+        Ok(Optimisers {
+            q: make(0, cfg.optimizer, cfg.lr)?,
+            q_prime: model(2)?,
+            gdm: model(3)?,
+            critic: model(4)?,
+            rp: model(5)?,
+        })
     }
 
     /// One Double-DQN update; returns the loss.
@@ -283,7 +292,7 @@ impl Agent {
     /// One update of GDM (multi-step, scheduled sampling), critic, RP and Q′.
     pub fn model_update(
         &self,
-        opts: &mut [Optim],
+        opts: &mut Optimisers,
         replay: &Replay,
         cfg: &Config,
         updates: u64,
@@ -356,7 +365,7 @@ impl Agent {
             .forward_t(&first, &fake0.detach(), &a0, true)?
             .mean_all()?;
         let w = (&d_real - &d_fake)?;
-        opts[3].backward_step(&w.neg()?)?;
+        opts.critic.backward_step(&w.neg()?)?;
 
         // Generator: adversarial + λ1 L1 + λ2 L2.
         let adv = self
@@ -367,13 +376,13 @@ impl Agent {
         let g_loss = ((adv * cfg.lambda_adv as f64)?
             + (&l1 * cfg.lambda_l1 as f64)?
             + (&l2 * cfg.lambda_l2 as f64)?)?;
-        opts[2].backward_step(&g_loss)?;
+        opts.gdm.backward_step(&g_loss)?;
 
         let mut rp_acc = None;
         for _ in 0..cfg.rp_updates {
-            rp_acc = self.rp_update(&mut opts[4], replay, cfg, rng)?;
+            rp_acc = self.rp_update(&mut opts.rp, replay, cfg, rng)?;
         }
-        let qp_loss = self.q_prime_update(&mut opts[1], replay, cfg, rng)?;
+        let qp_loss = self.q_prime_update(&mut opts.q_prime, replay, cfg, rng)?;
         Ok(Some(ModelStats {
             l1: l1.to_scalar()?,
             l2: l2.to_scalar()?,
@@ -454,102 +463,10 @@ impl Agent {
             .iter()
             .map(|&t| replay.taken(t).map_or(0, |x| x.action as usize))
             .collect();
-        let gen = self.generate(&s, &acts, rng)?;
+        let gen = self.generate_stacks(&s, &acts, rng)?;
         let next_ts: Vec<u64> = ts.iter().map(|t| t + 1).collect();
         let loss = self.td_loss(&self.q_prime, &gen, replay, &next_ts, cfg)?;
         opt.backward_step(&loss)?;
         Ok(Some(loss.to_scalar::<f32>()?))
-    }
-
-    /// Next stacks from the GDM: each state's last 3 frames + the generated frame.
-    pub fn generate(&self, states: &[u8], actions: &[usize], rng: &mut Pcg64) -> Result<Vec<u8>> {
-        let n = actions.len();
-        let x = signed_frames(states, n, FRAMES, SIDE, &self.dev)?;
-        let z = noise(rng, n, SIDE, &self.dev)?;
-        let pred = self
-            .gdm
-            .forward(&x, &one_hot(actions, self.num_actions, &self.dev)?, &z)?;
-        let frames = to_u8_frames(&pred)?;
-        let mut out = Vec::with_capacity(n * FRAMES * PIX);
-        for i in 0..n {
-            let st = &states[i * FRAMES * PIX..(i + 1) * FRAMES * PIX];
-            out.extend_from_slice(&st[PIX..]);
-            out.extend_from_slice(&frames[i * PIX..(i + 1) * PIX]);
-        }
-        Ok(out)
-    }
-}
-
-/// The learned model as planning blocks over u8 frame stacks: GDM dynamics, RP rewards,
-/// Q′ (or Q) leaf values.
-pub struct Learned<'a> {
-    /// The nets.
-    pub agent: &'a Agent,
-    /// Value leaves with Q′ (true) or Q.
-    pub use_q_prime: bool,
-}
-
-impl Dynamics for Learned<'_> {
-    type State = Vec<u8>;
-
-    fn num_actions(&self) -> usize {
-        self.agent.num_actions
-    }
-
-    fn next_states(
-        &mut self,
-        states: &[Vec<u8>],
-        actions: &[usize],
-        rng: &mut Pcg64,
-    ) -> BlockResult<Vec<Vec<u8>>> {
-        let flat: Vec<u8> = states.concat();
-        let next = self.agent.generate(&flat, actions, rng)?;
-        Ok(next.chunks(FRAMES * PIX).map(<[u8]>::to_vec).collect())
-    }
-}
-
-impl RewardModel<Vec<u8>> for Learned<'_> {
-    fn predict(
-        &mut self,
-        states: &[Vec<u8>],
-        actions: &[usize],
-        next: &[Vec<u8>],
-    ) -> BlockResult<Vec<RewardPrediction>> {
-        let a = self.agent;
-        let n = states.len();
-        let s = signed_frames(&states.concat(), n, FRAMES, SIDE, &a.dev)?;
-        let last: Vec<u8> = next
-            .iter()
-            .flat_map(|x| x[(FRAMES - 1) * PIX..].iter().copied())
-            .collect();
-        let nx = signed_frames(&last, n, 1, SIDE, &a.dev)?;
-        let (logits, done) =
-            a.rp.forward(&s, &nx, &one_hot(actions, a.num_actions, &a.dev)?)?;
-        Ok(predictions(&logits, &done)?)
-    }
-}
-
-/// The RP's outputs (reward logits `(B, 3)`, termination logits `(B,)`) as predictions.
-pub fn predictions(logits: &Tensor, done: &Tensor) -> Result<Vec<RewardPrediction>> {
-    let probs: Vec<Vec<f32>> = candle_nn::ops::softmax(logits, D::Minus1)?.to_vec2()?;
-    let pt: Vec<f32> = candle_nn::ops::sigmoid(done)?.to_vec1()?;
-    Ok(probs
-        .iter()
-        .zip(pt)
-        .map(|(p, t)| RewardPrediction {
-            probs: [p[0], p[1], p[2]],
-            p_terminal: t,
-        })
-        .collect())
-}
-
-impl ValueFn<Vec<u8>> for Learned<'_> {
-    fn values(&mut self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
-        let net = if self.use_q_prime {
-            &self.agent.q_prime
-        } else {
-            &self.agent.q
-        };
-        Ok(self.agent.q_values(net, &states.concat())?)
     }
 }

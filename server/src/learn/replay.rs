@@ -85,11 +85,6 @@ impl Replay {
         self.next == 0
     }
 
-    /// Frame side.
-    pub fn side(&self) -> usize {
-        self.side
-    }
-
     fn oldest(&self) -> u64 {
         self.next.saturating_sub(self.capacity as u64)
     }

@@ -11,16 +11,18 @@
 //!   CSV, PNG curves and exact resume.
 
 use super::eval::{record, MixedPolicy, Shares};
-use super::nets::{Agent, ModelStats, FRAMES, NET_NAMES, SIDE};
-use super::optim::Optim;
+use super::meta::{Meta, RunCheckpoint};
+use super::metrics::{ModelRow, Table};
+use super::nets::{Agent, Leaf, ModelStats, Optimisers, FRAMES, NET_NAMES, SIDE};
 use super::plot;
 use super::replay::Replay;
 use super::train::{
-    device, learning_state, load_learning_state, model_columns, stats_mean, TrainResult,
+    device, learning_state, load_learning_state, model_means, stats_mean, TrainResult,
 };
 use super::Config;
-use crate::ckpt::{self, Checkpoint, Meta};
+use crate::ckpt::{self, Checkpoint};
 use crate::env::{AtariEnv, Rom};
+use crate::nets::Nets;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
@@ -41,7 +43,7 @@ pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
     if !present.contains(&"q") {
         anyhow::bail!("{}: no q.safetensors to start from", ck_dir.display());
     }
-    let ck = Checkpoint::load(&ck_dir, &present, &[])?;
+    let ck = RunCheckpoint::load(&ck_dir, &present, &[])?;
     for name in &present {
         let vars = agent
             .var_map(name)
@@ -93,7 +95,7 @@ pub struct DatasetInfo {
 /// transitions) and `out/dataset.json` ([`DatasetInfo`]).
 pub fn collect(
     rom: &Rom,
-    agent: Option<(&Agent, &Path)>,
+    agent: Option<(&Nets, &Path)>,
     opts: gats_schemas::EnvOptions,
     steps: u64,
     seed: u64,
@@ -113,7 +115,7 @@ pub fn collect(
     let mut policy = MixedPolicy::with_shares(num_actions, seed, shares);
     let mut replay = Replay::new(steps as usize + 1024, SIDE, FRAMES);
     let q = |o: &[u8]| match agent {
-        Some((agent, _)) => Ok(agent.q_values(&agent.q, o)?.remove(0)),
+        Some((agent, _)) => Ok(agent.q_values(Leaf::Q, o)?.remove(0)),
         None => anyhow::bail!("no agent"),
     };
     let bar = progress(steps, quiet, "steps");
@@ -208,8 +210,6 @@ pub struct StageInfo {
     pub updates: u64,
 }
 
-const MODEL_HEADER: &str = "update,gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss,self_fed,updates_per_s";
-
 /// GDM, critic, RP and Q′ trained on a fixed dataset with Q (and its target) frozen:
 /// [`Agent::model_update`] at `cfg.gan_batch` with the self-fed multi-step loss, on the
 /// scheduled-sampling ramp of `cfg.self_feed_ramp` updates.
@@ -218,7 +218,7 @@ pub struct ModelStage {
     pub cfg: Config,
     /// The nets.
     pub agent: Agent,
-    opts: Vec<Optim>,
+    opts: Optimisers,
     data: Replay,
     /// What it trains on.
     pub info: StageInfo,
@@ -237,7 +237,7 @@ fn agent_steps(info: &StageInfo) -> u64 {
     [&info.q_from, &info.init_from]
         .into_iter()
         .flatten()
-        .find_map(|dir| Checkpoint::load(&checkpoint_dir(dir), &[], &[]).ok())
+        .find_map(|dir| RunCheckpoint::load(&checkpoint_dir(dir), &[], &[]).ok())
         .map_or(0, |ck| ck.meta.step)
 }
 
@@ -264,14 +264,14 @@ impl ModelStage {
             warm_start(&agent, dir)?;
         }
         if let Some(dir) = q_from {
-            let ck = Checkpoint::load(&checkpoint_dir(dir), &["q"], &[])?;
+            let ck = RunCheckpoint::load(&checkpoint_dir(dir), &["q"], &[])?;
             ckpt::load_into(&agent.vars[0], &ck.tensors["q"], "q")?;
             agent.sync_target()?;
             agent.copy_net("q", "q_prime")?;
         }
         let opts = agent.optimisers(&cfg)?;
         std::fs::create_dir_all(out)?;
-        std::fs::write(out.join("metrics.csv"), format!("{MODEL_HEADER}\n"))?;
+        std::fs::write(out.join("metrics.csv"), format!("{}\n", ModelRow::header()))?;
         let info = StageInfo {
             data: data.to_path_buf(),
             data_md5: dinfo.md5,
@@ -295,7 +295,7 @@ impl ModelStage {
 
     /// Continues the stage saved in `out`, to `updates` in total if given.
     pub fn resume(out: &Path, updates: Option<u64>) -> TrainResult<ModelStage> {
-        let ck = Checkpoint::load(
+        let ck = RunCheckpoint::load(
             out,
             &NET_NAMES
                 .iter()
@@ -374,17 +374,21 @@ impl ModelStage {
             bar.set_position(self.updates);
             if self.updates.is_multiple_of(log_every) {
                 let rate = window.len() as f64 / window_start.elapsed().as_secs_f64();
+                let m = model_means(&window);
+                let row = ModelRow {
+                    update: self.updates as f64,
+                    gdm_l1: m.l1,
+                    gdm_l2: m.l2,
+                    gdm_w: m.w,
+                    rp_acc: m.rp_acc,
+                    qp_loss: m.qp_loss,
+                    self_fed: self.cfg.self_feed(self.updates),
+                    updates_per_s: rate,
+                };
                 let mut f = std::fs::OpenOptions::new()
                     .append(true)
                     .open(self.out.join("metrics.csv"))?;
-                writeln!(
-                    f,
-                    "{},{},{:.4},{:.3}",
-                    self.updates,
-                    model_columns(&window),
-                    self.cfg.self_feed(self.updates),
-                    rate
-                )?;
+                writeln!(f, "{}", row.csv())?;
                 bar.set_message(format!("gdm l1 {:.4}", stats_mean(&window, |x| x.l1)));
                 window.clear();
                 window_start = Instant::now();
@@ -434,25 +438,15 @@ impl ModelStage {
 
     /// `curves.png` from `metrics.csv`, and `frames.png`, a strip of 8-step rollouts.
     pub fn pictures(&mut self) -> TrainResult<()> {
-        let text = std::fs::read_to_string(self.out.join("metrics.csv"))?;
-        let rows: Vec<Vec<f64>> = text
-            .lines()
-            .skip(1)
-            .map(|l| {
-                l.split(',')
-                    .map(|x| x.parse().unwrap_or(f64::NAN))
-                    .collect()
-            })
-            .collect();
-        let col = |i: usize| rows.iter().map(|r| (r[0], r[i])).collect::<Vec<_>>();
+        let t = Table::read(&self.out.join("metrics.csv"))?;
         plot::line_chart(
             &self.out.join("curves.png"),
             "model update",
             &[
-                ("GDM L1 (self-fed rollout mean)", col(1)),
-                ("critic Wasserstein estimate", col(3)),
-                ("RP accuracy (oversampled batches)", col(4)),
-                ("Q' TD loss", col(5)),
+                ("GDM L1 (self-fed rollout mean)", t.series("gdm_l1")),
+                ("critic Wasserstein estimate", t.series("gdm_w")),
+                ("RP accuracy (oversampled batches)", t.series("rp_acc")),
+                ("Q' TD loss", t.series("qp_loss")),
             ],
         )?;
         let mut rng = Pcg64::seed_from_u64(self.cfg.seed ^ self.updates);

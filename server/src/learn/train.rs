@@ -13,15 +13,15 @@
 //! planner_ms, steps_per_s, epsilon, replay_frames. Episodes (`episodes.csv`): step,
 //! episode, return, length.
 
-use super::config::{Config, DeviceKind, PlannerKind};
-use super::nets::{Agent, Learned, ModelStats, FRAMES, NET_NAMES, SIDE};
-use super::optim::Optim;
+use super::config::{Config, DeviceKind};
+use super::meta::{Meta, RunCheckpoint};
+use super::metrics::{Table, TrainRow};
+use super::nets::{Agent, Leaf, ModelStats, Optimisers, FRAMES, NET_NAMES, SIDE};
 use super::plot;
 use super::replay::{Replay, Taken};
-use crate::blocks::{Planner, World};
-use crate::ckpt::{self, Checkpoint, Meta};
+use crate::ckpt::{self, Checkpoint};
 use crate::env::{AtariEnv, Rom};
-use crate::plan::{FullTree, Uct};
+use crate::plan::{AnyPlanner, Planner, World};
 use candle_core::Device;
 use gats_schemas::EnvOptions;
 use rand::{Rng, SeedableRng};
@@ -76,7 +76,7 @@ pub struct Trainer {
     pub cfg: Config,
     /// The nets.
     pub agent: Agent,
-    opts: Vec<Optim>,
+    opts: Optimisers,
     /// Experience.
     pub replay: Replay,
     env: AtariEnv,
@@ -96,8 +96,6 @@ pub struct Trainer {
 }
 
 const BLOBS: [&str; 2] = ["env.bin", "replay.bin"];
-const METRICS_HEADER: &str =
-    "step,q_loss,gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss,planner_ms,steps_per_s,epsilon,replay_frames";
 
 impl Trainer {
     /// A fresh run writing into `out`.
@@ -114,8 +112,8 @@ impl Trainer {
         let obs = env.observation();
         std::fs::create_dir_all(out)?;
         for (name, header) in [
-            ("metrics.csv", METRICS_HEADER),
-            ("episodes.csv", "step,episode,return,length"),
+            ("metrics.csv", TrainRow::header()),
+            ("episodes.csv", "step,episode,return,length".to_string()),
         ] {
             std::fs::write(out.join(name), format!("{header}\n"))?;
         }
@@ -142,7 +140,7 @@ impl Trainer {
     /// Continues the run saved in `dir`, with its config except `steps` (which may be
     /// raised to train longer). CSV rows written after the checkpoint are dropped.
     pub fn resume(dir: &Path, rom: &Rom, steps: Option<u64>) -> TrainResult<Trainer> {
-        let ck = Checkpoint::load(
+        let ck = RunCheckpoint::load(
             dir,
             &NET_NAMES
                 .iter()
@@ -241,41 +239,17 @@ impl Trainer {
         }
         let t = Instant::now();
         let action = if self.cfg.depth == 0 {
-            crate::plan::argmax(&self.agent.q_values(&self.agent.q, &self.obs)?[0])
+            crate::plan::argmax(&self.agent.q_values(Leaf::Q, &self.obs)?[0])
         } else {
-            let (mut d, mut r, mut v) = (
-                Learned {
-                    agent: &self.agent,
-                    use_q_prime: true,
-                },
-                Learned {
-                    agent: &self.agent,
-                    use_q_prime: true,
-                },
-                Learned {
-                    agent: &self.agent,
-                    use_q_prime: true,
-                },
-            );
-            let mut world = World {
-                dynamics: &mut d,
-                reward: &mut r,
-                value: &mut v,
+            let planner =
+                AnyPlanner::new(self.cfg.planner, self.cfg.depth, self.cfg.uct_simulations)?;
+            let values = self.agent.leaves(Leaf::QPrime);
+            let world = World {
+                model: &self.agent.nets,
+                value: &values,
                 gamma: self.cfg.gamma,
             };
-            let plan = match self.cfg.planner {
-                PlannerKind::Tree => FullTree {
-                    depth: self.cfg.depth,
-                }
-                .plan(&self.obs, &mut world, &mut self.rng)?,
-                PlannerKind::Uct => Uct {
-                    depth: self.cfg.depth,
-                    simulations: self.cfg.uct_simulations,
-                    exploration: 1.0,
-                }
-                .plan(&self.obs, &mut world, &mut self.rng)?,
-            };
-            plan.action
+            planner.plan(&self.obs, &world, &mut self.rng)?.action
         };
         self.window.planner_us.0 += t.elapsed().as_secs_f64() * 1e6;
         self.window.planner_us.1 += 1;
@@ -318,12 +292,10 @@ impl Trainer {
         self.env.write_observation(&mut self.obs);
         if self.step >= self.cfg.learning_starts {
             if self.step.is_multiple_of(self.cfg.train_freq) {
-                if let Some(l) = self.agent.q_update(
-                    &mut self.opts[0],
-                    &self.replay,
-                    &self.cfg,
-                    &mut self.rng,
-                )? {
+                if let Some(l) =
+                    self.agent
+                        .q_update(&mut self.opts.q, &self.replay, &self.cfg, &mut self.rng)?
+                {
                     self.window.q_loss.0 += l as f64;
                     self.window.q_loss.1 += 1;
                 }
@@ -353,20 +325,24 @@ impl Trainer {
         let sps = w
             .start
             .map_or(f64::NAN, |s| w.steps as f64 / s.elapsed().as_secs_f64());
+        let m = model_means(&w.model);
+        let row = TrainRow {
+            step: self.step as f64,
+            q_loss: mean(w.q_loss),
+            gdm_l1: m.l1,
+            gdm_l2: m.l2,
+            gdm_w: m.w,
+            rp_acc: m.rp_acc,
+            qp_loss: m.qp_loss,
+            planner_ms: mean(w.planner_us) / 1e3,
+            steps_per_s: sps,
+            epsilon: self.cfg.epsilon(self.step),
+            replay_frames: self.replay.len() as f64,
+        };
         let mut f = std::fs::OpenOptions::new()
             .append(true)
             .open(self.out.join("metrics.csv"))?;
-        writeln!(
-            f,
-            "{},{:.6},{},{:.3},{:.1},{:.4},{}",
-            self.step,
-            mean(w.q_loss),
-            model_columns(&w.model),
-            mean(w.planner_us) / 1e3,
-            sps,
-            self.cfg.epsilon(self.step),
-            self.replay.len()
-        )?;
+        writeln!(f, "{}", row.csv())?;
         Ok(())
     }
 
@@ -433,7 +409,7 @@ impl Trainer {
                 tensors(&ckpt::tensors_of(&self.agent.vars[i])),
             ));
         }
-        for (i, o) in self.opts.iter().enumerate() {
+        for (i, o) in self.opts.in_order().into_iter().enumerate() {
             let (t, s) = o.state("o");
             out.push((format!("optim{i}"), tensors(&t) ^ s));
         }
@@ -451,13 +427,18 @@ impl Trainer {
     /// Learning curves (`curves.png`) and, for H ≥ 1, a strip of real vs generated
     /// 8-step rollouts (`frames.png`).
     pub fn pictures(&mut self) -> TrainResult<()> {
-        let metrics = read_metrics(&self.out.join("metrics.csv"))?;
-        let col = |i: usize| metrics.iter().map(|r| (r[0], r[i])).collect::<Vec<_>>();
+        let metrics = Table::read(&self.out.join("metrics.csv"))?;
         let returns: Vec<(f64, f64)> = self.returns.iter().map(|&(s, r)| (s as f64, r)).collect();
-        let mut panels = vec![("episode return", returns), ("Q loss (Huber TD)", col(1))];
+        let mut panels = vec![
+            ("episode return", returns),
+            ("Q loss (Huber TD)", metrics.series("q_loss")),
+        ];
         if self.cfg.depth > 0 {
             // No model is trained at H = 0: its panels would stay empty.
-            panels.extend([("GDM L1", col(2)), ("RP accuracy", col(5))]);
+            panels.extend([
+                ("GDM L1", metrics.series("gdm_l1")),
+                ("RP accuracy", metrics.series("rp_acc")),
+            ]);
         }
         plot::line_chart(&self.out.join("curves.png"), "agent step", &panels)?;
         if self.cfg.depth > 0 {
@@ -483,25 +464,32 @@ pub(crate) fn stats_mean(window: &[ModelStats], f: fn(&ModelStats) -> f32) -> f6
     mean((v.iter().sum(), v.len() as u32))
 }
 
-/// The model columns of a metrics row, `gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss`: their means
-/// over a window of model updates.
-pub(crate) fn model_columns(window: &[ModelStats]) -> String {
+/// The model figures of a metrics row: their means over a window of model updates.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ModelMeans {
+    pub l1: f64,
+    pub l2: f64,
+    pub w: f64,
+    pub rp_acc: f64,
+    pub qp_loss: f64,
+}
+
+pub(crate) fn model_means(window: &[ModelStats]) -> ModelMeans {
     let m = |f: fn(&ModelStats) -> f32| stats_mean(window, f);
-    format!(
-        "{:.6},{:.6},{:.6},{:.4},{:.6}",
-        m(|x| x.l1),
-        m(|x| x.l2),
-        m(|x| x.w),
-        m(|x| x.rp_acc),
-        m(|x| x.qp_loss)
-    )
+    ModelMeans {
+        l1: m(|x| x.l1),
+        l2: m(|x| x.l2),
+        w: m(|x| x.w),
+        rp_acc: m(|x| x.rp_acc),
+        qp_loss: m(|x| x.qp_loss),
+    }
 }
 
 /// The nets' weights by [`NET_NAMES`] and the optimisers' state (`optim`), with their
 /// step counts: what a checkpoint keeps of the learning.
 pub(crate) fn learning_state(
     agent: &Agent,
-    opts: &[Optim],
+    opts: &Optimisers,
 ) -> (
     std::collections::HashMap<String, std::collections::HashMap<String, candle_core::Tensor>>,
     Vec<u64>,
@@ -512,7 +500,7 @@ pub(crate) fn learning_state(
     }
     let mut optim = std::collections::HashMap::new();
     let mut optim_steps = Vec::new();
-    for (i, o) in opts.iter().enumerate() {
+    for (i, o) in opts.in_order().into_iter().enumerate() {
         let (t, s) = o.state(&format!("o{i}"));
         optim.extend(t);
         optim_steps.push(s);
@@ -526,30 +514,22 @@ pub(crate) fn learning_state(
 pub(crate) fn load_learning_state(
     agent: &Agent,
     cfg: &Config,
-    ck: &Checkpoint,
-) -> TrainResult<Vec<Optim>> {
+    ck: &RunCheckpoint,
+) -> TrainResult<Optimisers> {
     for (i, name) in NET_NAMES.iter().enumerate() {
         ckpt::load_into(&agent.vars[i], &ck.tensors[*name], name)?;
     }
     let mut opts = agent.optimisers(cfg)?;
     let optim = &ck.tensors["optim"];
-    for (i, (o, &s)) in opts.iter_mut().zip(&ck.meta.optim_steps).enumerate() {
+    for (i, (o, &s)) in opts
+        .in_order_mut()
+        .into_iter()
+        .zip(&ck.meta.optim_steps)
+        .enumerate()
+    {
         o.load_state(&format!("o{i}"), optim, s)?;
     }
     Ok(opts)
-}
-
-fn read_metrics(path: &Path) -> TrainResult<Vec<Vec<f64>>> {
-    let text = std::fs::read_to_string(path)?;
-    Ok(text
-        .lines()
-        .skip(1)
-        .map(|l| {
-            l.split(',')
-                .map(|x| x.parse().unwrap_or(f64::NAN))
-                .collect()
-        })
-        .collect())
 }
 
 /// Drops CSV rows past `step` (written after the checkpoint by a run that then died);

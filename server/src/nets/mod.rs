@@ -5,9 +5,13 @@
 //! - [`critic::Critic`]: WGAN critic with spectral normalisation.
 //! - [`rp::RewardPredictor`]: reward class {-1, 0, +1} and termination.
 //!
+//! - [`bundle::Nets`]: the nets a served model holds (Q, Q′, GDM, RP), their loading,
+//!   and the nets as the planner's blocks.
+//!
 //! Frames enter the nets as f32: Q and RP take `x / 255`, the GDM and the critic
 //! `x / 127.5 - 1` (the range of the generator's tanh).
 
+pub mod bundle;
 pub mod critic;
 pub mod gdm;
 pub mod q;
@@ -17,6 +21,15 @@ pub mod sn;
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarMap;
 use rand::Rng;
+
+pub use bundle::{Leaf, NetConfig, NetVars, Nets, ServedConfig, ServedMeta};
+
+/// Frames per state, fixed by the nets' shapes.
+pub const FRAMES: usize = 4;
+/// Frame side.
+pub const SIDE: usize = 84;
+/// Pixels of one frame.
+pub const PIX: usize = SIDE * SIDE;
 
 /// Frames `(B, C, H, W)` of u8 as f32 in [0, 1].
 pub fn unit_frames(bytes: &[u8], b: usize, c: usize, side: usize, dev: &Device) -> Result<Tensor> {
@@ -40,11 +53,16 @@ pub fn to_u8_frames(x: &Tensor) -> Result<Vec<u8>> {
     x.flatten_all()?.to_dtype(DType::U8)?.to_vec1::<u8>()
 }
 
-/// One-hot rows `(B, A)`.
+/// One-hot rows `(B, A)`; an action outside `0..num_actions` is an error.
 pub fn one_hot(actions: &[usize], num_actions: usize, dev: &Device) -> Result<Tensor> {
     let mut v = vec![0f32; actions.len() * num_actions];
     for (i, &a) in actions.iter().enumerate() {
-        v[i * num_actions + a.min(num_actions - 1)] = 1.0;
+        if a >= num_actions {
+            return Err(candle_core::Error::Msg(format!(
+                "action {a} is outside the nets' {num_actions} actions"
+            )));
+        }
+        v[i * num_actions + a] = 1.0;
     }
     Tensor::from_vec(v, (actions.len(), num_actions), dev)
 }
@@ -58,11 +76,15 @@ pub fn tiled_actions(onehot: &Tensor, h: usize, w: usize) -> Result<Tensor> {
         .contiguous()
 }
 
-/// Gaussian noise `(B, 1, side, side)` drawn from the caller's RNG, so that generation
-/// is reproducible from a seed.
+/// The GDM's noise planes for `b` frames of `side²`, drawn from the caller's RNG, so
+/// that generation is reproducible from a seed.
+pub fn draw_noise<R: Rng>(rng: &mut R, b: usize, side: usize) -> Vec<f32> {
+    (0..b * side * side).map(|_| standard_normal(rng)).collect()
+}
+
+/// [`draw_noise`] as a tensor `(B, 1, side, side)`.
 pub fn noise<R: Rng>(rng: &mut R, b: usize, side: usize, dev: &Device) -> Result<Tensor> {
-    let v: Vec<f32> = (0..b * side * side).map(|_| standard_normal(rng)).collect();
-    Tensor::from_vec(v, (b, 1, side, side), dev)
+    Tensor::from_vec(draw_noise(rng, b, side), (b, 1, side, side), dev)
 }
 
 /// Re-initialises every variable of `vars` from a seeded RNG (candle's CPU RNG cannot be
@@ -101,6 +123,24 @@ pub fn standard_normal<R: Rng>(rng: &mut R) -> f32 {
     let u1: f64 = rng.gen::<f64>().max(1e-12);
     let u2: f64 = rng.gen();
     ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_hot_refuses_an_action_outside_the_space() {
+        let dev = Device::Cpu;
+        let t = one_hot(&[0, 5], 6, &dev).unwrap();
+        assert_eq!(
+            t.to_vec2::<f32>().unwrap()[1],
+            vec![0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+        );
+        // It used to clamp 6 to 5: a silently wrong action.
+        let e = one_hot(&[6], 6, &dev).unwrap_err().to_string();
+        assert!(e.contains("action 6"), "{e}");
+    }
 }
 
 #[cfg(test)]

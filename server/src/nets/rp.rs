@@ -9,16 +9,7 @@ use gats_kernels::{Conv2d, Linear};
 /// Reward classes, in logit order.
 pub const REWARD_CLASSES: [f32; 3] = [-1.0, 0.0, 1.0];
 
-/// Class index of a reward (clipped to its sign).
-pub fn reward_class(r: f32) -> usize {
-    if r < 0.0 {
-        0
-    } else if r > 0.0 {
-        2
-    } else {
-        1
-    }
-}
+pub use crate::plan::blocks::reward_class;
 
 /// Conv 32 8/4, 64 4/2, 128 3/1, dense 512 (with the action), heads 3 + 1.
 #[derive(Debug, Clone)]

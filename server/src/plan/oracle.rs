@@ -1,12 +1,14 @@
-//! The emulator as a model: `Dynamics` and `RewardModel` from cloneState/restoreState.
-//! With sticky actions off it is the true, deterministic game: the oracle the learned
-//! model is compared against, and the ground truth the planner is tested on.
+//! The emulator as a model: a [`WorldModel`] from cloneState/restoreState. With sticky
+//! actions off it is the true, deterministic game: the oracle the learned model is
+//! compared against, the ground truth the planners are tested on, and a dream that is
+//! exact (`gats-serve --model emulator`).
 
-use crate::blocks::{BlockResult, Dynamics, RewardModel, RewardPrediction};
+use super::blocks::{BlockResult, RewardPrediction, Transition, WorldModel};
 use crate::env::atari::EnvSnapshot;
-use crate::env::{AtariEnv, Rom};
+use crate::env::{AtariEnv, EnvError, Rom};
 use gats_schemas::EnvOptions;
 use rand_pcg::Pcg64;
+use std::sync::Mutex;
 
 /// A state of the oracle: the emulator snapshot and the outcome of the transition
 /// that led to it.
@@ -20,26 +22,35 @@ pub struct OracleState {
     pub terminal: bool,
 }
 
-/// The real game as a planning model.
+/// The real game as a planning model. One emulator, restored for every expansion
+/// (≈ 3 µs per restore): calls from several threads take turns.
 pub struct Emulator {
-    env: AtariEnv,
+    env: Mutex<AtariEnv>,
     /// Planner action i is env action `actions[i]`.
     actions: Vec<usize>,
 }
 
 impl Emulator {
-    /// An emulator with `options`, sticky actions and noop starts forced off (the oracle
-    /// is deterministic).
-    pub fn new(rom: &Rom, options: EnvOptions) -> Result<Emulator, crate::env::EnvError> {
-        let options = EnvOptions {
+    /// An emulator with `options`, sticky actions, noop starts and episode limits forced
+    /// off (the oracle is deterministic).
+    pub fn new(rom: &Rom, options: EnvOptions) -> Result<Emulator, EnvError> {
+        let env = AtariEnv::new(rom, Self::oracle_options(options))?;
+        let actions = (0..env.num_actions()).collect();
+        Ok(Emulator {
+            env: Mutex::new(env),
+            actions,
+        })
+    }
+
+    /// `options` as the oracle runs them.
+    pub fn oracle_options(options: EnvOptions) -> EnvOptions {
+        EnvOptions {
             repeat_action_probability: 0.0,
             noop_max: 0,
             max_episode_steps: None,
+            max_num_frames_per_episode: None,
             ..options
-        };
-        let env = AtariEnv::new(rom, options)?;
-        let actions = (0..env.num_actions()).collect();
-        Ok(Emulator { env, actions })
+        }
     }
 
     /// Plans over a subset of the env's actions (e.g. Pong's distinct NOOP, up, down),
@@ -49,102 +60,92 @@ impl Emulator {
         self
     }
 
-    /// The state of `env` (which must have the same options) as an oracle state.
+    /// The state of `env` (which must have the same frameskip, screen and stack) as an
+    /// oracle state; an ended episode is a terminal (absorbing) state.
     pub fn state_of(env: &mut AtariEnv) -> OracleState {
         OracleState {
             snapshot: env.snapshot(),
             reward: 0.0,
-            terminal: false,
+            terminal: env.episode_ended(),
         }
     }
 
     /// The env underneath, for resetting and driving it to interesting states.
     pub fn env_mut(&mut self) -> &mut AtariEnv {
-        &mut self.env
+        self.env.get_mut().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn step(&self, env: &mut AtariEnv, s: &OracleState, a: usize) -> Result<OracleState, EnvError> {
+        if s.terminal {
+            // The episode is over: an absorbing state with no reward.
+            return Ok(OracleState {
+                reward: 0.0,
+                ..s.clone()
+            });
+        }
+        let env_action = self
+            .actions
+            .get(a)
+            .copied()
+            .ok_or(EnvError::InvalidAction {
+                action: a as i64,
+                n: self.actions.len(),
+            })?;
+        env.restore(&s.snapshot);
+        let step = env.step(env_action as i64)?;
+        Ok(OracleState {
+            snapshot: env.snapshot(),
+            reward: step.reward as f32,
+            terminal: step.terminated || step.truncated,
+        })
     }
 }
 
-impl Dynamics for Emulator {
+impl WorldModel for Emulator {
     type State = OracleState;
 
     fn num_actions(&self) -> usize {
         self.actions.len()
     }
 
-    fn next_states(
-        &mut self,
+    fn expand(
+        &self,
         states: &[OracleState],
         actions: &[usize],
         _rng: &mut Pcg64,
-    ) -> BlockResult<Vec<OracleState>> {
+    ) -> BlockResult<Vec<Transition<OracleState>>> {
+        let mut env = self.env.lock().unwrap_or_else(|p| p.into_inner());
         states
             .iter()
             .zip(actions)
             .map(|(s, &a)| {
-                if s.terminal {
-                    // The episode is over: an absorbing state with no reward.
-                    return Ok(OracleState {
-                        reward: 0.0,
-                        ..s.clone()
-                    });
-                }
-                self.env.restore(&s.snapshot);
-                let env_action =
-                    self.actions
-                        .get(a)
-                        .copied()
-                        .ok_or(crate::env::EnvError::InvalidAction {
-                            action: a as i64,
-                            n: self.actions.len(),
-                        })?;
-                let step = self.env.step(env_action as i64)?;
-                Ok(OracleState {
-                    snapshot: self.env.snapshot(),
-                    reward: step.reward as f32,
-                    terminal: step.terminated || step.truncated,
-                })
+                let next = self.step(&mut env, s, a)?;
+                let outcome = RewardPrediction::certain(next.reward, next.terminal);
+                Ok(Transition { next, outcome })
             })
             .collect()
-    }
-}
-
-impl RewardModel<OracleState> for Emulator {
-    fn predict(
-        &mut self,
-        _s: &[OracleState],
-        _a: &[usize],
-        next: &[OracleState],
-    ) -> BlockResult<Vec<RewardPrediction>> {
-        Ok(next
-            .iter()
-            .map(|n| RewardPrediction::certain(n.reward, n.terminal))
-            .collect())
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::blocks::{Planner, World};
+    use crate::plan::blocks::{Planner, World};
     use crate::plan::{ConstValue, FullTree, Uct};
     use rand::SeedableRng;
 
     /// Reference values of each first action: its reward plus the best discounted return
     /// over all continuations of length `depth - 1`, by plain recursion on the emulator
     /// (no batching, no tree arrays).
-    fn first_action_values(
-        emu: &mut Emulator,
-        s: &OracleState,
-        depth: usize,
-        gamma: f32,
-    ) -> Vec<f32> {
+    fn first_action_values(emu: &Emulator, s: &OracleState, depth: usize, gamma: f32) -> Vec<f32> {
         let mut rng = Pcg64::seed_from_u64(0);
         (0..emu.num_actions())
             .map(|a| {
                 let n = emu
-                    .next_states(std::slice::from_ref(s), &[a], &mut rng)
+                    .expand(std::slice::from_ref(s), &[a], &mut rng)
                     .unwrap()
-                    .remove(0);
+                    .remove(0)
+                    .next;
                 let rest = if n.terminal || depth == 1 {
                     0.0
                 } else {
@@ -200,22 +201,20 @@ mod tests {
         candidates.reverse(); // nearest the lost point first
         let mut decisive = 0;
         for s in candidates.iter().take(12) {
-            let mut zero = ConstValue {
+            let zero = ConstValue {
                 value: 0.0,
                 num_actions: 3,
             };
-            let mut oracle_reward = Emulator::new(&rom, opts.clone()).unwrap();
-            let mut world = World {
-                dynamics: &mut emu,
-                reward: &mut oracle_reward,
-                value: &mut zero,
+            let world = World {
+                model: &emu,
+                value: &zero,
                 gamma,
             };
             let mut rng = Pcg64::seed_from_u64(1);
-            let plan = FullTree { depth }.plan(s, &mut world, &mut rng).unwrap();
+            let plan = FullTree { depth }.plan(s, &world, &mut rng).unwrap();
             assert_eq!(plan.stats.leaves, 243);
             assert_eq!(plan.stats.model_calls, depth);
-            let truth = first_action_values(&mut emu, s, depth, gamma);
+            let truth = first_action_values(&emu, s, depth, gamma);
             for (p, t) in plan.values.iter().zip(&truth) {
                 assert!(
                     (p - t).abs() < 1e-5,
@@ -251,26 +250,24 @@ mod tests {
         let mut emu = Emulator::new(&rom, EnvOptions::default()).unwrap();
         let candidates = states_before_a_lost_point(&mut emu);
         let s = &candidates[candidates.len() - 4];
-        let mut reward = Emulator::new(&rom, EnvOptions::default()).unwrap();
-        let mut zero = ConstValue {
+        let zero = ConstValue {
             value: 0.5,
             num_actions: 6,
         };
         let mut rng = Pcg64::seed_from_u64(1);
-        let mut world = World {
-            dynamics: &mut emu,
-            reward: &mut reward,
-            value: &mut zero,
+        let world = World {
+            model: &emu,
+            value: &zero,
             gamma: 0.9,
         };
-        let tree = FullTree { depth: 2 }.plan(s, &mut world, &mut rng).unwrap();
+        let tree = FullTree { depth: 2 }.plan(s, &world, &mut rng).unwrap();
         // 1 + 6 internal nodes to expand at depth 2.
         let uct = Uct {
             depth: 2,
             simulations: 50,
             exploration: 1.0,
         }
-        .plan(s, &mut world, &mut rng)
+        .plan(s, &world, &mut rng)
         .unwrap();
         for (u, t) in uct.values.iter().zip(&tree.values) {
             assert!(
@@ -285,10 +282,10 @@ mod tests {
             simulations: 3,
             exploration: 1.0,
         }
-        .plan(s, &mut world, &mut rng)
+        .plan(s, &world, &mut rng)
         .unwrap();
         assert_eq!(small.stats.model_calls, 3);
-        let h0 = FullTree { depth: 0 }.plan(s, &mut world, &mut rng).unwrap();
+        let h0 = FullTree { depth: 0 }.plan(s, &world, &mut rng).unwrap();
         assert_eq!(
             h0.values,
             vec![0.5; 6],

@@ -1,15 +1,15 @@
 //! The full tree of depth H (GATS' planner).
 
+use super::blocks::{BlockError, BlockResult, Plan, PlanStats, Planner, World, WorldModel};
 use super::{argmax, max};
-use crate::blocks::{BlockError, BlockResult, Dynamics, Plan, PlanStats, Planner, World};
 use rand_pcg::Pcg64;
 use std::time::Instant;
 
 /// Deepest tree allowed: 6^6 = 46656 leaves for Pong's minimal action set.
 pub const MAX_DEPTH: usize = 6;
 
-/// Expands every action sequence of length `depth`, one batched dynamics and reward
-/// call per level (A^h states at level h), values the A^depth leaves with one value
+/// Expands every action sequence of length `depth`, one batched model call per
+/// level (A^h states at level h), values the A^depth leaves with one value
 /// call, and backs up with a max at every level:
 /// `q(s, a) = r̂(s, a) + γ (1 − p_term) max_a' q(s', a')`, `q(leaf, ·) = Q(leaf, ·)`.
 /// Depth 0 is plain DQN: the root's Q values.
@@ -20,10 +20,10 @@ pub struct FullTree {
 }
 
 impl Planner for FullTree {
-    fn plan<D: Dynamics>(
+    fn plan<M: WorldModel + ?Sized>(
         &self,
-        root: &D::State,
-        world: &mut World<'_, D>,
+        root: &M::State,
+        world: &World<'_, M>,
         rng: &mut Pcg64,
     ) -> BlockResult<Plan> {
         if self.depth > MAX_DEPTH {
@@ -33,23 +33,27 @@ impl Planner for FullTree {
             )));
         }
         let start = Instant::now();
-        let a = world.dynamics.num_actions();
+        let a = world.model.num_actions();
         let gamma = world.gamma;
         let mut frontier = vec![root.clone()];
         // Per level: expected reward and continuation factor γ(1 − p_term) per edge.
         let mut rewards: Vec<Vec<f32>> = Vec::with_capacity(self.depth);
         let mut conts: Vec<Vec<f32>> = Vec::with_capacity(self.depth);
         for _ in 0..self.depth {
-            let parents: Vec<D::State> = frontier
+            let parents: Vec<M::State> = frontier
                 .iter()
                 .flat_map(|s| std::iter::repeat_n(s.clone(), a))
                 .collect();
             let actions: Vec<usize> = (0..frontier.len()).flat_map(|_| 0..a).collect();
-            let next = world.dynamics.next_states(&parents, &actions, rng)?;
-            let preds = world.reward.predict(&parents, &actions, &next)?;
-            rewards.push(preds.iter().map(|p| p.expected()).collect());
-            conts.push(preds.iter().map(|p| gamma * (1.0 - p.p_terminal)).collect());
-            frontier = next;
+            let edges = world.model.expand(&parents, &actions, rng)?;
+            rewards.push(edges.iter().map(|e| e.outcome.expected()).collect());
+            conts.push(
+                edges
+                    .iter()
+                    .map(|e| gamma * (1.0 - e.outcome.p_terminal))
+                    .collect(),
+            );
+            frontier = edges.into_iter().map(|e| e.next).collect();
         }
         let leaf_q = world.value.values(&frontier)?;
         let leaves = frontier.len();

@@ -1,8 +1,8 @@
 //! UCT (Kocsis & Szepesvári 2006) over the same blocks, with the full tree's max
 //! backup, so that with a budget covering the whole tree it returns the same values.
 
+use super::blocks::{BlockResult, Plan, PlanStats, Planner, World, WorldModel};
 use super::{argmax, max};
-use crate::blocks::{BlockResult, Dynamics, Plan, PlanStats, Planner, World};
 use rand_pcg::Pcg64;
 use std::time::Instant;
 
@@ -29,14 +29,14 @@ struct Node<S> {
 }
 
 impl Planner for Uct {
-    fn plan<D: Dynamics>(
+    fn plan<M: WorldModel + ?Sized>(
         &self,
-        root: &D::State,
-        world: &mut World<'_, D>,
+        root: &M::State,
+        world: &World<'_, M>,
         rng: &mut Pcg64,
     ) -> BlockResult<Plan> {
         let start = Instant::now();
-        let a = world.dynamics.num_actions();
+        let a = world.model.num_actions();
         let root_q = world.value.values(std::slice::from_ref(root))?.remove(0);
         let mut nodes = vec![Node {
             state: root.clone(),
@@ -69,8 +69,12 @@ impl Planner for Uct {
             if nodes[cur].depth < self.depth {
                 let parents = vec![nodes[cur].state.clone(); a];
                 let actions: Vec<usize> = (0..a).collect();
-                let next = world.dynamics.next_states(&parents, &actions, rng)?;
-                let preds = world.reward.predict(&parents, &actions, &next)?;
+                let (next, preds): (Vec<_>, Vec<_>) = world
+                    .model
+                    .expand(&parents, &actions, rng)?
+                    .into_iter()
+                    .map(|e| (e.next, e.outcome))
+                    .unzip();
                 let qs = world.value.values(&next)?;
                 calls += 1;
                 leaves += a;

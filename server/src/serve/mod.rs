@@ -1,8 +1,9 @@
-//! The service: sessions, transport-free request handling, and the Zenoh queryable.
+//! The service: session kinds behind one trait, the session table, a transport-free
+//! router, and the Zenoh queryable.
 
-pub mod dream;
+pub mod errors;
 pub mod handler;
-pub mod model;
+pub mod session;
 pub mod sessions;
 pub mod zenoh;
 

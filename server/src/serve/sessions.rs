@@ -1,31 +1,21 @@
 //! The table of open env sessions: ids, the session limit, idle expiry.
 
-use super::dream::Dream;
-use crate::env::AtariEnv;
+use super::session::Session;
+use crate::sim::Simulator;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-/// What a session runs.
-pub enum SessionEnv {
-    /// The emulator.
-    Real(AtariEnv),
-    /// The learned model, started from real resets.
-    Dream(Dream),
-    /// The emulator and the model stepped together.
-    Paired(Dream),
-}
-
 /// One open session. Its env is behind its own lock, so different sessions step in
 /// parallel while requests to one session run one at a time, in arrival order.
-pub struct Session {
-    env: Mutex<SessionEnv>,
+pub struct Entry<S: Simulator> {
+    env: Mutex<Box<dyn Session<S>>>,
     last_used: Mutex<Instant>,
 }
 
-impl Session {
-    /// Locks the env for one request and marks the session as used.
-    pub fn lock(&self) -> MutexGuard<'_, SessionEnv> {
+impl<S: Simulator> Entry<S> {
+    /// Locks the session for one request and marks it as used.
+    pub fn lock(&self) -> MutexGuard<'_, Box<dyn Session<S>>> {
         *self.last_used.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
         // A panic while stepping would poison the lock; the env is still consistent
         // enough to reset, so keep serving it rather than failing every later call.
@@ -38,8 +28,8 @@ impl Session {
 }
 
 /// Sessions by env id.
-pub struct Sessions {
-    map: Mutex<HashMap<u64, Arc<Session>>>,
+pub struct Sessions<S: Simulator> {
+    map: Mutex<HashMap<u64, Arc<Entry<S>>>>,
     next_id: Mutex<u64>,
     max: usize,
 }
@@ -48,7 +38,7 @@ pub struct Sessions {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Full(pub usize);
 
-impl Sessions {
+impl<S: Simulator> Sessions<S> {
     /// An empty table holding at most `max` sessions.
     pub fn new(max: usize) -> Self {
         Sessions {
@@ -73,12 +63,12 @@ impl Sessions {
         self.len() == 0
     }
 
-    fn map(&self) -> MutexGuard<'_, HashMap<u64, Arc<Session>>> {
+    fn map(&self) -> MutexGuard<'_, HashMap<u64, Arc<Entry<S>>>> {
         self.map.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Adds a session; ids are never reused within one server run.
-    pub fn insert(&self, env: SessionEnv) -> Result<u64, Full> {
+    pub fn insert(&self, env: Box<dyn Session<S>>) -> Result<u64, Full> {
         let mut map = self.map();
         if map.len() >= self.max {
             return Err(Full(self.max));
@@ -88,7 +78,7 @@ impl Sessions {
         *next += 1;
         map.insert(
             id,
-            Arc::new(Session {
+            Arc::new(Entry {
                 env: Mutex::new(env),
                 last_used: Mutex::new(Instant::now()),
             }),
@@ -97,7 +87,7 @@ impl Sessions {
     }
 
     /// The session with that id.
-    pub fn get(&self, id: u64) -> Option<Arc<Session>> {
+    pub fn get(&self, id: u64) -> Option<Arc<Entry<S>>> {
         self.map().get(&id).cloned()
     }
 

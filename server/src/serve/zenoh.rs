@@ -2,6 +2,7 @@
 //! query on the blocking pool, expire idle sessions, stop cleanly on SIGINT/SIGTERM.
 
 use super::handler::Service;
+use crate::sim::Simulator;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -16,8 +17,7 @@ pub struct ZenohOptions {
     pub connect: Vec<String>,
 }
 
-/// The endpoint the server listens on by default, and clients connect to by default.
-pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+pub use gats_schemas::DEFAULT_ENDPOINT;
 
 /// Builds the Zenoh config: the file (if any), then our flags; multicast scouting off
 /// unless the file turns it on.
@@ -54,8 +54,8 @@ pub fn zenoh_config(opts: &ZenohOptions) -> anyhow::Result<zenoh::Config> {
 }
 
 /// Serves until `shutdown` resolves.
-pub async fn serve(
-    service: Arc<Service>,
+pub async fn serve<S: Simulator>(
+    service: Arc<Service<S>>,
     config: zenoh::Config,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
@@ -105,7 +105,7 @@ pub async fn serve(
     Ok(())
 }
 
-async fn answer(service: Arc<Service>, query: zenoh::query::Query) {
+async fn answer<S: Simulator>(service: Arc<Service<S>>, query: zenoh::query::Query) {
     let key = query.key_expr().as_str().to_string();
     let payload = query
         .payload()

@@ -1,0 +1,376 @@
+//! The nets a served model holds — Q, Q′, the GDM and the RP — with the part of the
+//! configuration that shapes them, their loading from an exported model or a run, and
+//! the nets as the planner's blocks: one GDM + RP step as a [`WorldModel`], Q and Q′ as
+//! [`ValueFn`]s. The trainer's agent holds one of these beside its training-only nets.
+
+use super::gdm::{Gdm, GdmConfig};
+use super::q::QNet;
+use super::rp::RewardPredictor;
+use super::{draw_noise, one_hot, signed_frames, to_u8_frames, unit_frames, FRAMES, PIX, SIDE};
+use crate::ckpt::{self, Checkpoint, CkptError};
+use crate::plan::blocks::{BlockResult, RewardPrediction, Transition, ValueFn, WorldModel};
+use candle_core::{DType, Device, Result, Tensor, D};
+use candle_nn::{VarBuilder, VarMap};
+use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// What shapes the served nets (a subset of the training config, read from the same
+/// `meta.json` field `config`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NetConfig {
+    /// GDM base width.
+    pub ngf: usize,
+    /// The GDM predicts the change from the last frame.
+    #[serde(default)]
+    pub gdm_residual: bool,
+    /// Residual GDM: next = clamp(last + scale · tanh(output)).
+    #[serde(default = "one")]
+    pub gdm_delta_scale: f32,
+    /// Standard deviation of the GDM's noise plane.
+    #[serde(default = "one")]
+    pub gdm_noise_std: f32,
+}
+
+fn one() -> f32 {
+    1.0
+}
+
+/// Widest GDM a model directory may ask for (the shipped one is 24; 128 is already a
+/// 0.5 GB generator).
+pub const MAX_NGF: usize = 128;
+
+impl NetConfig {
+    /// Refuses what no trained model has: a width of 0 or past [`MAX_NGF`] (checked before
+    /// anything is allocated), non-finite or negative scales.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if !(1..=MAX_NGF).contains(&self.ngf) {
+            return Err(format!("ngf {} is not in 1..={MAX_NGF}", self.ngf));
+        }
+        for (name, v) in [
+            ("gdm_delta_scale", self.gdm_delta_scale),
+            ("gdm_noise_std", self.gdm_noise_std),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("{name} {v} is not a finite non-negative number"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The training figures of a served model's `meta.json` `config` that `info` reports.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ServedConfig {
+    /// Planning depth the model was trained at.
+    #[serde(default)]
+    pub depth: usize,
+    /// The nets' shape.
+    #[serde(flatten)]
+    pub nets: NetConfig,
+}
+
+/// What a server reads of a checkpoint's `meta.json` (training runs write more).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServedMeta {
+    /// [`ckpt::FORMAT`].
+    pub format: u32,
+    /// gats version that wrote it.
+    pub gats_version: String,
+    /// The shaping part of the run's configuration.
+    pub config: ServedConfig,
+    /// Number of actions of the nets.
+    pub num_actions: usize,
+    /// Agent steps trained.
+    #[serde(default)]
+    pub step: u64,
+    /// Model (GDM/RP/Q′) updates done.
+    #[serde(default)]
+    pub model_updates: u64,
+    /// Wall seconds of training.
+    #[serde(default)]
+    pub wall_s: f64,
+    /// Fidelity figures, once `gats-train eval` has run on it.
+    #[serde(default)]
+    pub fidelity: Option<serde_json::Value>,
+}
+
+/// Which Q values the leaves of a plan take.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Leaf {
+    /// Q, trained on real frames.
+    Q,
+    /// Q′, trained on generated frames (the paper's choice for leaves).
+    QPrime,
+}
+
+/// The served nets.
+pub struct Nets {
+    /// Device of every tensor.
+    pub dev: Device,
+    /// Number of actions.
+    pub num_actions: usize,
+    /// Q.
+    pub q: QNet,
+    /// Q′.
+    pub q_prime: QNet,
+    /// The generator.
+    pub gdm: Gdm,
+    /// The reward predictor.
+    pub rp: RewardPredictor,
+    vars: NetVars,
+}
+
+/// The variables of each served net.
+#[derive(Clone)]
+pub struct NetVars {
+    /// Of Q.
+    pub q: VarMap,
+    /// Of Q′.
+    pub q_prime: VarMap,
+    /// Of the GDM.
+    pub gdm: VarMap,
+    /// Of the RP.
+    pub rp: VarMap,
+}
+
+impl Default for NetVars {
+    fn default() -> Self {
+        NetVars {
+            q: VarMap::new(),
+            q_prime: VarMap::new(),
+            gdm: VarMap::new(),
+            rp: VarMap::new(),
+        }
+    }
+}
+
+impl NetVars {
+    /// The var maps with their checkpoint file stems.
+    pub fn named(&self) -> [(&'static str, &VarMap); 4] {
+        [
+            ("q", &self.q),
+            ("q_prime", &self.q_prime),
+            ("gdm", &self.gdm),
+            ("rp", &self.rp),
+        ]
+    }
+}
+
+/// The stems of the nets a served model needs (a shipped model holds only these).
+pub const SERVED_NETS: [&str; 4] = ["q", "q_prime", "gdm", "rp"];
+
+fn invalid(path: &Path, message: impl Into<String>) -> CkptError {
+    CkptError::Invalid {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Next stacks: each state's last `FRAMES − 1` frames and its generated frame.
+pub fn next_stacks(states: &[u8], frames: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(states.len());
+    for (s, f) in states.chunks(FRAMES * PIX).zip(frames.chunks(PIX)) {
+        out.extend_from_slice(&s[PIX..]);
+        out.extend_from_slice(f);
+    }
+    out
+}
+
+impl Nets {
+    /// The nets of `cfg` over `vars` (their variables created there, at candle's
+    /// initialisation; the trainer re-initialises them from its seed).
+    pub fn new(cfg: &NetConfig, num_actions: usize, dev: &Device, vars: NetVars) -> Result<Nets> {
+        let vb = |v: &VarMap| VarBuilder::from_varmap(v, DType::F32, dev);
+        let q = QNet::new(FRAMES, num_actions, vb(&vars.q))?;
+        let q_prime = QNet::new(FRAMES, num_actions, vb(&vars.q_prime))?;
+        let gdm = Gdm::new(
+            GdmConfig {
+                ngf: cfg.ngf,
+                frames: FRAMES,
+                num_actions,
+                residual: cfg.gdm_residual,
+                delta_scale: cfg.gdm_delta_scale,
+                noise_std: cfg.gdm_noise_std,
+            },
+            vb(&vars.gdm),
+        )?;
+        let rp = RewardPredictor::new(FRAMES, num_actions, vb(&vars.rp))?;
+        Ok(Nets {
+            dev: dev.clone(),
+            num_actions,
+            q,
+            q_prime,
+            gdm,
+            rp,
+            vars,
+        })
+    }
+
+    /// Loads a model directory (exported by `gats-train export`) or a training run;
+    /// weights stored as f16 are widened to f32. The config is checked before any net
+    /// is built.
+    pub fn load(dir: &Path) -> std::result::Result<(Nets, ServedMeta), CkptError> {
+        let ck: Checkpoint<ServedMeta> = Checkpoint::load(dir, &SERVED_NETS, &[])?;
+        let meta = ck.meta.clone();
+        meta.config
+            .nets
+            .validate()
+            .map_err(|e| invalid(dir, format!("config: {e}")))?;
+        if meta.num_actions == 0 {
+            return Err(invalid(dir, "num_actions is 0"));
+        }
+        let nets = Nets::new(
+            &meta.config.nets,
+            meta.num_actions,
+            &Device::Cpu,
+            NetVars::default(),
+        )
+        .map_err(|e| invalid(dir, format!("cannot build the nets of its config: {e}")))?;
+        nets.load_from(&ck, dir)?;
+        Ok((nets, meta))
+    }
+
+    /// Copies the served nets' weights of `ck` (read from `dir`) into these nets.
+    pub fn load_from<M>(
+        &self,
+        ck: &Checkpoint<M>,
+        dir: &Path,
+    ) -> std::result::Result<(), CkptError> {
+        for (name, vars) in self.vars.named() {
+            let tensors = ck
+                .tensors
+                .get(name)
+                .ok_or_else(|| invalid(dir, format!("lacks {name}.safetensors")))?;
+            ckpt::load_into(vars, tensors, name)?;
+        }
+        Ok(())
+    }
+
+    /// The variables, by net.
+    pub fn vars(&self) -> &NetVars {
+        &self.vars
+    }
+
+    /// The Q (or Q′) values of `states` (`n × FRAMES × PIX` bytes).
+    pub fn q_values(&self, leaf: Leaf, states: &[u8]) -> Result<Vec<Vec<f32>>> {
+        let net = match leaf {
+            Leaf::Q => &self.q,
+            Leaf::QPrime => &self.q_prime,
+        };
+        let n = states.len() / (FRAMES * PIX);
+        net.forward(&unit_frames(states, n, FRAMES, SIDE, &self.dev)?)?
+            .to_vec2::<f32>()
+    }
+
+    /// The GDM's next frames (`n × PIX` bytes) of `states` under `actions` with the noise
+    /// planes `noise` (`n × PIX` standard normals).
+    pub fn generate(&self, states: &[u8], actions: &[usize], noise: Vec<f32>) -> Result<Vec<u8>> {
+        let n = actions.len();
+        let x = signed_frames(states, n, FRAMES, SIDE, &self.dev)?;
+        let z = Tensor::from_vec(noise, (n, 1, SIDE, SIDE), &self.dev)?;
+        let act = one_hot(actions, self.num_actions, &self.dev)?;
+        to_u8_frames(&self.gdm.forward(&x, &act, &z)?)
+    }
+
+    /// Next stacks from the GDM (each state's last 3 frames + its generated frame), the
+    /// noise planes drawn from `rng`.
+    pub fn generate_stacks(
+        &self,
+        states: &[u8],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> Result<Vec<u8>> {
+        let frames = self.generate(states, actions, draw_noise(rng, actions.len(), SIDE))?;
+        Ok(next_stacks(states, &frames))
+    }
+
+    /// The RP's predictions for `states` under `actions` leading to the next `frames`
+    /// (`n × PIX` bytes, as the client sees them).
+    pub fn predict_rewards(
+        &self,
+        states: &[u8],
+        actions: &[usize],
+        frames: &[u8],
+    ) -> Result<Vec<RewardPrediction>> {
+        let n = actions.len();
+        let x = signed_frames(states, n, FRAMES, SIDE, &self.dev)?;
+        let next = signed_frames(frames, n, 1, SIDE, &self.dev)?;
+        let act = one_hot(actions, self.num_actions, &self.dev)?;
+        let (logits, done) = self.rp.forward(&x, &next, &act)?;
+        predictions(&logits, &done)
+    }
+
+    /// One GDM + RP step: the generated frames and the reward model's predictions on
+    /// them, quantised as the client will see them (as in planning).
+    pub fn dream(
+        &self,
+        states: &[u8],
+        actions: &[usize],
+        noise: Vec<f32>,
+    ) -> Result<(Vec<u8>, Vec<RewardPrediction>)> {
+        let frames = self.generate(states, actions, noise)?;
+        let preds = self.predict_rewards(states, actions, &frames)?;
+        Ok((frames, preds))
+    }
+
+    /// Q or Q′ as a value function.
+    pub fn leaves(&self, leaf: Leaf) -> LeafValues<'_> {
+        LeafValues { nets: self, leaf }
+    }
+}
+
+/// The RP's outputs (reward logits `(B, 3)`, termination logits `(B,)`) as predictions.
+pub fn predictions(logits: &Tensor, done: &Tensor) -> Result<Vec<RewardPrediction>> {
+    let probs: Vec<Vec<f32>> = candle_nn::ops::softmax(logits, D::Minus1)?.to_vec2()?;
+    let pt: Vec<f32> = candle_nn::ops::sigmoid(done)?.to_vec1()?;
+    Ok(probs
+        .iter()
+        .zip(pt)
+        .map(|(p, t)| RewardPrediction {
+            probs: [p[0], p[1], p[2]],
+            p_terminal: t,
+        })
+        .collect())
+}
+
+/// The nets as the planner's model over `FRAMES × PIX` byte stacks: the GDM's frame,
+/// the RP's prediction on it. Noise planes come from the planner's RNG.
+impl WorldModel for Nets {
+    type State = Vec<u8>;
+
+    fn num_actions(&self) -> usize {
+        self.num_actions
+    }
+
+    fn expand(
+        &self,
+        states: &[Vec<u8>],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> BlockResult<Vec<Transition<Vec<u8>>>> {
+        let flat = states.concat();
+        let noise = draw_noise(rng, actions.len(), SIDE);
+        let (frames, preds) = self.dream(&flat, actions, noise)?;
+        Ok(next_stacks(&flat, &frames)
+            .chunks(FRAMES * PIX)
+            .zip(preds)
+            .map(|(next, outcome)| Transition {
+                next: next.to_vec(),
+                outcome,
+            })
+            .collect())
+    }
+}
+
+/// Q or Q′ of [`Nets`] as a [`ValueFn`].
+pub struct LeafValues<'a> {
+    nets: &'a Nets,
+    leaf: Leaf,
+}
+
+impl ValueFn<Vec<u8>> for LeafValues<'_> {
+    fn values(&self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
+        Ok(self.nets.q_values(self.leaf, &states.concat())?)
+    }
+}

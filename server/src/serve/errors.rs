@@ -1,0 +1,65 @@
+//! Typed error replies and the request codec: nothing here panics on client data.
+
+use crate::env::EnvError;
+use gats_schemas::*;
+use serde::de::DeserializeOwned;
+
+/// A reply body or a typed error.
+pub type Reply = Result<Vec<u8>, ErrorBody>;
+
+/// An error body.
+pub fn err(code: ErrorCode, message: impl Into<String>) -> ErrorBody {
+    ErrorBody::new(code, message)
+}
+
+/// Decodes a request body. Bodies must be MessagePack maps: rmp-serde would also take
+/// a struct as an array of its fields, which would make field order part of the protocol.
+pub fn parse<T: DeserializeOwned>(payload: &[u8]) -> Result<T, ErrorBody> {
+    match payload.first() {
+        Some(0x80..=0x8f | 0xde | 0xdf) => {}
+        Some(_) => {
+            return Err(err(
+                ErrorCode::BadRequest,
+                "a request body must be a MessagePack map",
+            ))
+        }
+        None => {
+            return Err(err(
+                ErrorCode::BadRequest,
+                "empty payload: a request body must be a MessagePack map",
+            ))
+        }
+    }
+    decode(payload).map_err(|e| err(ErrorCode::BadRequest, e.to_string()))
+}
+
+/// Encodes a reply.
+pub fn reply<T: serde::Serialize>(value: &T) -> Reply {
+    encode(value).map_err(|e| err(ErrorCode::Internal, e.to_string()))
+}
+
+/// An env refusal as its typed error.
+pub fn env_error(e: EnvError) -> ErrorBody {
+    let code = match e {
+        EnvError::InvalidOption(_) => ErrorCode::InvalidArgument,
+        EnvError::InvalidAction { .. } => ErrorCode::InvalidAction,
+        EnvError::NeedsReset(_) => ErrorCode::NeedsReset,
+    };
+    err(code, e.to_string())
+}
+
+/// No session with that id.
+pub fn unknown_env(id: u64) -> ErrorBody {
+    err(
+        ErrorCode::UnknownEnv,
+        format!("no env {id} (never created, closed, or closed after idling)"),
+    )
+}
+
+/// The session table is full.
+pub fn too_many(max: usize) -> ErrorBody {
+    err(
+        ErrorCode::TooManySessions,
+        format!("the server holds its maximum of {max} sessions; close one first"),
+    )
+}

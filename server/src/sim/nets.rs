@@ -1,0 +1,390 @@
+//! The learned nets as the served simulator: one worker thread owns the [`Nets`] and
+//! micro-batches every request in flight (dream steps and planner levels from all
+//! clients) into shared model calls.
+
+use super::{stack_of, worker_error, Simulator};
+use crate::env::AtariEnv;
+use crate::nets::{draw_noise, Leaf, Nets, ServedMeta, FRAMES, PIX, SIDE};
+use crate::plan::blocks::{BlockResult, RewardPrediction, Transition, WorldModel};
+use gats_schemas::ModelInfo;
+use rand_pcg::Pcg64;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// Input of dream steps: frame stacks, actions, noise planes.
+pub struct DreamIn {
+    /// `n × FRAMES × PIX` bytes.
+    pub states: Vec<u8>,
+    /// `n` actions.
+    pub actions: Vec<usize>,
+    /// `n × PIX` standard normals.
+    pub noise: Vec<f32>,
+}
+
+/// Output of dream steps.
+pub struct DreamOut {
+    /// `n × PIX` generated frames.
+    pub frames: Vec<u8>,
+    /// `n` reward predictions.
+    pub preds: Vec<RewardPrediction>,
+}
+
+type ValuesTx = Sender<Result<Vec<Vec<f32>>, String>>;
+
+/// Value jobs of one net: their stacks and reply channels.
+type ValueJobs = Vec<(Vec<u8>, ValuesTx)>;
+
+enum Job {
+    Dream(DreamIn, Sender<Result<DreamOut, String>>),
+    Values(Vec<u8>, Leaf, ValuesTx),
+}
+
+/// Most states put into one batched call.
+const MAX_BATCH: usize = 256;
+
+/// The served nets: a handle on their worker thread, shared by every request thread.
+pub struct NetSim {
+    // The sender is behind a lock: `mpsc::Sender` is `Sync` only since Rust 1.72, and
+    // the lock is held for a queue push.
+    tx: Mutex<Sender<Job>>,
+    num_actions: usize,
+    batches: Arc<AtomicU64>,
+    meta: ServedMeta,
+    path: PathBuf,
+}
+
+impl NetSim {
+    /// Starts the worker thread that owns `nets` (trained as `meta` says, loaded from
+    /// `path`).
+    pub fn spawn(nets: Nets, meta: ServedMeta, path: &Path) -> std::io::Result<Self> {
+        let (tx, rx) = mpsc::channel();
+        let num_actions = nets.num_actions;
+        let batches = Arc::new(AtomicU64::new(0));
+        let counter = batches.clone();
+        std::thread::Builder::new()
+            .name("gats-model".into())
+            .spawn(move || worker(&nets, &rx, &counter))?;
+        Ok(NetSim {
+            tx: Mutex::new(tx),
+            num_actions,
+            batches,
+            meta,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// Loads a model directory or a training run ([`Nets::load`]) and starts its worker.
+    pub fn load(dir: &Path) -> anyhow::Result<Self> {
+        let (nets, meta) = Nets::load(dir)?;
+        Ok(NetSim::spawn(nets, meta, dir)?)
+    }
+
+    /// What the model's `meta.json` says.
+    pub fn meta(&self) -> &ServedMeta {
+        &self.meta
+    }
+
+    /// Batched model calls made so far (one per group of jobs served together).
+    pub fn batches(&self) -> u64 {
+        self.batches.load(Ordering::Relaxed)
+    }
+
+    /// Dream steps, batched with whatever else is in flight.
+    pub fn dream(&self, input: DreamIn) -> Result<DreamOut, String> {
+        self.ask(|tx| Job::Dream(input, tx))
+    }
+
+    /// Queues the job `make` builds around a reply channel, and waits for the reply.
+    fn ask<T>(&self, make: impl FnOnce(Sender<Result<T, String>>) -> Job) -> Result<T, String> {
+        const STOPPED: &str = "model worker stopped";
+        let (tx, rx) = mpsc::channel();
+        self.tx
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .send(make(tx))
+            .map_err(|_| STOPPED.to_string())?;
+        rx.recv().map_err(|_| STOPPED.to_string())?
+    }
+
+    /// Q (or Q′) values of frame stacks, batched with whatever else is in flight.
+    pub fn values(&self, states: Vec<u8>, leaf: Leaf) -> Result<Vec<Vec<f32>>, String> {
+        self.ask(|tx| Job::Values(states, leaf, tx))
+    }
+}
+
+fn job_states(j: &Job) -> usize {
+    match j {
+        Job::Dream(d, _) => d.actions.len(),
+        Job::Values(s, _, _) => s.len() / (FRAMES * PIX),
+    }
+}
+
+/// Takes every job in flight (up to [`MAX_BATCH`] states), runs the dream jobs as one
+/// GDM+RP call and the value jobs as one call per net, and answers each.
+fn worker(nets: &Nets, rx: &Receiver<Job>, batches: &AtomicU64) {
+    while let Ok(first) = rx.recv() {
+        let mut n = job_states(&first);
+        let mut jobs = vec![first];
+        // Drain what is queued; when others are arriving, give stragglers a moment.
+        let mut linger = Duration::ZERO;
+        while n < MAX_BATCH {
+            match rx.recv_timeout(linger) {
+                Ok(j) => {
+                    n += job_states(&j);
+                    jobs.push(j);
+                    linger = Duration::from_micros(100);
+                }
+                Err(RecvTimeoutError::Timeout) => break,
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        batches.fetch_add(1, Ordering::Relaxed);
+        // A panic inside candle drops this batch's reply channels (those callers get an
+        // error) but must not stop the worker for everyone else.
+        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_batch(nets, jobs)));
+    }
+}
+
+fn run_batch(nets: &Nets, jobs: Vec<Job>) {
+    let mut dreams = Vec::new();
+    let mut values: Vec<(Leaf, ValueJobs)> = vec![(Leaf::Q, vec![]), (Leaf::QPrime, vec![])];
+    for j in jobs {
+        match j {
+            Job::Dream(d, tx) => dreams.push((d, tx)),
+            Job::Values(s, leaf, tx) => {
+                if let Some((_, group)) = values.iter_mut().find(|(l, _)| *l == leaf) {
+                    group.push((s, tx));
+                }
+            }
+        }
+    }
+    if !dreams.is_empty() {
+        let mut states = Vec::new();
+        let mut actions = Vec::new();
+        let mut noise = Vec::new();
+        for (d, _) in &dreams {
+            states.extend_from_slice(&d.states);
+            actions.extend_from_slice(&d.actions);
+            noise.extend_from_slice(&d.noise);
+        }
+        match nets.dream(&states, &actions, noise) {
+            Ok((frames, preds)) => {
+                let mut at = 0;
+                for (d, tx) in dreams {
+                    let k = d.actions.len();
+                    let _ = tx.send(Ok(DreamOut {
+                        frames: frames[at * PIX..(at + k) * PIX].to_vec(),
+                        preds: preds[at..at + k].to_vec(),
+                    }));
+                    at += k;
+                }
+            }
+            Err(e) => {
+                for (_, tx) in dreams {
+                    let _ = tx.send(Err(format!("model: {e}")));
+                }
+            }
+        }
+    }
+    for (leaf, group) in values {
+        if group.is_empty() {
+            continue;
+        }
+        let states: Vec<u8> = group.iter().flat_map(|(s, _)| s.iter().copied()).collect();
+        match nets.q_values(leaf, &states) {
+            Ok(all) => {
+                let mut at = 0;
+                for (s, tx) in group {
+                    let k = s.len() / (FRAMES * PIX);
+                    let _ = tx.send(Ok(all[at..at + k].to_vec()));
+                    at += k;
+                }
+            }
+            Err(e) => {
+                for (_, tx) in group {
+                    let _ = tx.send(Err(format!("model: {e}")));
+                }
+            }
+        }
+    }
+}
+
+impl WorldModel for NetSim {
+    type State = Vec<u8>;
+
+    fn num_actions(&self) -> usize {
+        self.num_actions
+    }
+
+    fn expand(
+        &self,
+        states: &[Vec<u8>],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> BlockResult<Vec<Transition<Vec<u8>>>> {
+        let out = self
+            .dream(DreamIn {
+                states: states.concat(),
+                actions: actions.to_vec(),
+                noise: draw_noise(rng, states.len(), SIDE),
+            })
+            .map_err(worker_error)?;
+        Ok(states
+            .iter()
+            .zip(out.frames.chunks(PIX))
+            .zip(out.preds)
+            .map(|((s, frame), outcome)| {
+                let mut next = s[PIX..].to_vec();
+                next.extend_from_slice(frame);
+                Transition { next, outcome }
+            })
+            .collect())
+    }
+}
+
+impl Simulator for NetSim {
+    fn describe(&self) -> ModelInfo {
+        let m = &self.meta;
+        ModelInfo {
+            kind: "nets".into(),
+            path: self.path.display().to_string(),
+            gats_version: m.gats_version.clone(),
+            train_steps: m.step,
+            model_updates: m.model_updates,
+            wall_s: m.wall_s,
+            train_depth: m.config.depth as u32,
+            ngf: m.config.nets.ngf as u32,
+            max_plan_depth: 0,
+            fidelity: m.fidelity.as_ref().map(flat_figures),
+        }
+    }
+
+    fn state_of(&self, env: &mut AtariEnv) -> Vec<u8> {
+        env.observation()
+    }
+
+    fn state_from_frames(&self, frames: &[u8]) -> Result<Vec<u8>, String> {
+        stack_of(frames)
+    }
+
+    fn frames(&self, state: &Vec<u8>) -> Vec<u8> {
+        state.clone()
+    }
+
+    /// Q′, the paper's leaf values (trained on generated frames).
+    fn leaf_values(&self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
+        self.values(states.concat(), Leaf::QPrime)
+            .map_err(worker_error)
+    }
+}
+
+/// Fidelity figures as `info` carries them: numbers as they are, lists as key_1,
+/// key_2, … (per rollout step).
+fn flat_figures(f: &serde_json::Value) -> std::collections::BTreeMap<String, f64> {
+    let mut out = std::collections::BTreeMap::new();
+    for (k, v) in f.as_object().into_iter().flatten() {
+        if let Some(x) = v.as_f64() {
+            out.insert(k.clone(), x);
+        } else if let Some(list) = v.as_array() {
+            for (i, x) in list.iter().enumerate() {
+                if let Some(x) = x.as_f64() {
+                    out.insert(format!("{k}_{}", i + 1), x);
+                }
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nets::{seeded_init, NetConfig, NetVars, ServedConfig};
+    use candle_core::Device;
+    use rand::SeedableRng;
+
+    fn small_model() -> NetSim {
+        let cfg = NetConfig {
+            ngf: 8,
+            gdm_residual: true,
+            gdm_delta_scale: 2.0,
+            gdm_noise_std: 0.1,
+        };
+        let nets = Nets::new(&cfg, 6, &Device::Cpu, NetVars::default()).unwrap();
+        let mut rng = Pcg64::seed_from_u64(5);
+        for (_, v) in nets.vars().named() {
+            seeded_init(v, &mut rng).unwrap();
+        }
+        let meta = ServedMeta {
+            format: crate::ckpt::FORMAT,
+            gats_version: "test".into(),
+            config: ServedConfig {
+                depth: 0,
+                nets: cfg,
+            },
+            num_actions: 6,
+            step: 0,
+            model_updates: 0,
+            wall_s: 0.0,
+            fidelity: None,
+        };
+        NetSim::spawn(nets, meta, Path::new("memory")).unwrap()
+    }
+
+    fn input(i: usize) -> DreamIn {
+        let mut rng = Pcg64::seed_from_u64(i as u64);
+        DreamIn {
+            states: (0..FRAMES * PIX)
+                .map(|j| ((i * 31 + j * 7) % 256) as u8)
+                .collect(),
+            actions: vec![i % 6],
+            noise: draw_noise(&mut rng, 1, SIDE),
+        }
+    }
+
+    /// Concurrent requests share model calls, and sharing changes no answer: each
+    /// request's frame and reward prediction are those it gets alone.
+    #[test]
+    fn concurrent_dream_steps_are_batched_without_changing_results() {
+        let handle = small_model();
+        let alone: Vec<DreamOut> = (0..12).map(|i| handle.dream(input(i)).unwrap()).collect();
+        assert_eq!(handle.batches(), 12);
+        let barrier = std::sync::Barrier::new(12);
+        let together: Vec<DreamOut> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..12)
+                .map(|i| {
+                    let (h, b) = (&handle, &barrier);
+                    s.spawn(move || {
+                        b.wait();
+                        h.dream(input(i)).unwrap()
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let shared = handle.batches() - 12;
+        assert!(
+            shared < 12,
+            "12 concurrent requests took {shared} model calls"
+        );
+        for (a, b) in alone.iter().zip(&together) {
+            // Batched GEMMs may round differently; frames are u8, so allow one level.
+            let off = a
+                .frames
+                .iter()
+                .zip(&b.frames)
+                .filter(|(x, y)| x.abs_diff(**y) > 1)
+                .count();
+            assert_eq!(off, 0, "frames differ by more than one level");
+            for (p, q) in a.preds[0].probs.iter().zip(b.preds[0].probs) {
+                assert!((p - q).abs() < 1e-3, "{:?} vs {:?}", a.preds, b.preds);
+            }
+        }
+        // Values go through the same worker.
+        let v = handle.values(input(0).states, Leaf::QPrime).unwrap();
+        assert_eq!((v.len(), v[0].len()), (1, 6));
+    }
+}

@@ -1,0 +1,348 @@
+//! The router in process, table-driven: every route × session kind × phase (never
+//! reset, running, ended, closed) answers what PROTOCOL.md says, over the emulator and
+//! the copy simulators (no nets: quick); and what those two simulators promise: the
+//! emulator's paired error is exactly zero and its plans are the oracle's, copying
+//! predicts the synced frame.
+
+use gats_schemas::*;
+use gats_server::env::Rom;
+use gats_server::plan::oracle::Emulator;
+use gats_server::plan::{FullTree, Planner, World};
+use gats_server::serve::{Limits, Service};
+use gats_server::sim::{CopySim, EmulatorSim, LeafValues, Simulator};
+use rand::SeedableRng;
+
+fn rom() -> Rom {
+    Rom::locate(None).expect("ROM: run scripts/setup")
+}
+
+fn emulator_service() -> Service<EmulatorSim> {
+    let rom = rom();
+    let emu = Emulator::new(&rom, EnvOptions::default()).unwrap();
+    Service::new("t", rom, Limits::default())
+        .with_model(EmulatorSim(emu), 3)
+        .unwrap()
+}
+
+fn copy_service() -> Service<CopySim> {
+    Service::new("t", rom(), Limits::default())
+        .with_model(CopySim::new(6), 3)
+        .unwrap()
+}
+
+fn call<S: Simulator, T: serde::Serialize>(
+    svc: &Service<S>,
+    key: &str,
+    body: &T,
+) -> Result<Vec<u8>, ErrorBody> {
+    svc.handle(key, &encode(body).unwrap())
+}
+
+fn code<T>(r: &Result<T, ErrorBody>) -> Option<ErrorCode> {
+    r.as_ref().err().map(|e| e.code)
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Phase {
+    NeverReset,
+    Running,
+    Ended,
+    Closed,
+}
+
+/// A session of `kind` brought to `phase`; ended: a one-step episode (real and paired
+/// by `max_episode_steps`, dream by `horizon`) stepped once.
+fn session<S: Simulator>(svc: &Service<S>, kind: EnvKind, phase: Phase) -> u64 {
+    let k = svc.keys().clone();
+    let mut options = EnvOptions::default();
+    if phase == Phase::Ended {
+        match kind {
+            EnvKind::Dream => options.horizon = Some(1),
+            _ => options.max_episode_steps = Some(1),
+        }
+    }
+    let created: CreateReply = decode(
+        &call(
+            svc,
+            &k.create(),
+            &CreateRequest {
+                kind,
+                options: Some(options),
+            },
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let id = created.env_id;
+    if phase != Phase::NeverReset {
+        call(svc, &k.reset(id), &ResetRequest { seed: Some(3) }).unwrap();
+    }
+    if phase == Phase::Ended {
+        let s: StepReply =
+            decode(&call(svc, &k.step(id), &StepRequest { action: 0 }).unwrap()).unwrap();
+        assert!(s.truncated, "{kind:?} did not end after one step");
+    }
+    if phase == Phase::Closed {
+        call(svc, &k.close(id), &CloseRequest {}).unwrap();
+    }
+    id
+}
+
+/// What each route answers: `None` is a reply, `Some(code)` that typed error.
+struct Row {
+    kind: EnvKind,
+    phase: Phase,
+    reset: Option<ErrorCode>,
+    step: Option<ErrorCode>,
+    render: Option<ErrorCode>,
+    resync: Option<ErrorCode>,
+    plan: Option<ErrorCode>,
+}
+
+#[rustfmt::skip]
+fn table() -> Vec<Row> {
+    use EnvKind::*;
+    use ErrorCode::*;
+    use Phase::*;
+    let row = |kind, phase, reset, step, render, resync, plan| Row {
+        kind, phase, reset, step, render, resync, plan,
+    };
+    let (ok, reset_first, not_paired, gone) =
+        (None, Some(NeedsReset), Some(InvalidArgument), Some(UnknownEnv));
+    vec![
+        //  kind    phase       reset  step         render       resync       plan
+        row(Real,   NeverReset, ok,    reset_first, ok,          not_paired,  reset_first),
+        row(Real,   Running,    ok,    ok,          ok,          not_paired,  ok),
+        row(Real,   Ended,      ok,    reset_first, ok,          not_paired,  ok),
+        row(Real,   Closed,     gone,  gone,        gone,        gone,        gone),
+        // A dream has nothing to show or plan from before its first reset (rendering it
+        // used to panic: `internal`).
+        row(Dream,  NeverReset, ok,    reset_first, reset_first, not_paired,  reset_first),
+        row(Dream,  Running,    ok,    ok,          ok,          not_paired,  ok),
+        row(Dream,  Ended,      ok,    reset_first, ok,          not_paired,  ok),
+        row(Dream,  Closed,     gone,  gone,        gone,        gone,        gone),
+        row(Paired, NeverReset, ok,    reset_first, ok,          reset_first, reset_first),
+        row(Paired, Running,    ok,    ok,          ok,          ok,          ok),
+        row(Paired, Ended,      ok,    reset_first, ok,          ok,          ok),
+        row(Paired, Closed,     gone,  gone,        gone,        gone,        gone),
+    ]
+}
+
+fn check_table<S: Simulator>(svc: &Service<S>) {
+    let k = svc.keys().clone();
+    for r in table() {
+        // A fresh session per route, so that one route's effect is not another's phase.
+        let fresh = || session(svc, r.kind, r.phase);
+        let what = |route: &str| format!("{:?} {:?} {route}", r.kind, r.phase);
+        let id = fresh();
+        let got = call(svc, &k.reset(id), &ResetRequest { seed: None });
+        assert_eq!(code(&got), r.reset, "{}", what("reset"));
+        let id = fresh();
+        let got = call(svc, &k.step(id), &StepRequest { action: 2 });
+        assert_eq!(code(&got), r.step, "{}", what("step"));
+        let id = fresh();
+        let got = call(svc, &k.render(id), &RenderRequest {});
+        assert_eq!(code(&got), r.render, "{}", what("render"));
+        let id = fresh();
+        let got = call(svc, &k.resync(id), &ResyncRequest {});
+        assert_eq!(code(&got), r.resync, "{}", what("resync"));
+        let id = fresh();
+        let mut plan = gats_client_plan(Some(id));
+        plan.depth = 1;
+        let got = call(svc, &k.plan(), &plan);
+        assert_eq!(code(&got), r.plan, "{}", what("plan"));
+        let id = fresh();
+        let got = call(svc, &k.close(id), &CloseRequest {});
+        let closed = (r.phase == Phase::Closed).then_some(ErrorCode::UnknownEnv);
+        assert_eq!(code(&got), closed, "{}", what("close"));
+        // Every other session still answers: one session's error costs nobody else.
+        let other = session(svc, EnvKind::Real, Phase::Running);
+        call(svc, &k.step(other), &StepRequest { action: 0 }).unwrap();
+        call(svc, &k.close(other), &CloseRequest {}).unwrap();
+    }
+    // Sessions left open by the table close by themselves after idling; here, the
+    // table must not have leaked past the limit.
+    assert!(svc.sessions().len() <= Limits::default().max_sessions);
+}
+
+fn gats_client_plan(env_id: Option<u64>) -> PlanRequest {
+    PlanRequest {
+        obs: None,
+        env_id,
+        depth: 1,
+        gamma: 0.99,
+        planner: PlannerKind::Tree,
+        simulations: 64,
+        seed: None,
+    }
+}
+
+#[test]
+fn every_route_kind_and_phase_answers_as_documented_over_the_emulator() {
+    let svc = emulator_service();
+    check_table(&svc);
+}
+
+#[test]
+fn every_route_kind_and_phase_answers_as_documented_over_copying() {
+    let svc = copy_service();
+    check_table(&svc);
+}
+
+fn paired_steps<S: Simulator>(svc: &Service<S>, steps: usize) -> Vec<StepReply> {
+    let k = svc.keys().clone();
+    let options = EnvOptions {
+        repeat_action_probability: 0.0,
+        ..EnvOptions::default()
+    };
+    let created: CreateReply = decode(
+        &call(
+            svc,
+            &k.create(),
+            &CreateRequest {
+                kind: EnvKind::Paired,
+                options: Some(options),
+            },
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let id = created.env_id;
+    call(svc, &k.reset(id), &ResetRequest { seed: Some(11) }).unwrap();
+    (0..steps)
+        .map(|t| {
+            let action = [0, 2, 3, 1, 2, 2, 3][t % 7];
+            decode(&call(svc, &k.step(id), &StepRequest { action }).unwrap()).unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn the_emulator_dream_is_the_real_game_exactly() {
+    let svc = emulator_service();
+    let mut compared = 0;
+    for s in paired_steps(&svc, 120) {
+        let p = s.info.paired.expect("paired info");
+        assert_eq!(p.dream_obs.data, s.obs.data, "dream and real frames differ");
+        assert_eq!((p.l1, p.psnr), (0.0, 99.0));
+        assert!(p.reward_agree);
+        let o = p.objects.expect("object figures");
+        if let Some(px) = o.ball_px {
+            assert_eq!(px, 0.0);
+            compared += 1;
+        }
+        assert!(o.ball_agree);
+        assert_eq!(o.player_px, Some(0.0));
+    }
+    assert!(
+        compared > 30,
+        "the ball was on screen in only {compared} steps"
+    );
+}
+
+#[test]
+fn copying_predicts_the_synced_frame() {
+    let svc = copy_service();
+    let steps = paired_steps(&svc, 40);
+    let first = steps[0].info.paired.as_ref().unwrap();
+    for s in &steps {
+        let p = s.info.paired.as_ref().unwrap();
+        assert_eq!(
+            p.dream_obs.data, first.dream_obs.data,
+            "copying never moves"
+        );
+        let o = p.objects.as_ref().unwrap();
+        assert_eq!(o.ball_px, o.copy_ball_px);
+        assert_eq!(o.player_px, o.copy_player_px);
+        assert_eq!(p.dream_reward, 0.0);
+    }
+}
+
+/// A plan from a session over the emulator is the oracle planner's on that state.
+#[test]
+fn emulator_plans_are_the_oracles() {
+    let svc = emulator_service();
+    let k = svc.keys().clone();
+    let id = session(&svc, EnvKind::Real, Phase::Running);
+    for _ in 0..30 {
+        call(&svc, &k.step(id), &StepRequest { action: 2 }).unwrap();
+    }
+    let mut req = gats_client_plan(Some(id));
+    req.depth = 2;
+    let served: PlanReply = decode(&call(&svc, &k.plan(), &req).unwrap()).unwrap();
+    assert_eq!((served.leaves, served.planner), (36, PlannerKind::Tree));
+
+    // The same state, planned directly on the oracle.
+    let rom = rom();
+    let mut real = gats_server::env::AtariEnv::new(&rom, EnvOptions::default()).unwrap();
+    real.reset(Some(3));
+    // Sticky actions (v5) draw from the env's seeded RNG: the same seed, the same steps.
+    for _ in 0..30 {
+        real.step(2).unwrap();
+    }
+    let sim = EmulatorSim(Emulator::new(&rom, EnvOptions::default()).unwrap());
+    let root = sim.state_of(&mut real);
+    let values = LeafValues(&sim);
+    let world = World {
+        model: &sim,
+        value: &values,
+        gamma: 0.99,
+    };
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
+    let direct = FullTree { depth: 2 }.plan(&root, &world, &mut rng).unwrap();
+    assert_eq!(served.values, direct.values);
+    assert_eq!(served.action as usize, direct.action);
+
+    // The emulator cannot start from frames alone: a typed refusal, not a guess.
+    let obs = Observation {
+        shape: vec![4, 84, 84],
+        dtype: Dtype::Uint8,
+        data: vec![0; 4 * 84 * 84],
+    };
+    let from_obs = PlanRequest {
+        obs: Some(obs),
+        env_id: None,
+        ..req
+    };
+    let got = call(&svc, &k.plan(), &from_obs);
+    assert_eq!(code(&got), Some(ErrorCode::InvalidArgument));
+}
+
+/// One batch request naming far more ids than the server can hold is refused whole;
+/// it used to spawn a thread per op and abort the server.
+#[test]
+fn an_oversized_batch_is_refused_and_the_server_keeps_serving() {
+    let svc = Service::<CopySim>::new(
+        "t",
+        rom(),
+        Limits {
+            max_payload_bytes: 4 << 20,
+            ..Limits::default()
+        },
+    )
+    .with_model(CopySim::new(6), 3)
+    .unwrap();
+    let k = svc.keys().clone();
+    let id = session(&svc, EnvKind::Dream, Phase::Running);
+    let op = |env_id| BatchOp {
+        env_id,
+        action: Some(0),
+        reset: false,
+        seed: None,
+    };
+    let ops: Vec<BatchOp> = std::iter::once(id)
+        .chain(1_000_000..1_040_000)
+        .map(op)
+        .collect();
+    let got = call(&svc, &k.batch(), &BatchRequest { ops: ops.clone() });
+    assert_eq!(code(&got), Some(ErrorCode::InvalidArgument));
+    // Within the limit, unknown ids are per-op errors and the known one steps.
+    let small = BatchRequest {
+        ops: ops[..40].to_vec(),
+    };
+    let reply: BatchReply = decode(&call(&svc, &k.batch(), &small).unwrap()).unwrap();
+    assert!(reply.results[0].ok.is_some());
+    assert!(reply.results[1..]
+        .iter()
+        .all(|r| r.error.as_ref().map(|e| e.code) == Some(ErrorCode::UnknownEnv)));
+}
