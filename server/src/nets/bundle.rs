@@ -177,6 +177,23 @@ pub fn next_stacks(states: &[u8], frames: &[u8]) -> Vec<u8> {
     out
 }
 
+/// The transitions of one GDM + RP step: each state's next stack (its frames shifted,
+/// the generated one last) with its reward prediction.
+pub fn transitions(
+    states: &[u8],
+    frames: &[u8],
+    preds: Vec<RewardPrediction>,
+) -> Vec<Transition<Vec<u8>>> {
+    next_stacks(states, frames)
+        .chunks(FRAMES * PIX)
+        .zip(preds)
+        .map(|(next, outcome)| Transition {
+            next: next.to_vec(),
+            outcome,
+        })
+        .collect()
+}
+
 impl Nets {
     /// The nets of `cfg` over `vars` (their variables created there, at candle's
     /// initialisation; the trainer re-initialises them from its seed).
@@ -352,14 +369,7 @@ impl WorldModel for Nets {
         let flat = states.concat();
         let noise = draw_noise(rng, actions.len(), SIDE);
         let (frames, preds) = self.dream(&flat, actions, noise)?;
-        Ok(next_stacks(&flat, &frames)
-            .chunks(FRAMES * PIX)
-            .zip(preds)
-            .map(|(next, outcome)| Transition {
-                next: next.to_vec(),
-                outcome,
-            })
-            .collect())
+        Ok(transitions(&flat, &frames, preds))
     }
 }
 

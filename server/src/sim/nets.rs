@@ -4,6 +4,7 @@
 
 use super::{stack_of, worker_error, Simulator};
 use crate::env::AtariEnv;
+use crate::nets::bundle::transitions;
 use crate::nets::{draw_noise, Leaf, Nets, ServedMeta, FRAMES, PIX, SIDE};
 use crate::plan::blocks::{BlockResult, RewardPrediction, Transition, WorldModel};
 use gats_schemas::ModelInfo;
@@ -225,23 +226,15 @@ impl WorldModel for NetSim {
         actions: &[usize],
         rng: &mut Pcg64,
     ) -> BlockResult<Vec<Transition<Vec<u8>>>> {
+        let flat = states.concat();
         let out = self
             .dream(DreamIn {
-                states: states.concat(),
+                states: flat.clone(),
                 actions: actions.to_vec(),
                 noise: draw_noise(rng, states.len(), SIDE),
             })
             .map_err(worker_error)?;
-        Ok(states
-            .iter()
-            .zip(out.frames.chunks(PIX))
-            .zip(out.preds)
-            .map(|((s, frame), outcome)| {
-                let mut next = s[PIX..].to_vec();
-                next.extend_from_slice(frame);
-                Transition { next, outcome }
-            })
-            .collect())
+        Ok(transitions(&flat, &out.frames, out.preds))
     }
 }
 
