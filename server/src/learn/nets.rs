@@ -122,27 +122,33 @@ fn huber(x: &Tensor, delta: f32) -> Result<Tensor> {
 impl Agent {
     /// Fresh nets, initialised from `seed`.
     pub fn new(cfg: &Config, num_actions: usize, dev: &Device, rng: &mut Pcg64) -> Result<Agent> {
-        let vars: Vec<VarMap> = NET_NAMES.iter().map(|_| VarMap::new()).collect();
-        let vb = |i: usize| VarBuilder::from_varmap(&vars[i], DType::F32, dev);
-        let nets = Nets::new(
-            &cfg.net_config(),
-            num_actions,
-            dev,
-            NetVars {
-                q: vars[0].clone(),
-                q_prime: vars[2].clone(),
-                gdm: vars[3].clone(),
-                rp: vars[5].clone(),
-            },
-        )?;
-        let q_target = QNet::new(FRAMES, num_actions, vb(1))?;
-        let critic = Critic::new(cfg.ngf, FRAMES, num_actions, vb(4))?;
+        let served = NetVars::default();
+        let (q_target_vars, critic_vars) = (VarMap::new(), VarMap::new());
+        // Every var map by its checkpoint name, in NET_NAMES order (the init order).
+        let vars: Vec<VarMap> = NET_NAMES
+            .iter()
+            .map(|name| match *name {
+                "q_target" => q_target_vars.clone(),
+                "critic" => critic_vars.clone(),
+                served_name => served
+                    .named()
+                    .into_iter()
+                    .find(|(n, _)| *n == served_name)
+                    .map(|(_, v)| v.clone())
+                    .expect("NET_NAMES are the served nets, q_target and critic"),
+            })
+            .collect();
+        let vb = |v: &VarMap| VarBuilder::from_varmap(v, DType::F32, dev);
+        let q_target = QNet::new(FRAMES, num_actions, vb(&q_target_vars))?;
+        let critic = Critic::new(cfg.ngf, FRAMES, num_actions, vb(&critic_vars))?;
+        let nets = Nets::new(&cfg.net_config(), num_actions, dev, served.clone())?;
         for v in &vars {
             seeded_init(v, rng)?;
         }
         if cfg.gdm_residual {
             // A residual GDM starts as "the next frame is the last one".
-            let data = vars[3]
+            let data = served
+                .gdm
                 .data()
                 .lock()
                 .map_err(|_| candle_core::Error::Msg("poisoned".into()))?;
@@ -198,23 +204,27 @@ impl Agent {
 
     /// Optimisers: Q with the configured kind and lr; the model nets with Adam at the model lr.
     pub fn optimisers(&self, cfg: &Config) -> Result<Optimisers> {
-        let make = |i: usize, kind, lr| {
-            let data = self.vars[i]
+        let make = |vars: &VarMap, kind, lr| {
+            let data = vars
                 .data()
                 .lock()
                 .map_err(|_| candle_core::Error::Msg("poisoned".into()))?;
             Optim::new(kind, lr, &data, |k| k.ends_with(SN_SUFFIX))
         };
         use super::optim::OptimKind::Adam;
-        let model = |i: usize| {
-            Ok::<_, candle_core::Error>(make(i, Adam, cfg.model_lr)?.with_eps(cfg.model_adam_eps))
+        let model = |vars: &VarMap| {
+            Ok::<_, candle_core::Error>(
+                make(vars, Adam, cfg.model_lr)?.with_eps(cfg.model_adam_eps),
+            )
         };
+        let v = self.nets.vars();
+        let critic = self.var_map("critic").expect("the agent has a critic");
         Ok(Optimisers {
-            q: make(0, cfg.optimizer, cfg.lr)?,
-            q_prime: model(2)?,
-            gdm: model(3)?,
-            critic: model(4)?,
-            rp: model(5)?,
+            q: make(&v.q, cfg.optimizer, cfg.lr)?,
+            q_prime: model(&v.q_prime)?,
+            gdm: model(&v.gdm)?,
+            critic: model(critic)?,
+            rp: model(&v.rp)?,
         })
     }
 

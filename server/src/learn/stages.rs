@@ -265,7 +265,7 @@ impl ModelStage {
         }
         if let Some(dir) = q_from {
             let ck = RunCheckpoint::load(&checkpoint_dir(dir), &["q"], &[])?;
-            ckpt::load_into(&agent.vars[0], &ck.tensors["q"], "q")?;
+            ckpt::load_into(&agent.nets.vars().q, &ck.tensors["q"], "q")?;
             agent.sync_target()?;
             agent.copy_net("q", "q_prime")?;
         }
