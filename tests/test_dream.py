@@ -29,7 +29,8 @@ def test_info_describes_the_model(server: Server, env_kwargs: dict[str, str]) ->
     assert model["train_steps"] > 0
     assert model["ngf"] == 24
     assert model["max_plan_depth"] >= 2
-    assert Path(model["path"]).resolve() == MODEL.resolve()
+    # The model's directory by name, not where it lies on the server's disk.
+    assert model["path"] == MODEL.name and model["kind"] == "nets"
 
 
 def test_dream_env_passes_check_env(env_kwargs: dict[str, str]) -> None:
@@ -255,7 +256,20 @@ def test_vector_dream_env_steps_in_one_batch(env_kwargs: dict[str, str]) -> None
     envs.close()
 
 
-@pytest.mark.parametrize("damage", ["missing", "truncated", "not-a-model"])
+def poison(safetensors: Path) -> None:
+    """Overwrites the first tensor of a safetensors file with NaNs (f16 or f32)."""
+    raw = bytearray(safetensors.read_bytes())
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8 : 8 + n])
+    name = next(k for k in header if k != "__metadata__")
+    start, end = header[name]["data_offsets"]
+    nan = b"\xff\x7f" if header[name]["dtype"] == "F16" else b"\xff\xff\xff\x7f"
+    base = 8 + n
+    raw[base + start : base + end] = nan * ((end - start) // len(nan))
+    safetensors.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize("damage", ["missing", "truncated", "not-a-model", "nan"])
 def test_bad_model_is_a_clear_startup_error(tmp_path: Path, damage: str) -> None:
     model = tmp_path / "m"
     if damage != "missing":
@@ -265,6 +279,8 @@ def test_bad_model_is_a_clear_startup_error(tmp_path: Path, damage: str) -> None
         if damage == "truncated":
             gdm = model / "gdm.safetensors"
             gdm.write_bytes(gdm.read_bytes()[:1000])
+        elif damage == "nan":
+            poison(model / "rp.safetensors")
         else:
             (model / "meta.json").write_text("{}")
     proc = subprocess.run(
@@ -276,7 +292,12 @@ def test_bad_model_is_a_clear_startup_error(tmp_path: Path, damage: str) -> None
     )
     assert proc.returncode != 0
     assert "cannot load the model" in proc.stderr, proc.stderr
-    word = {"missing": "meta.json", "truncated": "gdm.safetensors", "not-a-model": "metadata"}[damage]
+    word = {
+        "missing": "meta.json",
+        "truncated": "gdm.safetensors",
+        "not-a-model": "metadata",
+        "nan": "rp.safetensors",
+    }[damage]
     assert word in proc.stderr, proc.stderr
 
 

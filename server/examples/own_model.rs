@@ -108,6 +108,7 @@ async fn main() -> anyhow::Result<()> {
         config_file: None,
         listen: Some(vec![endpoint]),
         connect: vec![],
+        max_message_bytes: Some(serve::zenoh::max_message_bytes(1 << 20)),
     })?;
     serve::serve(Arc::new(service), config, serve::shutdown_signal()).await
 }

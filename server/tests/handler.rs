@@ -346,3 +346,124 @@ fn an_oversized_batch_is_refused_and_the_server_keeps_serving() {
         .iter()
         .all(|r| r.error.as_ref().map(|e| e.code) == Some(ErrorCode::UnknownEnv)));
 }
+
+/// Ids are random and below 2^53, and a restarted server (a new service) knows none of
+/// the old ones: a counter from 1 handed a stale client's close a new client's session.
+#[test]
+fn session_ids_are_unguessable_and_die_with_the_server() {
+    let svc = copy_service();
+    let ids: Vec<u64> = (0..8)
+        .map(|_| session(&svc, EnvKind::Real, Phase::NeverReset))
+        .collect();
+    let distinct: std::collections::HashSet<_> = ids.iter().collect();
+    assert_eq!(distinct.len(), ids.len());
+    assert!(ids.iter().all(|&id| id > 0 && id < 1 << 53));
+    assert!(
+        ids.windows(2).any(|w| w[1].abs_diff(w[0]) > 1_000_000),
+        "ids look sequential: {ids:?}"
+    );
+    let restarted = copy_service();
+    let fresh = session(&restarted, EnvKind::Real, Phase::Running);
+    let k = restarted.keys().clone();
+    for &old in &ids {
+        let got = call(&restarted, &k.close(old), &CloseRequest {});
+        assert_eq!(code(&got), Some(ErrorCode::UnknownEnv));
+    }
+    call(&restarted, &k.step(fresh), &StepRequest { action: 0 }).unwrap();
+}
+
+/// A simulator whose steps fail while `fail` is set: copying otherwise.
+struct Flaky {
+    inner: CopySim,
+    fail: std::sync::atomic::AtomicBool,
+}
+
+impl gats_server::plan::WorldModel for Flaky {
+    type State = Vec<u8>;
+
+    fn num_actions(&self) -> usize {
+        self.inner.num_actions()
+    }
+
+    fn expand(
+        &self,
+        states: &[Vec<u8>],
+        actions: &[usize],
+        rng: &mut rand_pcg::Pcg64,
+    ) -> gats_server::plan::BlockResult<Vec<gats_server::plan::Transition<Vec<u8>>>> {
+        if self.fail.load(std::sync::atomic::Ordering::Relaxed) {
+            return Err(gats_server::plan::BlockError::Worker("model down".into()));
+        }
+        self.inner.expand(states, actions, rng)
+    }
+}
+
+impl Simulator for Flaky {
+    fn describe(&self) -> ModelInfo {
+        self.inner.describe()
+    }
+    fn state_of(&self, env: &mut gats_server::env::AtariEnv) -> Vec<u8> {
+        self.inner.state_of(env)
+    }
+    fn state_from_frames(&self, frames: &[u8]) -> Result<Vec<u8>, String> {
+        self.inner.state_from_frames(frames)
+    }
+    fn frames(&self, state: &Vec<u8>) -> Vec<u8> {
+        self.inner.frames(state)
+    }
+    fn leaf_values(&self, states: &[Vec<u8>]) -> gats_server::plan::BlockResult<Vec<Vec<f32>>> {
+        self.inner.leaf_values(states)
+    }
+}
+
+/// A paired step whose model call fails changes nothing: the real env did not move (it
+/// used to step before the model was asked).
+#[test]
+fn a_failed_paired_step_leaves_both_halves_as_they_were() {
+    let run = |fail_at: Option<usize>| -> Vec<StepReply> {
+        let sim = Flaky {
+            inner: CopySim::new(6),
+            fail: false.into(),
+        };
+        let svc = Service::new("t", rom(), Limits::default())
+            .with_model(sim, 1)
+            .unwrap();
+        let k = svc.keys().clone();
+        let id = session(&svc, EnvKind::Paired, Phase::Running);
+        let mut out = Vec::new();
+        for t in 0..12 {
+            let action = [2, 3, 0][t % 3];
+            if Some(t) == fail_at {
+                let s = svc.simulator().unwrap();
+                s.fail.store(true, std::sync::atomic::Ordering::Relaxed);
+                let got = call(&svc, &k.step(id), &StepRequest { action: 1 });
+                assert_eq!(code(&got), Some(ErrorCode::Internal));
+                s.fail.store(false, std::sync::atomic::Ordering::Relaxed);
+            }
+            let r = call(&svc, &k.step(id), &StepRequest { action }).unwrap();
+            out.push(decode(&r).unwrap());
+        }
+        out
+    };
+    // Sticky actions (v5) draw from the env's RNG every frame: a real step taken and then
+    // reported as failed would shift every later observation.
+    assert_eq!(run(None), run(Some(5)));
+}
+
+/// A plan is bounded by the states it would expand, not by its depth alone.
+#[test]
+fn plans_past_the_state_budget_are_refused_before_any_work() {
+    let svc = copy_service();
+    let k = svc.keys().clone();
+    let id = session(&svc, EnvKind::Real, Phase::Running);
+    let mut req = gats_client_plan(Some(id));
+    req.planner = PlannerKind::Uct;
+    req.depth = 3;
+    req.simulations = 4000; // 24,000 states, within UCT's own cap of 4096 simulations
+    let got = call(&svc, &k.plan(), &req);
+    assert_eq!(code(&got), Some(ErrorCode::InvalidArgument));
+    assert!(got.unwrap_err().message.contains("budget"));
+    req.simulations = 64;
+    let ok: PlanReply = decode(&call(&svc, &k.plan(), &req).unwrap()).unwrap();
+    assert_eq!(ok.values.len(), 6);
+}

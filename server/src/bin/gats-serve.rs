@@ -51,6 +51,10 @@ struct Args {
     /// Serve real envs only, without a learned model.
     #[arg(long)]
     no_model: bool,
+    /// Most states one plan query may expand (Σ A^h of a full tree, simulations × A
+    /// for UCT).
+    #[arg(long, default_value_t = serve::handler::DEFAULT_MAX_PLAN_STATES)]
+    max_plan_states: usize,
     /// Deepest plan query accepted.
     #[arg(long, default_value_t = serve::handler::DEFAULT_MAX_PLAN_DEPTH)]
     max_plan_depth: u32,
@@ -68,6 +72,9 @@ fn default_model() -> Option<PathBuf> {
         .find(|p| p.join("meta.json").exists())
 }
 
+/// Longest `--idle-timeout` (a year; more would overflow the clock's arithmetic).
+const MAX_IDLE_TIMEOUT_S: u64 = 365 * 24 * 3600;
+
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -83,19 +90,26 @@ async fn main() -> anyhow::Result<()> {
         .init();
     let args = Args::parse();
     gats_schemas::validate_namespace(&args.namespace).map_err(anyhow::Error::msg)?;
-    if !(args.idle_timeout.is_finite() && args.idle_timeout > 0.0) {
-        anyhow::bail!("--idle-timeout must be a positive number of seconds");
-    }
+    let idle_timeout = Duration::try_from_secs_f64(args.idle_timeout)
+        .ok()
+        .filter(|d| !d.is_zero() && d.as_secs() <= MAX_IDLE_TIMEOUT_S)
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "--idle-timeout must be a positive number of seconds, at most {MAX_IDLE_TIMEOUT_S}"
+            )
+        })?;
     let rom = Rom::locate(args.rom.as_deref())?;
     let limits = Limits {
         max_sessions: args.max_sessions,
-        idle_timeout: Duration::from_secs_f64(args.idle_timeout),
+        idle_timeout,
         max_payload_bytes: args.max_payload_bytes,
+        max_plan_states: args.max_plan_states,
     };
     let config = serve::zenoh_config(&ZenohOptions {
         config_file: args.zenoh_config,
         listen: (!args.listen.is_empty()).then_some(args.listen),
         connect: args.connect,
+        max_message_bytes: Some(serve::zenoh::max_message_bytes(args.max_payload_bytes)),
     })?;
     let model = match (&args.model, args.no_model) {
         (_, true) => None,

@@ -81,7 +81,9 @@ impl Rom {
     }
 
     /// Checks that `path` holds the Pong ROM. A correct ROM under another file name is
-    /// copied to a `pong.bin` in the temp directory, since ALE goes by the name.
+    /// copied to a `pong.bin` in a fresh directory of the temp directory (ALE goes by the
+    /// name): a random name, created exclusively and private to this user, so that no one
+    /// can plant a file or a link there first.
     pub fn check(path: &Path) -> Result<Rom, RomError> {
         let io = |source| RomError::Io {
             path: path.to_path_buf(),
@@ -100,10 +102,15 @@ impl Rom {
                 path: path.to_path_buf(),
             });
         }
-        let dir = std::env::temp_dir().join(format!("gats-rom-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).map_err(io)?;
+        let dir = private_dir().map_err(io)?;
         let renamed = dir.join("pong.bin");
-        std::fs::write(&renamed, &bytes).map_err(io)?;
+        use std::io::Write;
+        std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&renamed)
+            .and_then(|mut f| f.write_all(&bytes))
+            .map_err(io)?;
         Ok(Rom { path: renamed })
     }
 
@@ -113,9 +120,56 @@ impl Rom {
     }
 }
 
+/// A new directory `gats-rom-<random>` in the temp directory, mode 0700 on Unix.
+fn private_dir() -> std::io::Result<PathBuf> {
+    let mut rng = rand::thread_rng();
+    loop {
+        let name = format!("gats-rom-{:016x}", rand::Rng::gen::<u64>(&mut rng));
+        let dir = std::env::temp_dir().join(name);
+        let mut builder = std::fs::DirBuilder::new();
+        #[cfg(unix)]
+        std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
+        match builder.create(&dir) {
+            Ok(()) => return Ok(dir),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(e),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_renamed_rom_is_copied_to_a_fresh_private_directory_each_time() {
+        let Ok(rom) = Rom::locate(None) else {
+            return; // no ROM here: the other tests say so
+        };
+        let bytes = std::fs::read(rom.path()).unwrap();
+        let dir = std::env::temp_dir().join(format!("gats-rom-rename-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let other = dir.join("PONG.BIN");
+        std::fs::write(&other, &bytes).unwrap();
+        let (a, b) = (Rom::check(&other).unwrap(), Rom::check(&other).unwrap());
+        // A path fixed by the process id was predictable and shared by both calls.
+        assert_ne!(a.path(), b.path());
+        for r in [&a, &b] {
+            assert_eq!(r.path().file_name().unwrap(), "pong.bin");
+            assert_eq!(std::fs::read(r.path()).unwrap(), bytes);
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::PermissionsExt;
+                let mode = std::fs::metadata(r.path().parent().unwrap())
+                    .unwrap()
+                    .permissions()
+                    .mode();
+                assert_eq!(mode & 0o077, 0, "the directory is private");
+            }
+            std::fs::remove_dir_all(r.path().parent().unwrap()).unwrap();
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn missing_rom_names_the_fix() {

@@ -245,6 +245,12 @@ impl Nets {
         )
         .map_err(|e| invalid(dir, format!("cannot build the nets of its config: {e}")))?;
         nets.load_from(&ck, dir)?;
+        nets.check_finite().map_err(|(net, tensor)| {
+            invalid(
+                &dir.join(format!("{net}.safetensors")),
+                format!("{tensor} holds NaN or infinite weights"),
+            )
+        })?;
         Ok((nets, meta))
     }
 
@@ -260,6 +266,26 @@ impl Nets {
                 .get(name)
                 .ok_or_else(|| invalid(dir, format!("lacks {name}.safetensors")))?;
             ckpt::load_into(vars, tensors, name)?;
+        }
+        Ok(())
+    }
+
+    /// The first variable holding a NaN or an infinity, as (net, variable), if any: a net
+    /// with one answers garbage (a NaN RP makes every dream reward +1).
+    pub fn check_finite(&self) -> std::result::Result<(), (&'static str, String)> {
+        for (net, vars) in self.vars.named() {
+            let data = vars.data().lock().unwrap_or_else(|p| p.into_inner());
+            for (name, var) in data.iter() {
+                let finite = var
+                    .as_tensor()
+                    .to_dtype(DType::F32)
+                    .and_then(|t| t.flatten_all())
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .map(|v| v.iter().all(|x| x.is_finite()));
+                if !matches!(finite, Ok(true)) {
+                    return Err((net, name.clone()));
+                }
+            }
         }
         Ok(())
     }

@@ -81,6 +81,19 @@ impl AnyPlanner {
     }
 }
 
+impl AnyPlanner {
+    /// The most states a plan expands over `num_actions` actions (what bounds its work
+    /// and memory): Σ_{h=1..H} A^h for the full tree, simulations × A for UCT.
+    pub fn max_states(&self, num_actions: usize) -> usize {
+        match self {
+            AnyPlanner::Tree(t) => (1..=t.depth as u32)
+                .map(|h| num_actions.saturating_pow(h))
+                .fold(0, usize::saturating_add),
+            AnyPlanner::Uct(u) => u.simulations.saturating_mul(num_actions),
+        }
+    }
+}
+
 impl Planner for AnyPlanner {
     fn plan<M: WorldModel + ?Sized>(
         &self,

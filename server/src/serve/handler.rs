@@ -24,6 +24,8 @@ pub struct Limits {
     pub idle_timeout: Duration,
     /// Largest request payload accepted.
     pub max_payload_bytes: usize,
+    /// Most states one plan may expand ([`AnyPlanner::max_states`]).
+    pub max_plan_states: usize,
 }
 
 impl Default for Limits {
@@ -32,6 +34,7 @@ impl Default for Limits {
             max_sessions: 64,
             idle_timeout: Duration::from_secs(300),
             max_payload_bytes: 1 << 20,
+            max_plan_states: DEFAULT_MAX_PLAN_STATES,
         }
     }
 }
@@ -52,6 +55,10 @@ pub struct Service<S: Simulator> {
 /// Deepest plan served by default: 6^3 = 216 leaves, about a second on 2 CPU cores
 /// (depth 4 is six times that, past a client's default 10 s timeout once queued).
 pub const DEFAULT_MAX_PLAN_DEPTH: u32 = 3;
+
+/// Most states a plan expands by default: a depth-3 full tree over 6 actions is 258,
+/// UCT at 64 simulations 384; 2,000 is about 8 s of the nets on 2 CPU cores.
+pub const DEFAULT_MAX_PLAN_STATES: usize = 2000;
 
 /// Most threads one batch request runs on (model steps each want their own thread so
 /// that they reach the model worker together; past this they share).
@@ -263,6 +270,16 @@ impl<S: Simulator> Service<S> {
         }
         let planner = AnyPlanner::new(req.planner, req.depth as usize, req.simulations as usize)
             .map_err(|e| err(ErrorCode::InvalidArgument, e.to_string()))?;
+        let states = planner.max_states(sim.num_actions());
+        if states > self.limits.max_plan_states {
+            return Err(err(
+                ErrorCode::InvalidArgument,
+                format!(
+                    "this plan expands up to {states} states, past this server's budget of {}",
+                    self.limits.max_plan_states
+                ),
+            ));
+        }
         let root = match (&req.obs, req.env_id) {
             (Some(obs), None) => {
                 let want = [

@@ -216,17 +216,21 @@ impl<S: Simulator> Session<S> for PairedSession<S> {
     }
 
     fn step(&mut self, action: i64) -> Result<StepReply, ErrorBody> {
-        // Validate before moving either side, so a bad action changes nothing.
+        // Atomic: everything that can refuse is checked, and the model (which can fail)
+        // steps, before the real env moves; a failure leaves both halves as they were.
         let n = self.dream.real.num_actions();
         if usize::try_from(action).map_or(true, |a| a >= n) {
             return Err(env_error(EnvError::InvalidAction { action, n }));
         }
         self.dream.state().map_err(env_error)?;
-        let real = self.dream.real.step(action).map_err(env_error)?;
+        if self.dream.real.episode_ended() {
+            return Err(env_error(EnvError::NeedsReset("the episode has ended")));
+        }
         let s = self
             .dream
             .step(action, &self.sim, AfterEnd::Continue)
             .map_err(dream_error)?;
+        let real = self.dream.real.step(action).map_err(env_error)?;
         let mut info = self.dream.real.info();
         info.reward_probs = Some(s.probs);
         info.p_terminal = Some(s.p_terminal);

@@ -1,4 +1,10 @@
 //! The table of open env sessions: ids, the session limit, idle expiry.
+//!
+//! Ids are unguessable: 53 random bits from the OS-seeded CSPRNG (`rand::thread_rng`),
+//! below 2^53 so that every client language (JavaScript included) holds them exactly. An
+//! id is the capability to use its session: one client cannot reach another's without
+//! being given the id, and a restarted server knows none of the old ids (`unknown_env`),
+//! where a counter from 1 handed a stale client's `close` a new client's session.
 
 use super::session::Session;
 use crate::sim::Simulator;
@@ -30,9 +36,11 @@ impl<S: Simulator> Entry<S> {
 /// Sessions by env id.
 pub struct Sessions<S: Simulator> {
     map: Mutex<HashMap<u64, Arc<Entry<S>>>>,
-    next_id: Mutex<u64>,
     max: usize,
 }
+
+/// Ids are below this (2^53, JavaScript's exact-integer limit).
+pub const ID_LIMIT: u64 = 1 << 53;
 
 /// The table is full.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,7 +51,6 @@ impl<S: Simulator> Sessions<S> {
     pub fn new(max: usize) -> Self {
         Sessions {
             map: Mutex::new(HashMap::new()),
-            next_id: Mutex::new(1),
             max,
         }
     }
@@ -67,15 +74,19 @@ impl<S: Simulator> Sessions<S> {
         self.map.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Adds a session; ids are never reused within one server run.
+    /// Adds a session under a fresh random id.
     pub fn insert(&self, env: Box<dyn Session<S>>) -> Result<u64, Full> {
         let mut map = self.map();
         if map.len() >= self.max {
             return Err(Full(self.max));
         }
-        let mut next = self.next_id.lock().unwrap_or_else(|p| p.into_inner());
-        let id = *next;
-        *next += 1;
+        let mut rng = rand::thread_rng();
+        let id = loop {
+            let id = rand::Rng::gen_range(&mut rng, 1..ID_LIMIT);
+            if !map.contains_key(&id) {
+                break id;
+            }
+        };
         map.insert(
             id,
             Arc::new(Entry {

@@ -15,6 +15,17 @@ pub struct ZenohOptions {
     pub listen: Option<Vec<String>>,
     /// Endpoints to connect to (routers or other peers).
     pub connect: Vec<String>,
+    /// Largest message Zenoh reassembles (its default is 1 GiB, held in memory before
+    /// the handler could refuse it); `None` keeps the file's or Zenoh's.
+    pub max_message_bytes: Option<usize>,
+}
+
+/// Zenoh's reassembly limit for a server whose payload limit is `max_payload_bytes`:
+/// four times it, so that a payload somewhat over the limit still reaches the handler
+/// and gets its typed `payload_too_large`, while a far larger one is dropped by Zenoh
+/// before it takes memory (its client times out).
+pub fn max_message_bytes(max_payload_bytes: usize) -> usize {
+    max_payload_bytes.saturating_mul(4).max(64 << 10)
 }
 
 pub use gats_schemas::DEFAULT_ENDPOINT;
@@ -43,6 +54,11 @@ pub fn zenoh_config(opts: &ZenohOptions) -> anyhow::Result<zenoh::Config> {
     if let Some(l) = listen {
         config
             .insert_json5("listen/endpoints", &serde_json::to_string(&l)?)
+            .map_err(anyhow::Error::msg)?;
+    }
+    if let Some(max) = opts.max_message_bytes {
+        config
+            .insert_json5("transport/link/rx/max_message_size", &max.to_string())
             .map_err(anyhow::Error::msg)?;
     }
     if !opts.connect.is_empty() {
@@ -114,9 +130,11 @@ async fn answer<S: Simulator>(service: Arc<Service<S>>, query: zenoh::query::Que
     let k = key.clone();
     let result = tokio::task::spawn_blocking(move || service.handle(&k, &payload)).await;
     let result = result.unwrap_or_else(|e| {
+        // The panic's text stays in the server's log: it is not the client's business.
+        tracing::error!(%key, "handler failed: {e}");
         Err(gats_schemas::ErrorBody::new(
             gats_schemas::ErrorCode::Internal,
-            format!("handler failed: {e}"),
+            "internal error (logged by the server)",
         ))
     });
     let sent = match result {
@@ -159,5 +177,24 @@ pub async fn shutdown_signal() {
     #[cfg(not(unix))]
     {
         let _ = ctrl_c.await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reassembly_limit_follows_the_payload_limit() {
+        let opts = ZenohOptions {
+            config_file: None,
+            listen: None,
+            connect: vec![],
+            max_message_bytes: Some(max_message_bytes(1 << 20)),
+        };
+        let c = zenoh_config(&opts).unwrap();
+        let got = c.get_json("transport/link/rx/max_message_size").unwrap();
+        // Zenoh's default, 1 GiB, would be held in memory before the handler ever saw it.
+        assert_eq!(got, (4u64 << 20).to_string());
     }
 }

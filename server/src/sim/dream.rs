@@ -212,13 +212,17 @@ impl<S: Simulator> Dream<S> {
             .ok()
             .filter(|&a| a < n)
             .ok_or(EnvError::InvalidAction { action, n })?;
+        // Draws go to a copy of the RNG, kept only if the step succeeds: a failed step
+        // leaves the dream exactly as it was.
+        let mut rng = self.rng.clone();
         let t = sim
-            .expand(std::slice::from_ref(state), &[a], &mut self.rng)
+            .expand(std::slice::from_ref(state), &[a], &mut rng)
             .map_err(|e| DreamError::Model(e.to_string()))?
             .pop()
             .ok_or_else(|| DreamError::Model("the model returned no transition".into()))?;
         let pred = t.outcome;
-        let reward = draw_reward(&mut self.rng, pred.probs);
+        let reward = draw_reward(&mut rng, pred.probs);
+        self.rng = rng;
         self.steps += 1;
         self.since_sync += 1;
         self.episode_return += reward;

@@ -226,15 +226,21 @@ impl WorldModel for NetSim {
         actions: &[usize],
         rng: &mut Pcg64,
     ) -> BlockResult<Vec<Transition<Vec<u8>>>> {
-        let flat = states.concat();
-        let out = self
-            .dream(DreamIn {
-                states: flat.clone(),
-                actions: actions.to_vec(),
-                noise: draw_noise(rng, states.len(), SIDE),
-            })
-            .map_err(worker_error)?;
-        Ok(transitions(&flat, &out.frames, out.preds))
+        // Jobs of at most MAX_BATCH states: one huge plan level never becomes one huge
+        // model call (and allocation) on the worker.
+        let mut out = Vec::with_capacity(states.len());
+        for (chunk, acts) in states.chunks(MAX_BATCH).zip(actions.chunks(MAX_BATCH)) {
+            let flat = chunk.concat();
+            let step = self
+                .dream(DreamIn {
+                    states: flat.clone(),
+                    actions: acts.to_vec(),
+                    noise: draw_noise(rng, chunk.len(), SIDE),
+                })
+                .map_err(worker_error)?;
+            out.extend(transitions(&flat, &step.frames, step.preds));
+        }
+        Ok(out)
     }
 }
 
@@ -243,7 +249,11 @@ impl Simulator for NetSim {
         let m = &self.meta;
         ModelInfo {
             kind: "nets".into(),
-            path: self.path.display().to_string(),
+            // The directory's name: its place on the server's disk is not the clients'.
+            path: self
+                .path
+                .file_name()
+                .map_or_else(|| "model".into(), |n| n.to_string_lossy().into_owned()),
             gats_version: m.gats_version.clone(),
             train_steps: m.step,
             model_updates: m.model_updates,
@@ -269,8 +279,14 @@ impl Simulator for NetSim {
 
     /// Q′, the paper's leaf values (trained on generated frames).
     fn leaf_values(&self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
-        self.values(states.concat(), Leaf::QPrime)
-            .map_err(worker_error)
+        let mut out = Vec::with_capacity(states.len());
+        for chunk in states.chunks(MAX_BATCH) {
+            out.extend(
+                self.values(chunk.concat(), Leaf::QPrime)
+                    .map_err(worker_error)?,
+            );
+        }
+        Ok(out)
     }
 }
 
