@@ -38,6 +38,15 @@ pub enum ClientError {
         /// The timeout.
         timeout: Duration,
     },
+    /// Something answered with an error that is not a gats error body (a peer that is
+    /// not gats-serve, or a broken one), before the timeout.
+    #[error("a non-gats error reply on {key}: {reply}")]
+    NotGats {
+        /// The key asked.
+        key: String,
+        /// The reply, as text (lossy).
+        reply: String,
+    },
     /// The server speaks another protocol version.
     #[error("server speaks protocol {server}, this client {client}")]
     VersionMismatch {
@@ -164,10 +173,17 @@ impl Client {
                     let bytes = err.payload().to_bytes();
                     match decode::<ErrorBody>(&bytes) {
                         Ok(body) => Err(ClientError::Server(body)),
-                        // Not a gats body: Zenoh's own error reply, which it sends on timeout.
-                        Err(_) => Err(ClientError::Timeout {
+                        // Not a gats body: Zenoh's own error reply when the timeout ran out,
+                        // else someone else's answer.
+                        Err(_) if start.elapsed() >= self.timeout.mul_f64(0.9) => {
+                            Err(ClientError::Timeout {
+                                key: key.to_string(),
+                                timeout: self.timeout,
+                            })
+                        }
+                        Err(_) => Err(ClientError::NotGats {
                             key: key.to_string(),
-                            timeout: self.timeout,
+                            reply: String::from_utf8_lossy(&bytes).chars().take(200).collect(),
                         }),
                     }
                 }

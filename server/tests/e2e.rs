@@ -194,6 +194,43 @@ async fn unreachable_server_and_unknown_namespace_are_errors() {
     assert!(matches!(err, ClientError::Unreachable(_)), "{err}");
 }
 
+/// A peer that answers gats keys with something other than a gats error body is named
+/// as such at once (it used to be reported as a timeout, after the full timeout).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_foreign_error_reply_is_not_a_timeout() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let config = gats_server::serve::zenoh_config(&gats_server::serve::ZenohOptions {
+        config_file: None,
+        listen: Some(vec![endpoint.clone()]),
+        connect: vec![],
+        max_message_bytes: None,
+    })
+    .unwrap();
+    let rogue = zenoh::open(config).await.unwrap();
+    let queryable = rogue.declare_queryable("gats/rogue/**").await.unwrap();
+    let answering = tokio::spawn(async move {
+        while let Ok(q) = queryable.recv_async().await {
+            let _ = q.reply_err("not a gats server").await;
+        }
+    });
+    let opts = ConnectOptions {
+        endpoint,
+        namespace: "rogue".into(),
+        timeout: Duration::from_secs(10),
+    };
+    let start = std::time::Instant::now();
+    let err = Client::connect(opts).await.err().expect("connected to a rogue");
+    assert!(matches!(err, ClientError::NotGats { .. }), "{err}");
+    assert!(err.to_string().contains("not a gats server"), "{err}");
+    assert!(start.elapsed() < Duration::from_secs(5), "{:?}", start.elapsed());
+    answering.abort();
+}
+
 /// The shipped model through the Rust client: a dream episode that a seed fixes, a
 /// paired step with both observations, plan answers, and typed errors for bad plans.
 #[test]
