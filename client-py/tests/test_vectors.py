@@ -81,6 +81,7 @@ def test_error_bodies_map_to_exception_classes() -> None:
     e = errors.from_body(body)
     assert isinstance(e, errors.InvalidAction) and "Discrete(6)" in str(e)
     assert isinstance(errors.from_body({"code": "unknown_env", "message": "x"}), errors.UnknownSession)
+    assert isinstance(errors.from_body({"code": "overloaded", "message": "x"}), errors.Overloaded)
 
 
 def test_defaults_are_the_schemas() -> None:

@@ -107,6 +107,9 @@ pub enum ErrorCode {
     TooManySessions,
     /// The server does not offer this (a kind it cannot serve, an unknown key).
     Unsupported,
+    /// The server is running as many requests of this lane (model or real env) as it
+    /// admits, or a queued request passed its deadline; retry later. Nothing was done.
+    Overloaded,
     /// The server failed; the session may be unusable.
     Internal,
 }
@@ -123,6 +126,7 @@ impl ErrorCode {
             ErrorCode::PayloadTooLarge => "payload_too_large",
             ErrorCode::TooManySessions => "too_many_sessions",
             ErrorCode::Unsupported => "unsupported",
+            ErrorCode::Overloaded => "overloaded",
             ErrorCode::Internal => "internal",
         }
     }

@@ -224,10 +224,17 @@ async fn a_foreign_error_reply_is_not_a_timeout() {
         timeout: Duration::from_secs(10),
     };
     let start = std::time::Instant::now();
-    let err = Client::connect(opts).await.err().expect("connected to a rogue");
+    let err = Client::connect(opts)
+        .await
+        .err()
+        .expect("connected to a rogue");
     assert!(matches!(err, ClientError::NotGats { .. }), "{err}");
     assert!(err.to_string().contains("not a gats server"), "{err}");
-    assert!(start.elapsed() < Duration::from_secs(5), "{:?}", start.elapsed());
+    assert!(
+        start.elapsed() < Duration::from_secs(5),
+        "{:?}",
+        start.elapsed()
+    );
     answering.abort();
 }
 

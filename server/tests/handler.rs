@@ -467,3 +467,95 @@ fn plans_past_the_state_budget_are_refused_before_any_work() {
     let ok: PlanReply = decode(&call(&svc, &k.plan(), &req).unwrap()).unwrap();
     assert_eq!(ok.values.len(), 6);
 }
+
+/// Copying, slowly: each model call takes `delay`.
+struct Slow {
+    inner: CopySim,
+    delay: std::time::Duration,
+}
+
+impl gats_server::plan::WorldModel for Slow {
+    type State = Vec<u8>;
+
+    fn num_actions(&self) -> usize {
+        self.inner.num_actions()
+    }
+
+    fn expand(
+        &self,
+        states: &[Vec<u8>],
+        actions: &[usize],
+        rng: &mut rand_pcg::Pcg64,
+    ) -> gats_server::plan::BlockResult<Vec<gats_server::plan::Transition<Vec<u8>>>> {
+        std::thread::sleep(self.delay);
+        self.inner.expand(states, actions, rng)
+    }
+}
+
+impl Simulator for Slow {
+    fn describe(&self) -> ModelInfo {
+        self.inner.describe()
+    }
+    fn state_of(&self, env: &mut gats_server::env::AtariEnv) -> Vec<u8> {
+        self.inner.state_of(env)
+    }
+    fn state_from_frames(&self, frames: &[u8]) -> Result<Vec<u8>, String> {
+        self.inner.state_from_frames(frames)
+    }
+    fn frames(&self, state: &Vec<u8>) -> Vec<u8> {
+        self.inner.frames(state)
+    }
+    fn leaf_values(&self, states: &[Vec<u8>]) -> gats_server::plan::BlockResult<Vec<Vec<f32>>> {
+        self.inner.leaf_values(states)
+    }
+}
+
+/// A saturated model lane answers `overloaded` at once and does nothing, while real-env
+/// steps, in their own lane, go on unhindered.
+#[test]
+fn model_load_is_shed_with_overloaded_and_never_stalls_real_steps() {
+    use std::time::{Duration, Instant};
+    let sim = Slow {
+        inner: CopySim::new(6),
+        delay: Duration::from_millis(400),
+    };
+    let limits = Limits {
+        max_model_requests: 2,
+        admission_wait: Duration::from_millis(50),
+        ..Limits::default()
+    };
+    let svc = Service::new("t", rom(), limits).with_model(sim, 1).unwrap();
+    let k = svc.keys().clone();
+    let real = session(&svc, EnvKind::Real, Phase::Running);
+    let dream = session(&svc, EnvKind::Dream, Phase::Running);
+    let mut plan = gats_client_plan(Some(real));
+    plan.depth = 1;
+    std::thread::scope(|s| {
+        let busy: Vec<_> = (0..2)
+            .map(|_| s.spawn(|| call(&svc, &k.plan(), &plan)))
+            .collect();
+        std::thread::sleep(Duration::from_millis(100));
+        // Both places are taken: a third model request is refused after the short wait.
+        let t = Instant::now();
+        let got = call(&svc, &k.step(dream), &StepRequest { action: 0 });
+        assert_eq!(code(&got), Some(ErrorCode::Overloaded));
+        assert!(t.elapsed() < Duration::from_millis(300));
+        // Real steps meanwhile: quick.
+        let t = Instant::now();
+        for _ in 0..10 {
+            call(&svc, &k.step(real), &StepRequest { action: 2 }).unwrap();
+        }
+        assert!(
+            t.elapsed() < Duration::from_millis(300),
+            "{:?}",
+            t.elapsed()
+        );
+        for b in busy {
+            b.join().unwrap().unwrap();
+        }
+    });
+    // The refused step did nothing: the dream steps on from where it was.
+    let s: StepReply =
+        decode(&call(&svc, &k.step(dream), &StepRequest { action: 0 }).unwrap()).unwrap();
+    assert_eq!(s.info.elapsed_steps, 1);
+}

@@ -80,6 +80,12 @@ class Unsupported(GatsError):
     code = "unsupported"
 
 
+class Overloaded(GatsError):
+    """The server admits no more requests of this kind right now; nothing was done, retry."""
+
+    code = "overloaded"
+
+
 class ServerError(GatsError):
     """The server failed internally."""
 
@@ -97,6 +103,7 @@ _BY_CODE: dict[str, type[GatsError]] = {
         PayloadTooLarge,
         TooManySessions,
         Unsupported,
+        Overloaded,
         ServerError,
     )
 }

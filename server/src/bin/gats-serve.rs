@@ -55,6 +55,13 @@ struct Args {
     /// for UCT).
     #[arg(long, default_value_t = serve::handler::DEFAULT_MAX_PLAN_STATES)]
     max_plan_states: usize,
+    /// Most model requests (dream and paired steps, plans, batches touching them) run
+    /// at once; more wait up to 2 s for a place, then get `overloaded`.
+    #[arg(long, default_value_t = 32)]
+    max_model_requests: usize,
+    /// Most real-env requests run at once (their own lane: model load never stalls them).
+    #[arg(long, default_value_t = 256)]
+    max_real_requests: usize,
     /// Deepest plan query accepted.
     #[arg(long, default_value_t = serve::handler::DEFAULT_MAX_PLAN_DEPTH)]
     max_plan_depth: u32,
@@ -104,6 +111,9 @@ async fn main() -> anyhow::Result<()> {
         idle_timeout,
         max_payload_bytes: args.max_payload_bytes,
         max_plan_states: args.max_plan_states,
+        max_model_requests: args.max_model_requests,
+        max_real_requests: args.max_real_requests,
+        ..Limits::default()
     };
     let config = serve::zenoh_config(&ZenohOptions {
         config_file: args.zenoh_config,

@@ -32,6 +32,9 @@ pub enum BlockError {
     /// A worker that runs the block has stopped or failed.
     #[error("{0}")]
     Worker(String),
+    /// The block is overloaded: the work was dropped unrun (retry later).
+    #[error("{0}")]
+    Overloaded(String),
 }
 
 /// Batch of states × actions → next states.

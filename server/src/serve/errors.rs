@@ -48,6 +48,23 @@ pub fn env_error(e: EnvError) -> ErrorBody {
     err(code, e.to_string())
 }
 
+/// A model's failure as its typed error: shed work is `overloaded` (retry), the rest
+/// `internal`.
+pub fn block_error(e: crate::plan::BlockError) -> ErrorBody {
+    match e {
+        crate::plan::BlockError::Overloaded(m) => err(ErrorCode::Overloaded, m),
+        e => err(ErrorCode::Internal, e.to_string()),
+    }
+}
+
+/// The lane is full.
+pub fn overloaded(lane: &str, max: usize) -> ErrorBody {
+    err(
+        ErrorCode::Overloaded,
+        format!("the server is running its maximum of {max} {lane} requests; retry shortly"),
+    )
+}
+
 /// No session with that id.
 pub fn unknown_env(id: u64) -> ErrorBody {
     err(

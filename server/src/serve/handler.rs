@@ -3,7 +3,8 @@
 //! [`Session`] trait; plans go to the shared planner factory. Nothing here panics on
 //! client data.
 
-use super::errors::{err, parse, reply, too_many, unknown_env, Reply};
+use super::admission::Gate;
+use super::errors::{block_error, err, overloaded, parse, reply, too_many, unknown_env, Reply};
 use super::session::{fits_model, open, Session};
 use super::sessions::{Full, Sessions};
 use crate::env::{AtariEnv, Rom};
@@ -26,6 +27,13 @@ pub struct Limits {
     pub max_payload_bytes: usize,
     /// Most states one plan may expand ([`AnyPlanner::max_states`]).
     pub max_plan_states: usize,
+    /// Most model requests (dream and paired steps, plans, batches touching them) run at
+    /// once.
+    pub max_model_requests: usize,
+    /// Most real-env requests run at once.
+    pub max_real_requests: usize,
+    /// How long a request waits for a place in its lane before it is `overloaded`.
+    pub admission_wait: Duration,
 }
 
 impl Default for Limits {
@@ -35,6 +43,9 @@ impl Default for Limits {
             idle_timeout: Duration::from_secs(300),
             max_payload_bytes: 1 << 20,
             max_plan_states: DEFAULT_MAX_PLAN_STATES,
+            max_model_requests: 32,
+            max_real_requests: 256,
+            admission_wait: Duration::from_secs(2),
         }
     }
 }
@@ -50,6 +61,8 @@ pub struct Service<S: Simulator> {
     threads: usize,
     sim: Option<Arc<S>>,
     model_info: Option<ModelInfo>,
+    model_lane: Gate,
+    real_lane: Gate,
 }
 
 /// Deepest plan served by default: 6^3 = 216 leaves, about a second on 2 CPU cores
@@ -75,6 +88,8 @@ impl<S: Simulator> Service<S> {
             namespace: namespace.to_string(),
             rom,
             sessions: Sessions::new(limits.max_sessions),
+            model_lane: Gate::new(limits.max_model_requests),
+            real_lane: Gate::new(limits.max_real_requests),
             limits,
             threads,
             sim: None,
@@ -138,6 +153,15 @@ impl<S: Simulator> Service<S> {
             .keys
             .route(key)
             .ok_or_else(|| err(ErrorCode::Unsupported, format!("no such key: {key}")))?;
+        // A place in the request's lane (batches take theirs once they know their ops).
+        let lane = match route {
+            Route::Plan => Some(true),
+            Route::Reset(id) | Route::Step(id) | Route::Render(id) | Route::Resync(id) => {
+                self.sessions.get(id).map(|e| e.uses_model())
+            }
+            _ => None,
+        };
+        let _pass = lane.map(|model| self.admit(model)).transpose()?;
         match route {
             Route::Info => reply(&self.info()),
             Route::Create => reply(&self.create(parse(payload)?)?),
@@ -168,6 +192,17 @@ impl<S: Simulator> Service<S> {
             }
             Route::Plan => reply(&self.plan(parse(payload)?)?),
         }
+    }
+
+    /// A place in the model lane or the real one, or `overloaded`.
+    fn admit(&self, model: bool) -> Result<super::admission::Pass<'_>, ErrorBody> {
+        let (gate, name) = if model {
+            (&self.model_lane, "model")
+        } else {
+            (&self.real_lane, "real-env")
+        };
+        gate.enter(self.limits.admission_wait)
+            .ok_or_else(|| overloaded(name, gate.max()))
     }
 
     /// Runs `f` on session `id` under its lock.
@@ -316,9 +351,7 @@ impl<S: Simulator> Service<S> {
             gamma: req.gamma as f32,
         };
         let mut rng = rand_pcg::Pcg64::seed_from_u64(req.seed.unwrap_or(0));
-        let plan = planner
-            .plan(&root, &world, &mut rng)
-            .map_err(|e| err(ErrorCode::Internal, e.to_string()))?;
+        let plan = planner.plan(&root, &world, &mut rng).map_err(block_error)?;
         Ok(PlanReply {
             action: plan.action as u32,
             values: plan.values,
@@ -387,12 +420,9 @@ impl<S: Simulator> Service<S> {
         let model_ops = req
             .ops
             .iter()
-            .filter(|op| {
-                self.sessions
-                    .get(op.env_id)
-                    .is_some_and(|s| s.lock().steps_model())
-            })
+            .filter(|op| self.sessions.get(op.env_id).is_some_and(|s| s.uses_model()))
             .count();
+        let _pass = self.admit(model_ops > 0)?;
         let workers = model_ops
             .min(MAX_BATCH_THREADS)
             .max(self.threads)

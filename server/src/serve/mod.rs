@@ -1,6 +1,7 @@
 //! The service: session kinds behind one trait, the session table, a transport-free
 //! router, and the Zenoh queryable.
 
+pub mod admission;
 pub mod errors;
 pub mod handler;
 pub mod session;

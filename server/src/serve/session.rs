@@ -2,7 +2,7 @@
 //! kind it holds. Real sessions run the emulator; dream sessions step the simulator;
 //! paired sessions step both and compare them. A new kind is a new implementation.
 
-use super::errors::{env_error, err};
+use super::errors::{block_error, env_error, err};
 use crate::env::{AtariEnv, EnvError};
 use crate::nets::{FRAMES, SIDE};
 use crate::sim::dream::{stack_observation, AfterEnd, Dream, DreamError, DreamStep};
@@ -58,7 +58,7 @@ fn obs_of(env: &AtariEnv) -> Observation {
 fn dream_error(e: DreamError) -> ErrorBody {
     match e {
         DreamError::Env(e) => env_error(e),
-        DreamError::Model(m) => err(ErrorCode::Internal, m),
+        DreamError::Model(e) => block_error(e),
     }
 }
 

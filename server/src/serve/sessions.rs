@@ -17,9 +17,15 @@ use std::time::{Duration, Instant};
 pub struct Entry<S: Simulator> {
     env: Mutex<Box<dyn Session<S>>>,
     last_used: Mutex<Instant>,
+    uses_model: bool,
 }
 
 impl<S: Simulator> Entry<S> {
+    /// Its steps run the model (known without taking the session's lock).
+    pub fn uses_model(&self) -> bool {
+        self.uses_model
+    }
+
     /// Locks the session for one request and marks it as used.
     pub fn lock(&self) -> MutexGuard<'_, Box<dyn Session<S>>> {
         *self.last_used.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
@@ -90,6 +96,7 @@ impl<S: Simulator> Sessions<S> {
         map.insert(
             id,
             Arc::new(Entry {
+                uses_model: env.steps_model(),
                 env: Mutex::new(env),
                 last_used: Mutex::new(Instant::now()),
             }),

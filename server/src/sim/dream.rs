@@ -6,7 +6,7 @@ use super::Simulator;
 use crate::env::objects::changed_pixel_l1;
 use crate::env::{AtariEnv, EnvError, Objects};
 use crate::nets::{FRAMES, PIX};
-use crate::plan::blocks::reward_class;
+use crate::plan::blocks::{reward_class, BlockError};
 use gats_schemas::{Dtype, ObjectFigures, Observation, PairedInfo, StepInfo};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
@@ -17,9 +17,9 @@ pub enum DreamError {
     /// The env refused (invalid action, needs reset).
     #[error(transparent)]
     Env(#[from] EnvError),
-    /// The model failed.
-    #[error("model: {0}")]
-    Model(String),
+    /// The model failed (or shed the work: `BlockError::Overloaded`).
+    #[error(transparent)]
+    Model(#[from] BlockError),
 }
 
 /// One dreamed step.
@@ -217,9 +217,9 @@ impl<S: Simulator> Dream<S> {
         let mut rng = self.rng.clone();
         let t = sim
             .expand(std::slice::from_ref(state), &[a], &mut rng)
-            .map_err(|e| DreamError::Model(e.to_string()))?
+            .map_err(DreamError::Model)?
             .pop()
-            .ok_or_else(|| DreamError::Model("the model returned no transition".into()))?;
+            .ok_or_else(|| BlockError::Shape("the model returned no transition".into()))?;
         let pred = t.outcome;
         let reward = draw_reward(&mut rng, pred.probs);
         self.rng = rng;

@@ -14,7 +14,7 @@ pub mod nets;
 
 use crate::env::AtariEnv;
 use crate::nets::{FRAMES, PIX};
-use crate::plan::blocks::{BlockError, BlockResult, Transition, ValueFn, WorldModel};
+use crate::plan::blocks::{BlockResult, Transition, ValueFn, WorldModel};
 use crate::plan::copy::{copy_model, CopyModel};
 use crate::plan::oracle::{Emulator, OracleState};
 use gats_schemas::ModelInfo;
@@ -173,9 +173,4 @@ impl Simulator for CopySim {
     fn leaf_values(&self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
         Ok(zeros(states.len(), self.num_actions()))
     }
-}
-
-/// A failed worker call as a block error.
-pub(crate) fn worker_error(e: String) -> BlockError {
-    BlockError::Worker(e)
 }

@@ -2,18 +2,26 @@
 //! micro-batches every request in flight (dream steps and planner levels from all
 //! clients) into shared model calls.
 
-use super::{stack_of, worker_error, Simulator};
+use super::{stack_of, Simulator};
 use crate::env::AtariEnv;
 use crate::nets::bundle::transitions;
 use crate::nets::{draw_noise, Leaf, Nets, ServedMeta, FRAMES, PIX, SIDE};
-use crate::plan::blocks::{BlockResult, RewardPrediction, Transition, WorldModel};
+use crate::plan::blocks::{BlockError, BlockResult, RewardPrediction, Transition, WorldModel};
 use gats_schemas::ModelInfo;
 use rand_pcg::Pcg64;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+/// How long a job may wait in the worker's queue by default: a client's default timeout.
+pub const DEFAULT_JOB_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// How late an expired job is, for its error (the deadline's distance from `now`).
+fn timeout_of(deadline: &Instant, now: Instant) -> Duration {
+    now.saturating_duration_since(*deadline)
+}
 
 /// Input of dream steps: frame stacks, actions, noise planes.
 pub struct DreamIn {
@@ -33,14 +41,44 @@ pub struct DreamOut {
     pub preds: Vec<RewardPrediction>,
 }
 
-type ValuesTx = Sender<Result<Vec<Vec<f32>>, String>>;
+/// Why a job got no answer from the nets.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum JobError {
+    /// The worker thread is gone.
+    #[error("model worker stopped")]
+    Stopped,
+    /// The job waited in the queue past its deadline and was dropped unrun.
+    #[error("the model is overloaded: the job waited past its deadline of {0:?}")]
+    Expired(Duration),
+    /// The nets failed.
+    #[error("model: {0}")]
+    Model(String),
+}
+
+impl From<JobError> for BlockError {
+    fn from(e: JobError) -> BlockError {
+        match e {
+            JobError::Expired(_) => BlockError::Overloaded(e.to_string()),
+            _ => BlockError::Worker(e.to_string()),
+        }
+    }
+}
+
+type Reply<T> = Sender<Result<T, JobError>>;
+type ValuesTx = Reply<Vec<Vec<f32>>>;
 
 /// Value jobs of one net: their stacks and reply channels.
 type ValueJobs = Vec<(Vec<u8>, ValuesTx)>;
 
-enum Job {
-    Dream(DreamIn, Sender<Result<DreamOut, String>>),
+enum Work {
+    Dream(DreamIn, Reply<DreamOut>),
     Values(Vec<u8>, Leaf, ValuesTx),
+}
+
+/// A job and when it stops being worth running.
+struct Job {
+    work: Work,
+    deadline: Instant,
 }
 
 /// Most states put into one batched call.
@@ -51,6 +89,7 @@ pub struct NetSim {
     // The sender is behind a lock: `mpsc::Sender` is `Sync` only since Rust 1.72, and
     // the lock is held for a queue push.
     tx: Mutex<Sender<Job>>,
+    job_timeout: Duration,
     num_actions: usize,
     batches: Arc<AtomicU64>,
     meta: ServedMeta,
@@ -70,6 +109,7 @@ impl NetSim {
             .spawn(move || worker(&nets, &rx, &counter))?;
         Ok(NetSim {
             tx: Mutex::new(tx),
+            job_timeout: DEFAULT_JOB_TIMEOUT,
             num_actions,
             batches,
             meta,
@@ -83,6 +123,13 @@ impl NetSim {
         Ok(NetSim::spawn(nets, meta, dir)?)
     }
 
+    /// Jobs queued longer than `timeout` are dropped unrun (their callers get
+    /// [`JobError::Expired`]): under overload, work whose client has given up is not done.
+    pub fn with_job_timeout(mut self, timeout: Duration) -> Self {
+        self.job_timeout = timeout;
+        self
+    }
+
     /// What the model's `meta.json` says.
     pub fn meta(&self) -> &ServedMeta {
         &self.meta
@@ -94,32 +141,35 @@ impl NetSim {
     }
 
     /// Dream steps, batched with whatever else is in flight.
-    pub fn dream(&self, input: DreamIn) -> Result<DreamOut, String> {
-        self.ask(|tx| Job::Dream(input, tx))
+    pub fn dream(&self, input: DreamIn) -> Result<DreamOut, JobError> {
+        self.ask(|tx| Work::Dream(input, tx))
     }
 
-    /// Queues the job `make` builds around a reply channel, and waits for the reply.
-    fn ask<T>(&self, make: impl FnOnce(Sender<Result<T, String>>) -> Job) -> Result<T, String> {
-        const STOPPED: &str = "model worker stopped";
+    /// Queues the work `make` builds around a reply channel, and waits for the reply.
+    fn ask<T>(&self, make: impl FnOnce(Reply<T>) -> Work) -> Result<T, JobError> {
         let (tx, rx) = mpsc::channel();
+        let job = Job {
+            work: make(tx),
+            deadline: Instant::now() + self.job_timeout,
+        };
         self.tx
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .send(make(tx))
-            .map_err(|_| STOPPED.to_string())?;
-        rx.recv().map_err(|_| STOPPED.to_string())?
+            .send(job)
+            .map_err(|_| JobError::Stopped)?;
+        rx.recv().map_err(|_| JobError::Stopped)?
     }
 
     /// Q (or Q′) values of frame stacks, batched with whatever else is in flight.
-    pub fn values(&self, states: Vec<u8>, leaf: Leaf) -> Result<Vec<Vec<f32>>, String> {
-        self.ask(|tx| Job::Values(states, leaf, tx))
+    pub fn values(&self, states: Vec<u8>, leaf: Leaf) -> Result<Vec<Vec<f32>>, JobError> {
+        self.ask(|tx| Work::Values(states, leaf, tx))
     }
 }
 
 fn job_states(j: &Job) -> usize {
-    match j {
-        Job::Dream(d, _) => d.actions.len(),
-        Job::Values(s, _, _) => s.len() / (FRAMES * PIX),
+    match &j.work {
+        Work::Dream(d, _) => d.actions.len(),
+        Work::Values(s, _, _) => s.len() / (FRAMES * PIX),
     }
 }
 
@@ -152,10 +202,22 @@ fn worker(nets: &Nets, rx: &Receiver<Job>, batches: &AtomicU64) {
 fn run_batch(nets: &Nets, jobs: Vec<Job>) {
     let mut dreams = Vec::new();
     let mut values: Vec<(Leaf, ValueJobs)> = vec![(Leaf::Q, vec![]), (Leaf::QPrime, vec![])];
+    let now = Instant::now();
     for j in jobs {
-        match j {
-            Job::Dream(d, tx) => dreams.push((d, tx)),
-            Job::Values(s, leaf, tx) => {
+        if j.deadline < now {
+            match j.work {
+                Work::Dream(_, tx) => {
+                    drop(tx.send(Err(JobError::Expired(timeout_of(&j.deadline, now)))))
+                }
+                Work::Values(_, _, tx) => {
+                    drop(tx.send(Err(JobError::Expired(timeout_of(&j.deadline, now)))))
+                }
+            }
+            continue;
+        }
+        match j.work {
+            Work::Dream(d, tx) => dreams.push((d, tx)),
+            Work::Values(s, leaf, tx) => {
                 if let Some((_, group)) = values.iter_mut().find(|(l, _)| *l == leaf) {
                     group.push((s, tx));
                 }
@@ -185,7 +247,7 @@ fn run_batch(nets: &Nets, jobs: Vec<Job>) {
             }
             Err(e) => {
                 for (_, tx) in dreams {
-                    let _ = tx.send(Err(format!("model: {e}")));
+                    let _ = tx.send(Err(JobError::Model(e.to_string())));
                 }
             }
         }
@@ -206,7 +268,7 @@ fn run_batch(nets: &Nets, jobs: Vec<Job>) {
             }
             Err(e) => {
                 for (_, tx) in group {
-                    let _ = tx.send(Err(format!("model: {e}")));
+                    let _ = tx.send(Err(JobError::Model(e.to_string())));
                 }
             }
         }
@@ -231,13 +293,11 @@ impl WorldModel for NetSim {
         let mut out = Vec::with_capacity(states.len());
         for (chunk, acts) in states.chunks(MAX_BATCH).zip(actions.chunks(MAX_BATCH)) {
             let flat = chunk.concat();
-            let step = self
-                .dream(DreamIn {
-                    states: flat.clone(),
-                    actions: acts.to_vec(),
-                    noise: draw_noise(rng, chunk.len(), SIDE),
-                })
-                .map_err(worker_error)?;
+            let step = self.dream(DreamIn {
+                states: flat.clone(),
+                actions: acts.to_vec(),
+                noise: draw_noise(rng, chunk.len(), SIDE),
+            })?;
             out.extend(transitions(&flat, &step.frames, step.preds));
         }
         Ok(out)
@@ -281,10 +341,7 @@ impl Simulator for NetSim {
     fn leaf_values(&self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
         let mut out = Vec::with_capacity(states.len());
         for chunk in states.chunks(MAX_BATCH) {
-            out.extend(
-                self.values(chunk.concat(), Leaf::QPrime)
-                    .map_err(worker_error)?,
-            );
+            out.extend(self.values(chunk.concat(), Leaf::QPrime)?);
         }
         Ok(out)
     }
@@ -395,5 +452,22 @@ mod tests {
         // Values go through the same worker.
         let v = handle.values(input(0).states, Leaf::QPrime).unwrap();
         assert_eq!((v.len(), v[0].len()), (1, 6));
+    }
+
+    /// Work queued past its deadline is dropped unrun with `Expired` (the planner and
+    /// the sessions see `overloaded`), and the worker goes on serving.
+    #[test]
+    fn jobs_past_their_deadline_are_dropped_unrun() {
+        let late = small_model().with_job_timeout(Duration::ZERO);
+        std::thread::sleep(Duration::from_millis(2));
+        match late.dream(input(0)) {
+            Err(JobError::Expired(_)) => {}
+            other => panic!("expected Expired, got {:?}", other.map(|o| o.preds)),
+        }
+        assert_eq!(late.batches(), 1);
+        let err = BlockError::from(JobError::Expired(Duration::ZERO));
+        assert!(matches!(err, BlockError::Overloaded(_)));
+        let on_time = late.with_job_timeout(DEFAULT_JOB_TIMEOUT);
+        assert!(on_time.dream(input(1)).is_ok());
     }
 }
