@@ -44,8 +44,8 @@ class Server:
         return self.proc.poll() is None
 
 
-def start_server(*extra: str, namespace: str = "test") -> Server:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+def start_server(*extra: str, namespace: str = "test", endpoint: str | None = None) -> Server:
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
         [str(server_binary()), "--listen", endpoint, "--namespace", namespace, *extra],
         stdout=subprocess.PIPE,

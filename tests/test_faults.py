@@ -1,0 +1,87 @@
+"""Faults a deployment meets, each bounded in time: the server killed and restarted
+under its clients, and the server frozen (SIGSTOP). Clients get typed errors within
+their timeout, never a hang, and a restarted server refuses the ids of the old one."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import gymnasium as gym
+import pytest
+
+import gats_client
+from conftest import start_server, stop_server
+from gats_client import errors
+
+
+def test_kill_and_restart_old_ids_refused_new_sessions_untouched() -> None:
+    first = start_server("--no-model", namespace="faults")
+    kw = {"endpoint": first.endpoint, "namespace": first.namespace, "timeout": 2.0}
+    old = gats_client.RealPongEnv(**kw)
+    old.reset(seed=1)
+    old.step(0)
+    first.proc.send_signal(signal.SIGKILL)
+    first.proc.wait(timeout=10)
+    t = time.monotonic()
+    with pytest.raises((errors.ServerUnreachable, errors.RequestTimeout)):
+        old.step(0)
+    assert time.monotonic() - t < 2.5, "a dead server is reported within the timeout"
+
+    second = start_server("--no-model", namespace="faults", endpoint=first.endpoint)
+    try:
+        # Envs of one process share one Zenoh session per endpoint; it reconnects by
+        # itself within Zenoh's retry period (1 to 4 s).
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                new = gats_client.RealPongEnv(**kw)
+                break
+            except errors.ServerUnreachable:
+                assert time.monotonic() < deadline, "no reconnection to the restarted server"
+                time.sleep(0.2)
+        new.reset(seed=2)
+        assert new.env_id != old.env_id
+        # The old client reconnects by itself; its session died with the old server.
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                old.step(0)
+                pytest.fail("the old client's id stepped a session of the new server")
+            except errors.UnknownSession:
+                break
+            except (errors.ServerUnreachable, errors.RequestTimeout):
+                assert time.monotonic() < deadline, "the old client never reached the new server"
+                time.sleep(0.2)
+        # Its close cannot reach the new client's session (ids are random, not 1, 2, …).
+        old.close()
+        new.step(0)
+        new.close()
+    finally:
+        stop_server(second)
+
+
+def test_a_frozen_server_times_out_cleanly_and_recovers() -> None:
+    s = start_server("--no-model", namespace="frozen")
+    kw = {"endpoint": s.endpoint, "namespace": s.namespace, "timeout": 0.5}
+    try:
+        env = gats_client.RealPongEnv(**kw)
+        env.reset(seed=0)
+        envs = gym.make_vec("gats/RealPong-v0", num_envs=3, **kw)
+        envs.reset(seed=0)
+        os.kill(s.proc.pid, signal.SIGSTOP)
+        try:
+            t = time.monotonic()
+            with pytest.raises(errors.RequestTimeout):
+                env.step(0)
+            assert time.monotonic() - t < 1.5
+            t = time.monotonic()
+            envs.close()  # one close request per sub-env, each bounded by the timeout
+            assert time.monotonic() - t < 3 * 0.5 + 1.5
+        finally:
+            os.kill(s.proc.pid, signal.SIGCONT)
+        env.step(0)
+        env.close()
+    finally:
+        stop_server(s)
