@@ -157,11 +157,20 @@ def test_plan_answers_for_an_obs_and_for_an_env(env_kwargs: dict[str, str]) -> N
     env = gats_client.RealPongEnv(**env_kwargs)
     obs, _ = env.reset(seed=2)
     conn = env.conn
-    for depth, leaves in [(0, 1), (1, 6), (2, 36)]:
-        p = conn.plan(obs, depth=depth)
+    for depth, leaves, actions in [
+        (0, 1, "distinct"),
+        (1, 3, "distinct"),
+        (2, 9, "distinct"),
+        (2, 36, "all"),
+    ]:
+        p = conn.plan(obs, depth=depth, actions=actions)
         assert len(p["values"]) == 6 and p["leaves"] == leaves and p["depth"] == depth
         assert p["action"] == int(np.argmax(p["values"]))
         assert p["time_ms"] > 0
+        if actions == "distinct" and depth > 0:
+            # FIRE, RIGHTFIRE, LEFTFIRE take the values of NOOP, RIGHT, LEFT.
+            assert p["expanded"] == [0, 2, 3]
+            assert [p["values"][a] for a in (1, 4, 5)] == [p["values"][a] for a in (0, 2, 3)]
     # Same state through the session, same answer (noise seeded by the request).
     a, b = env.plan(depth=1, seed=4), conn.plan(obs, depth=1, seed=4)
     assert a["values"] == b["values"] and a["action"] == b["action"]

@@ -105,7 +105,8 @@ def test_vector_dream_env_and_plans(model_server: tuple[str, dict[str, str]]) ->
     env = gats_client.RealPongEnv(**kw)
     obs, _ = env.reset(seed=2)
     p = env.plan(depth=1)
-    assert len(p["values"]) == 6 and p["leaves"] == 6
+    assert len(p["values"]) == 6 and p["leaves"] == 3 and p["expanded"] == [0, 2, 3]
+    assert len(env.plan(depth=1, actions="all")["values"]) == 6
     if kind == "emulator":
         with pytest.raises(errors.InvalidArgument, match="env_id"):
             env.conn.plan(obs, depth=1)

@@ -264,6 +264,7 @@ pub fn plan_request(obs: Option<Observation>, env_id: Option<u64>, depth: u32) -
         gamma: 0.99,
         planner: gats_schemas::PlannerKind::Tree,
         simulations: 64,
+        actions: gats_schemas::ActionSet::Distinct,
         seed: None,
     }
 }

@@ -68,6 +68,19 @@ impl std::str::FromStr for PlannerKind {
     }
 }
 
+/// Which actions a plan expands.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionSet {
+    /// One action per distinct effect (Pong: NOOP, RIGHT, LEFT; an action with FIRE gets
+    /// the value of the same action without): a third of the states at depth 1, a ninth
+    /// at depth 2.
+    #[default]
+    Distinct,
+    /// Every action of the space.
+    All,
+}
+
 /// The element type of an array on the wire (NumPy's name). Frames are bytes.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -529,6 +542,10 @@ pub struct PlanRequest {
     /// UCT simulations (ignored by the full tree).
     #[serde(default = "default_simulations")]
     pub simulations: u32,
+    /// The actions expanded: `"distinct"` (one per effect) or `"all"`. `values` always
+    /// has one entry per action of the space.
+    #[serde(default)]
+    pub actions: ActionSet,
     /// Seeds the GAN noise of the rollouts; absent: 0 (plans are deterministic).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
@@ -561,4 +578,7 @@ pub struct PlanReply {
     pub depth: u32,
     /// Planner used.
     pub planner: PlannerKind,
+    /// The actions the plan expanded (the others took the value of their effect's).
+    #[serde(default)]
+    pub expanded: Vec<u32>,
 }

@@ -177,6 +177,7 @@ fn golden_vectors_match() {
                 gamma: 0.99,
                 planner: PlannerKind::Uct,
                 simulations: 20,
+                actions: ActionSet::Distinct,
                 seed: Some(4),
             },
         ),
@@ -190,6 +191,7 @@ fn golden_vectors_match() {
                 time_ms: 12.5,
                 depth: 2,
                 planner: PlannerKind::Tree,
+                expanded: vec![0, 2, 3],
             },
         ),
         check(

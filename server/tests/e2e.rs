@@ -306,7 +306,14 @@ fn rust_client_dreams_pairs_and_plans_on_the_shipped_model() {
     let plan = client
         .plan(&gats_client::plan_request(Some(obs.clone()), None, 2))
         .unwrap();
-    assert_eq!((plan.values.len(), plan.leaves), (6, 36));
+    // One action per distinct effect by default (NOOP, RIGHT, LEFT): 3² leaves, values
+    // for all six actions, FIRE variants valued as their plain action.
+    assert_eq!((plan.values.len(), plan.leaves), (6, 9));
+    assert_eq!(plan.expanded, vec![0, 2, 3]);
+    assert_eq!(
+        (plan.values[1], plan.values[4], plan.values[5]),
+        (plan.values[0], plan.values[2], plan.values[3])
+    );
     let by_env = client
         .plan(&gats_client::plan_request(None, Some(paired.env_id()), 2))
         .unwrap();

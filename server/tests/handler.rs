@@ -173,6 +173,7 @@ fn gats_client_plan(env_id: Option<u64>) -> PlanRequest {
         gamma: 0.99,
         planner: PlannerKind::Tree,
         simulations: 64,
+        actions: ActionSet::All,
         seed: None,
     }
 }
@@ -292,6 +293,31 @@ fn emulator_plans_are_the_oracles() {
     let direct = FullTree { depth: 2 }.plan(&root, &world, &mut rng).unwrap();
     assert_eq!(served.values, direct.values);
     assert_eq!(served.action as usize, direct.action);
+
+    // Over one action per distinct effect: the oracle planned over NOOP, RIGHT, LEFT,
+    // each value given to the action and its FIRE variant.
+    let distinct = PlanRequest {
+        actions: ActionSet::Distinct,
+        ..req.clone()
+    };
+    let served: PlanReply = decode(&call(&svc, &k.plan(), &distinct).unwrap()).unwrap();
+    assert_eq!((served.leaves, served.expanded.clone()), (9, vec![0, 2, 3]));
+    let reps = [0, 2, 3];
+    let restricted = gats_server::plan::Restricted {
+        model: &sim,
+        actions: &reps,
+    };
+    let world = World {
+        model: &restricted,
+        value: &values,
+        gamma: 0.99,
+    };
+    let direct = FullTree { depth: 2 }.plan(&root, &world, &mut rng).unwrap();
+    let widened: Vec<f32> = [0, 0, 1, 2, 1, 2]
+        .iter()
+        .map(|&c| direct.values[c])
+        .collect();
+    assert_eq!(served.values, widened);
 
     // The emulator cannot start from frames alone: a typed refusal, not a guess.
     let obs = Observation {

@@ -121,14 +121,17 @@ class Connection:
         planner: str = "tree",
         simulations: int = 64,
         seed: int | None = None,
+        actions: str = "distinct",
     ) -> dict[str, Any]:
         """The server's planner on a ``(4, 84, 84)`` uint8 frame stack (or a session's
         current observation): ``{"action", "values", "leaves", "model_calls", "time_ms",
-        "depth", "planner"}``."""
+        "depth", "planner", "expanded"}``. ``actions="distinct"`` expands one action per
+        distinct effect (Pong: NOOP, RIGHT, LEFT), ``"all"`` every one; ``values`` has
+        one entry per action either way."""
         import numpy as np
 
         stack = None if obs is None else np.asarray(obs, dtype=np.uint8)
-        body = protocol.plan_request(stack, env_id, depth, gamma, planner, simulations, seed)
+        body = protocol.plan_request(stack, env_id, depth, gamma, planner, simulations, seed, actions)
         reply: dict[str, Any] = self.request(self.keys.plan(), body)
         return reply
 

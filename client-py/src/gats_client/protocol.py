@@ -131,13 +131,20 @@ def plan_request(
     planner: str = "tree",
     simulations: int = 64,
     seed: int | None = None,
+    actions: str = "distinct",
 ) -> dict[str, Any]:
     body: dict[str, Any] = {}
     if obs is not None:
         body["obs"] = observation(obs)
     if env_id is not None:
         body["env_id"] = int(env_id)
-    body.update(depth=int(depth), gamma=float(gamma), planner=str(planner), simulations=int(simulations))
+    body.update(
+        depth=int(depth),
+        gamma=float(gamma),
+        planner=str(planner),
+        simulations=int(simulations),
+        actions=str(actions),
+    )
     if seed is not None:
         body["seed"] = int(seed)
     return body

@@ -108,6 +108,106 @@ impl Planner for AnyPlanner {
     }
 }
 
+/// The actions of a game grouped by effect: a plan expands one action per group (its
+/// representative, the first) and reports each action the value of its group.
+///
+/// Pong's six actions have three effects (measured from 300 random states, emulator
+/// clone/restore, 4 frames per action: NOOP and FIRE differed in 2, RIGHT and RIGHTFIRE
+/// in 2, LEFT and LEFTFIRE in 1, all around the serve), so [`ActionClasses::by_effect`]
+/// puts an action with its FIRE variant: a depth-2 tree expands 12 states, not 42.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ActionClasses {
+    /// The action expanded for each group.
+    pub representatives: Vec<usize>,
+    /// The group of each action.
+    pub class_of: Vec<usize>,
+}
+
+impl ActionClasses {
+    /// Every action its own group.
+    pub fn all(num_actions: usize) -> Self {
+        ActionClasses {
+            representatives: (0..num_actions).collect(),
+            class_of: (0..num_actions).collect(),
+        }
+    }
+
+    /// Groups by ALE action meaning with FIRE left out (`RIGHTFIRE` with `RIGHT`,
+    /// `FIRE` with `NOOP`): Pong's distinct effects.
+    pub fn by_effect(meanings: &[String]) -> Self {
+        let effect = |m: &str| match m.replace("FIRE", "") {
+            e if e.is_empty() => "NOOP".to_string(),
+            e => e,
+        };
+        let mut names: Vec<String> = Vec::new();
+        let mut representatives = Vec::new();
+        let class_of = meanings
+            .iter()
+            .enumerate()
+            .map(|(a, m)| {
+                let e = effect(m);
+                names.iter().position(|n| *n == e).unwrap_or_else(|| {
+                    names.push(e);
+                    representatives.push(a);
+                    names.len() - 1
+                })
+            })
+            .collect();
+        ActionClasses {
+            representatives,
+            class_of,
+        }
+    }
+
+    /// Values per group (a plan over the representatives) as values per action; values
+    /// already per action pass unchanged.
+    pub fn widen(&self, values: Vec<f32>) -> Vec<f32> {
+        if values.len() == self.class_of.len() {
+            return values;
+        }
+        self.class_of.iter().map(|&c| values[c]).collect()
+    }
+
+    /// An action per group as the planner's actions.
+    pub fn actions(&self) -> &[usize] {
+        &self.representatives
+    }
+}
+
+/// A world model whose planner action `i` is the model's action `actions[i]`: planning
+/// over a subset (one action per distinct effect).
+pub struct Restricted<'a, M: ?Sized> {
+    /// The model.
+    pub model: &'a M,
+    /// The model's action for each planner action.
+    pub actions: &'a [usize],
+}
+
+impl<M: WorldModel + ?Sized> WorldModel for Restricted<'_, M> {
+    type State = M::State;
+
+    fn num_actions(&self) -> usize {
+        self.actions.len()
+    }
+
+    fn expand(
+        &self,
+        states: &[M::State],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> BlockResult<Vec<Transition<M::State>>> {
+        let mapped = actions
+            .iter()
+            .map(|&a| {
+                self.actions.get(a).copied().ok_or_else(|| {
+                    BlockError::Shape(format!("action {a} of {}", self.actions.len()))
+                })
+            })
+            .collect::<BlockResult<Vec<usize>>>()?;
+        self.model.expand(states, &mapped, rng)
+    }
+}
+
 /// Index of the largest value (the first on ties).
 pub fn argmax(v: &[f32]) -> usize {
     let mut best = 0;
@@ -122,4 +222,37 @@ pub fn argmax(v: &[f32]) -> usize {
 /// Largest value (−∞ for none).
 pub fn max(v: &[f32]) -> f32 {
     v.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pong_actions_group_by_effect_and_values_widen_back() {
+        let meanings: Vec<String> = ["NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"]
+            .map(String::from)
+            .to_vec();
+        let c = ActionClasses::by_effect(&meanings);
+        assert_eq!(c.representatives, vec![0, 2, 3]);
+        assert_eq!(c.class_of, vec![0, 0, 1, 2, 1, 2]);
+        assert_eq!(
+            c.widen(vec![0.5, -1.0, 2.0]),
+            vec![0.5, 0.5, -1.0, 2.0, -1.0, 2.0]
+        );
+        // Values already per action (a depth-0 plan) pass unchanged.
+        assert_eq!(c.widen(vec![1.0; 6]), vec![1.0; 6]);
+        assert_eq!(ActionClasses::all(3).representatives, vec![0, 1, 2]);
+    }
+
+    #[test]
+    fn a_plan_bounds_its_states() {
+        let tree = AnyPlanner::new(PlannerKind::Tree, 3, 1).unwrap();
+        assert_eq!(tree.max_states(6), 6 + 36 + 216);
+        assert_eq!(tree.max_states(3), 3 + 9 + 27);
+        let uct = AnyPlanner::new(PlannerKind::Uct, 3, 64).unwrap();
+        assert_eq!(uct.max_states(6), 384);
+        assert!(AnyPlanner::new(PlannerKind::Uct, 3, 0).is_err());
+        assert!(AnyPlanner::new(PlannerKind::Tree, 7, 1).is_err());
+    }
 }

@@ -8,7 +8,7 @@ use super::errors::{block_error, err, overloaded, parse, reply, too_many, unknow
 use super::session::{fits_model, open, Session};
 use super::sessions::{Full, Sessions};
 use crate::env::{AtariEnv, Rom};
-use crate::plan::{AnyPlanner, Planner, World};
+use crate::plan::{ActionClasses, AnyPlanner, Planner, Restricted, World};
 use crate::sim::{LeafValues, Simulator};
 use gats_schemas::*;
 use rand::SeedableRng;
@@ -63,6 +63,7 @@ pub struct Service<S: Simulator> {
     model_info: Option<ModelInfo>,
     model_lane: Gate,
     real_lane: Gate,
+    classes: ActionClasses,
 }
 
 /// Deepest plan served by default: 6^3 = 216 leaves, about a second on 2 CPU cores
@@ -90,6 +91,7 @@ impl<S: Simulator> Service<S> {
             sessions: Sessions::new(limits.max_sessions),
             model_lane: Gate::new(limits.max_model_requests),
             real_lane: Gate::new(limits.max_real_requests),
+            classes: ActionClasses::all(0),
             limits,
             threads,
             sim: None,
@@ -101,9 +103,10 @@ impl<S: Simulator> Service<S> {
     /// `max_plan_depth` (at most the tree planner's own maximum). Refuses a model whose
     /// actions are not the game's.
     pub fn with_model(mut self, sim: S, max_plan_depth: u32) -> anyhow::Result<Self> {
-        let game = AtariEnv::new(&self.rom, EnvOptions::default())
-            .map_err(|e| anyhow::anyhow!("{e}"))?
-            .num_actions();
+        let env =
+            AtariEnv::new(&self.rom, EnvOptions::default()).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let game = env.num_actions();
+        self.classes = ActionClasses::by_effect(&env.action_meanings());
         if sim.num_actions() != game {
             anyhow::bail!(
                 "the model has {} actions, the game's minimal set {game}",
@@ -303,9 +306,14 @@ impl<S: Simulator> Service<S> {
                 format!("gamma {} is not in [0, 1]", req.gamma),
             ));
         }
+        let all = ActionClasses::all(sim.num_actions());
+        let classes = match req.actions {
+            ActionSet::Distinct => &self.classes,
+            ActionSet::All => &all,
+        };
         let planner = AnyPlanner::new(req.planner, req.depth as usize, req.simulations as usize)
             .map_err(|e| err(ErrorCode::InvalidArgument, e.to_string()))?;
-        let states = planner.max_states(sim.num_actions());
+        let states = planner.max_states(classes.actions().len());
         if states > self.limits.max_plan_states {
             return Err(err(
                 ErrorCode::InvalidArgument,
@@ -345,21 +353,28 @@ impl<S: Simulator> Service<S> {
             }
         };
         let values = LeafValues(sim);
-        let world = World {
+        let model = Restricted {
             model: sim,
+            actions: classes.actions(),
+        };
+        let world = World {
+            model: &model,
             value: &values,
             gamma: req.gamma as f32,
         };
         let mut rng = rand_pcg::Pcg64::seed_from_u64(req.seed.unwrap_or(0));
         let plan = planner.plan(&root, &world, &mut rng).map_err(block_error)?;
+        // Per action: each takes its effect's value; the choice is among all of them.
+        let values = classes.widen(plan.values);
         Ok(PlanReply {
-            action: plan.action as u32,
-            values: plan.values,
+            action: crate::plan::argmax(&values) as u32,
+            values,
             leaves: plan.stats.leaves as u64,
             model_calls: plan.stats.model_calls as u64,
             time_ms: plan.stats.micros as f64 / 1e3,
             depth: req.depth,
             planner: req.planner,
+            expanded: classes.actions().iter().map(|&a| a as u32).collect(),
         })
     }
 
