@@ -88,16 +88,21 @@ pub struct ConnectOptions {
     pub namespace: String,
     /// How long each request waits for its reply.
     pub timeout: Duration,
+    /// A JSON5 Zenoh config file (TLS, authentication, routers…), used as it is in place
+    /// of `endpoint` — as the Python client's `zenoh_config`.
+    pub zenoh_config: Option<std::path::PathBuf>,
 }
 
 impl Default for ConnectOptions {
-    /// `$GATS_ENDPOINT` or [`DEFAULT_ENDPOINT`], namespace `default`, 10 s.
+    /// `$GATS_ENDPOINT` or [`DEFAULT_ENDPOINT`], namespace `default`, 10 s, the Zenoh
+    /// config file `$GATS_ZENOH_CONFIG` if set.
     fn default() -> Self {
         ConnectOptions {
             endpoint: std::env::var("GATS_ENDPOINT")
                 .unwrap_or_else(|_| DEFAULT_ENDPOINT.to_string()),
             namespace: DEFAULT_NAMESPACE.to_string(),
             timeout: Duration::from_secs(10),
+            zenoh_config: std::env::var_os("GATS_ZENOH_CONFIG").map(Into::into),
         }
     }
 }
@@ -119,14 +124,21 @@ impl Client {
     /// Connects in Zenoh client mode and checks the protocol version.
     pub async fn connect(opts: ConnectOptions) -> Result<Client> {
         validate_namespace(&opts.namespace).map_err(ClientError::Unreachable)?;
-        let mut config = zenoh::Config::default();
-        config.insert_json5("mode", "\"client\"").map_err(zerr)?;
-        config
-            .insert_json5("connect/endpoints", &format!("[{:?}]", opts.endpoint))
-            .map_err(zerr)?;
-        config
-            .insert_json5("scouting/multicast/enabled", "false")
-            .map_err(zerr)?;
+        let config = match &opts.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| ClientError::Zenoh(format!("zenoh config {}: {e}", path.display())))?,
+            None => {
+                let mut config = zenoh::Config::default();
+                config.insert_json5("mode", "\"client\"").map_err(zerr)?;
+                config
+                    .insert_json5("connect/endpoints", &format!("[{:?}]", opts.endpoint))
+                    .map_err(zerr)?;
+                config
+                    .insert_json5("scouting/multicast/enabled", "false")
+                    .map_err(zerr)?;
+                config
+            }
+        };
         let session = zenoh::open(config).await.map_err(|e| {
             ClientError::Unreachable(format!("{}: {e}; is gats-serve running?", opts.endpoint))
         })?;

@@ -38,6 +38,7 @@ impl Server {
             endpoint: self.endpoint.clone(),
             namespace: namespace.into(),
             timeout: Duration::from_secs(10),
+            zenoh_config: None,
         }
     }
 }
@@ -192,6 +193,36 @@ async fn unreachable_server_and_unknown_namespace_are_errors() {
         .err()
         .expect("connected to nobody");
     assert!(matches!(err, ClientError::Unreachable(_)), "{err}");
+
+    // A Zenoh config file in place of the endpoint, as the Python client takes one.
+    let dir = std::env::temp_dir().join(format!("gats-zcfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("client.json5");
+    std::fs::write(
+        &file,
+        format!(
+            "{{ mode: \"client\", connect: {{ endpoints: [\"{}\"] }}, scouting: {{ multicast: {{ enabled: false }} }} }}",
+            server.endpoint
+        ),
+    )
+    .unwrap();
+    let by_file = ConnectOptions {
+        endpoint: "tcp/127.0.0.1:1".into(), // not used: the file says where
+        zenoh_config: Some(file.clone()),
+        ..server.opts("rs3")
+    };
+    let client = Client::connect(by_file).await.unwrap();
+    assert_eq!(client.info().await.unwrap().namespace, "rs3");
+    std::fs::write(&file, "{ not json5").unwrap();
+    let bad = ConnectOptions {
+        zenoh_config: Some(file),
+        ..server.opts("rs3")
+    };
+    assert!(matches!(
+        Client::connect(bad).await,
+        Err(ClientError::Zenoh(_))
+    ));
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A peer that answers gats keys with something other than a gats error body is named
@@ -222,6 +253,7 @@ async fn a_foreign_error_reply_is_not_a_timeout() {
         endpoint,
         namespace: "rogue".into(),
         timeout: Duration::from_secs(10),
+        zenoh_config: None,
     };
     let start = std::time::Instant::now();
     let err = Client::connect(opts)
