@@ -398,13 +398,25 @@ fn session_ids_are_unguessable_and_die_with_the_server() {
     call(&restarted, &k.step(fresh), &StepRequest { action: 0 }).unwrap();
 }
 
-/// A simulator whose steps fail while `fail` is set: copying otherwise.
-struct Flaky {
+/// Copying, with a hook on each model call: it can be made to fail (`fail`) or slow
+/// (`delay`).
+struct Hooked {
     inner: CopySim,
     fail: std::sync::atomic::AtomicBool,
+    delay: std::time::Duration,
 }
 
-impl gats_server::plan::WorldModel for Flaky {
+impl Hooked {
+    fn new(delay: std::time::Duration) -> Self {
+        Hooked {
+            inner: CopySim::new(6),
+            fail: false.into(),
+            delay,
+        }
+    }
+}
+
+impl gats_server::plan::WorldModel for Hooked {
     type State = Vec<u8>;
 
     fn num_actions(&self) -> usize {
@@ -417,6 +429,7 @@ impl gats_server::plan::WorldModel for Flaky {
         actions: &[usize],
         rng: &mut rand_pcg::Pcg64,
     ) -> gats_server::plan::BlockResult<Vec<gats_server::plan::Transition<Vec<u8>>>> {
+        std::thread::sleep(self.delay);
         if self.fail.load(std::sync::atomic::Ordering::Relaxed) {
             return Err(gats_server::plan::BlockError::Worker("model down".into()));
         }
@@ -424,7 +437,7 @@ impl gats_server::plan::WorldModel for Flaky {
     }
 }
 
-impl Simulator for Flaky {
+impl Simulator for Hooked {
     fn describe(&self) -> ModelInfo {
         self.inner.describe()
     }
@@ -447,10 +460,7 @@ impl Simulator for Flaky {
 #[test]
 fn a_failed_paired_step_leaves_both_halves_as_they_were() {
     let run = |fail_at: Option<usize>| -> Vec<StepReply> {
-        let sim = Flaky {
-            inner: CopySim::new(6),
-            fail: false.into(),
-        };
+        let sim = Hooked::new(std::time::Duration::ZERO);
         let svc = Service::new("t", rom(), Limits::default())
             .with_model(sim, 1)
             .unwrap();
@@ -494,57 +504,12 @@ fn plans_past_the_state_budget_are_refused_before_any_work() {
     assert_eq!(ok.values.len(), 6);
 }
 
-/// Copying, slowly: each model call takes `delay`.
-struct Slow {
-    inner: CopySim,
-    delay: std::time::Duration,
-}
-
-impl gats_server::plan::WorldModel for Slow {
-    type State = Vec<u8>;
-
-    fn num_actions(&self) -> usize {
-        self.inner.num_actions()
-    }
-
-    fn expand(
-        &self,
-        states: &[Vec<u8>],
-        actions: &[usize],
-        rng: &mut rand_pcg::Pcg64,
-    ) -> gats_server::plan::BlockResult<Vec<gats_server::plan::Transition<Vec<u8>>>> {
-        std::thread::sleep(self.delay);
-        self.inner.expand(states, actions, rng)
-    }
-}
-
-impl Simulator for Slow {
-    fn describe(&self) -> ModelInfo {
-        self.inner.describe()
-    }
-    fn state_of(&self, env: &mut gats_server::env::AtariEnv) -> Vec<u8> {
-        self.inner.state_of(env)
-    }
-    fn state_from_frames(&self, frames: &[u8]) -> Result<Vec<u8>, String> {
-        self.inner.state_from_frames(frames)
-    }
-    fn frames(&self, state: &Vec<u8>) -> Vec<u8> {
-        self.inner.frames(state)
-    }
-    fn leaf_values(&self, states: &[Vec<u8>]) -> gats_server::plan::BlockResult<Vec<Vec<f32>>> {
-        self.inner.leaf_values(states)
-    }
-}
-
 /// A saturated model lane answers `overloaded` at once and does nothing, while real-env
 /// steps, in their own lane, go on unhindered.
 #[test]
 fn model_load_is_shed_with_overloaded_and_never_stalls_real_steps() {
     use std::time::{Duration, Instant};
-    let sim = Slow {
-        inner: CopySim::new(6),
-        delay: Duration::from_millis(400),
-    };
+    let sim = Hooked::new(Duration::from_millis(400));
     let limits = Limits {
         max_model_requests: 2,
         admission_wait: Duration::from_millis(50),
