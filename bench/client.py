@@ -2,7 +2,10 @@
 
 - in-process ``ALE/Pong-v5`` + AtariPreprocessing + FrameStackObservation (one env);
 - ``gats/RealPong-v0`` over Zenoh, one env stepped sequentially (latency p50/p99);
-- the gats vector env with 8 and 16 sub-envs (one batched query per step).
+- the gats vector env with 8 and 16 sub-envs (one batched query per step);
+- EnvPool 1.2.5 in-process, 16 Pong-v5 envs on 2 threads: the fastest engine a user would
+  pick instead (a reference row, skipped with a note where ``envpool`` is not installed:
+  ``pip install envpool==1.2.5``).
 
     .venv/bin/python bench/client.py --endpoint tcp/127.0.0.1:7447 [--rounds 5] [--steps 1500]
 
@@ -16,6 +19,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from typing import Any
 
 import ale_py
 import gymnasium as gym
@@ -47,6 +51,26 @@ def vector_round(venv: gats_client.RealPongVectorEnv, steps: int, rng: np.random
     return batches * n / (time.perf_counter() - t)
 
 
+def envpool_round(pool: Any, steps: int, rng: np.random.Generator) -> float:
+    """Agent steps/s of an EnvPool vector env (random actions)."""
+    n = pool.spec.config.num_envs
+    t = time.perf_counter()
+    for _ in range(steps // n):
+        pool.step(rng.integers(0, 6, size=n))
+    return (steps // n) * n / (time.perf_counter() - t)
+
+
+def make_envpool() -> Any:
+    try:
+        import envpool  # type: ignore[import-not-found]
+    except ImportError:
+        print("# envpool not installed (pip install envpool==1.2.5): no reference row")
+        return None
+    pool = envpool.make("Pong-v5", env_type="gymnasium", num_envs=16, batch_size=16, num_threads=2)
+    pool.reset()
+    return pool
+
+
 def pct(xs: list[float], q: float) -> float:
     s = sorted(xs)
     return s[min(len(s) - 1, int(q * len(s)))]
@@ -66,6 +90,8 @@ def main() -> None:
     vecs = {n: gats_client.RealPongVectorEnv(n, endpoint=args.endpoint) for n in (8, 16)}
     for v in vecs.values():
         v.reset(seed=0)
+    pool = make_envpool()
+    pool_rate: list[float] = []
     single_round(remote, 100, rng)  # warm-up
     local_lat: list[float] = []
     remote_lat: list[float] = []
@@ -80,6 +106,8 @@ def main() -> None:
         remote_rate.append(len(lat) / sum(lat))
         for n, v in vecs.items():
             vec_rate[n].append(vector_round(v, args.steps * 2, rng))
+        if pool is not None:
+            pool_rate.append(envpool_round(pool, args.steps * 2, rng))
     base = statistics.median(local_rate)
     print(f"# rounds={args.rounds}; latency in ms per step, throughput in agent steps/s (medians)")
     print(
@@ -95,6 +123,9 @@ def main() -> None:
     for n, rates in vec_rate.items():
         m = statistics.median(rates)
         print(f"ROW vector{n}_steps_per_s {m:.0f} {base:.0f} {m / base:.2f}")
+    if pool_rate:
+        m, ep = statistics.median(vec_rate[16]), statistics.median(pool_rate)
+        print(f"ROW vector16_vs_envpool16_steps_per_s {m:.0f} {ep:.0f} {m / ep:.2f}")
     remote.close()
     for v in vecs.values():
         v.close()
