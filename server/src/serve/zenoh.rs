@@ -36,20 +36,32 @@ pub fn zenoh_config(opts: &ZenohOptions) -> anyhow::Result<zenoh::Config> {
     let mut config = match &opts.config_file {
         Some(p) => zenoh::Config::from_file(p)
             .map_err(|e| anyhow::anyhow!("zenoh config {}: {e}", p.display()))?,
-        None => {
-            let mut c = zenoh::Config::default();
-            c.insert_json5("scouting/multicast/enabled", "false")
-                .map_err(anyhow::Error::msg)?;
-            c
-        }
+        None => zenoh::Config::default(),
     };
+    // Multicast scouting stays off unless the file speaks of it (Zenoh's default is on).
+    let file_text = opts
+        .config_file
+        .as_ref()
+        .and_then(|p| std::fs::read_to_string(p).ok())
+        .unwrap_or_default();
+    if !file_text.contains("multicast") {
+        config
+            .insert_json5("scouting/multicast/enabled", "false")
+            .map_err(anyhow::Error::msg)?;
+    }
     config
         .insert_json5("mode", "\"peer\"")
         .map_err(anyhow::Error::msg)?;
+    // A file that names no listen endpoints would leave Zenoh's default, every interface:
+    // loopback unless someone asks for more.
+    let file_listens = |c: &zenoh::Config| {
+        let unset = zenoh::Config::default().get_json("listen/endpoints").ok();
+        c.get_json("listen/endpoints").ok() != unset
+    };
     let listen = match (&opts.listen, &opts.config_file) {
         (Some(l), _) => Some(l.clone()),
-        (None, None) => Some(vec![DEFAULT_ENDPOINT.to_string()]),
-        (None, Some(_)) => None,
+        (None, Some(_)) if file_listens(&config) => None,
+        (None, _) => Some(vec![DEFAULT_ENDPOINT.to_string()]),
     };
     if let Some(l) = listen {
         config
@@ -183,6 +195,39 @@ pub async fn shutdown_signal() {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_config_file_without_listen_endpoints_listens_on_loopback_only() {
+        let dir = std::env::temp_dir().join(format!("gats-zlisten-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (bare, own) = (dir.join("bare.json5"), dir.join("own.json5"));
+        std::fs::write(&bare, "{ mode: \"peer\" }").unwrap();
+        std::fs::write(&own, "{ listen: { endpoints: [\"tcp/127.0.0.1:7999\"] } }").unwrap();
+        let endpoints = |file: &std::path::Path| {
+            let opts = ZenohOptions {
+                config_file: Some(file.to_path_buf()),
+                listen: None,
+                connect: vec![],
+                max_message_bytes: None,
+            };
+            zenoh_config(&opts)
+                .unwrap()
+                .get_json("listen/endpoints")
+                .unwrap()
+        };
+        // It used to keep Zenoh's defaults: every interface, multicast scouting on.
+        assert_eq!(endpoints(&bare), format!("[\"{DEFAULT_ENDPOINT}\"]"));
+        let bare_opts = ZenohOptions {
+            config_file: Some(bare.clone()),
+            listen: None,
+            connect: vec![],
+            max_message_bytes: None,
+        };
+        let c = zenoh_config(&bare_opts).unwrap();
+        assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
+        assert_eq!(endpoints(&own), "[\"tcp/127.0.0.1:7999\"]");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn the_reassembly_limit_follows_the_payload_limit() {
