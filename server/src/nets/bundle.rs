@@ -397,6 +397,30 @@ impl WorldModel for Nets {
         let (frames, preds) = self.dream(&flat, actions, noise)?;
         Ok(transitions(&flat, &frames, preds))
     }
+
+    /// One encoder pass per parent serves all of its children (the encoder never sees
+    /// the action), with one noise plane per parent, shared by its children.
+    fn expand_children(
+        &self,
+        parents: &[Vec<u8>],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> BlockResult<Vec<Transition<Vec<u8>>>> {
+        let (p, k) = (parents.len(), actions.len());
+        let dev = &self.dev;
+        let x = signed_frames(&parents.concat(), p, FRAMES, SIDE, dev)?;
+        let z = Tensor::from_vec(draw_noise(rng, p, SIDE), (p, 1, SIDE, SIDE), dev)?;
+        let encoded = self.gdm.encode(&x, &z)?.repeat_each(k)?;
+        let acts: Vec<usize> = (0..p).flat_map(|_| actions.iter().copied()).collect();
+        let onehot = one_hot(&acts, self.num_actions, dev)?;
+        let frames = to_u8_frames(&self.gdm.decode(&encoded, &onehot)?)?;
+        let states: Vec<u8> = parents
+            .iter()
+            .flat_map(|s| std::iter::repeat_n(s.as_slice(), k).flatten().copied())
+            .collect();
+        let preds = self.predict_rewards(&states, &acts, &frames)?;
+        Ok(transitions(&states, &frames, preds))
+    }
 }
 
 /// Q or Q′ of [`Nets`] as a [`ValueFn`].
@@ -408,5 +432,68 @@ pub struct LeafValues<'a> {
 impl ValueFn<Vec<u8>> for LeafValues<'_> {
     fn values(&self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
         Ok(self.nets.q_values(self.leaf, &states.concat())?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nets::seeded_init;
+    use rand::SeedableRng;
+
+    /// The shared-encoder expansion is the plain one with each parent's noise plane
+    /// given to all of its children: frames within one quantisation level (batched GEMMs
+    /// round differently), reward predictions within 1e-4.
+    #[test]
+    fn children_share_their_parent_encoding_and_noise() {
+        let cfg = NetConfig {
+            ngf: 8,
+            gdm_residual: true,
+            gdm_delta_scale: 2.0,
+            gdm_noise_std: 0.1,
+        };
+        let nets = Nets::new(&cfg, 6, &Device::Cpu, NetVars::default()).unwrap();
+        let mut rng = Pcg64::seed_from_u64(3);
+        for (_, v) in nets.vars().named() {
+            seeded_init(v, &mut rng).unwrap();
+        }
+        let parents: Vec<Vec<u8>> = (0..2)
+            .map(|p| {
+                (0..FRAMES * PIX)
+                    .map(|i| ((i * 7 + p * 91) % 256) as u8)
+                    .collect()
+            })
+            .collect();
+        let actions = [0, 2, 3];
+        let shared = nets
+            .expand_children(&parents, &actions, &mut Pcg64::seed_from_u64(9))
+            .unwrap();
+        // The same noise, drawn per parent and repeated per child, through the whole net.
+        let planes = draw_noise(&mut Pcg64::seed_from_u64(9), 2, SIDE);
+        let mut states = Vec::new();
+        let mut noise = Vec::new();
+        let mut acts = Vec::new();
+        for (p, parent) in parents.iter().enumerate() {
+            for &a in &actions {
+                states.extend_from_slice(parent);
+                noise.extend_from_slice(&planes[p * PIX..(p + 1) * PIX]);
+                acts.push(a);
+            }
+        }
+        let (frames, preds) = nets.dream(&states, &acts, noise).unwrap();
+        let plain = transitions(&states, &frames, preds);
+        assert_eq!(shared.len(), 6);
+        for (s, q) in shared.iter().zip(&plain) {
+            let off = s
+                .next
+                .iter()
+                .zip(&q.next)
+                .filter(|(x, y)| x.abs_diff(**y) > 1)
+                .count();
+            assert_eq!(off, 0);
+            for (x, y) in s.outcome.probs.iter().zip(q.outcome.probs) {
+                assert!((x - y).abs() < 1e-4);
+            }
+        }
     }
 }

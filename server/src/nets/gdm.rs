@@ -136,6 +136,12 @@ impl Gdm {
     /// `frames (B, F, 84, 84)` in [-1, 1], `onehot (B, A)`, `noise (B, 1, 84, 84)` →
     /// next frame `(B, 1, 84, 84)` in [-1, 1].
     pub fn forward(&self, frames: &Tensor, onehot: &Tensor, noise: &Tensor) -> Result<Tensor> {
+        self.decode(&self.encode(frames, noise)?, onehot)
+    }
+
+    /// The encoder half: it never sees the action, so one pass serves every action of a
+    /// state (`Encoded::repeat_each`, then [`Gdm::decode`] per action).
+    pub fn encode(&self, frames: &Tensor, noise: &Tensor) -> Result<Encoded> {
         let noise = (noise * self.cfg.noise_std as f64)?;
         let mut x = Tensor::cat(&[frames, &noise], 1)?;
         let mut skips = Vec::with_capacity(6);
@@ -147,6 +153,14 @@ impl Gdm {
             x = gats_kernels::leaky_relu(&x, 0.2)?;
             skips.push(x.clone());
         }
+        let last = frames.narrow(1, self.cfg.frames - 1, 1)?.contiguous()?;
+        Ok(Encoded { skips, last })
+    }
+
+    /// The action-conditioned decoder half.
+    pub fn decode(&self, enc: &Encoded, onehot: &Tensor) -> Result<Tensor> {
+        let skips = &enc.skips;
+        let mut x = skips[5].clone();
         for (j, u) in self.up.iter().enumerate() {
             let (_, _, h, w) = x.dims4()?;
             let act = tiled_actions(onehot, h, w)?;
@@ -162,10 +176,34 @@ impl Gdm {
             }
         }
         if self.cfg.residual {
-            let last = frames.narrow(1, self.cfg.frames - 1, 1)?;
-            x = (last + (x * self.cfg.delta_scale as f64)?)?.clamp(-1f32, 1f32)?;
+            x = (&enc.last + (x * self.cfg.delta_scale as f64)?)?.clamp(-1f32, 1f32)?;
         }
         Ok(x)
+    }
+}
+
+/// The encoder's output for a batch of states: its six levels (the decoder's skips) and
+/// each state's last frame (the residual's base).
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    skips: Vec<Tensor>,
+    last: Tensor,
+}
+
+impl Encoded {
+    /// Each state's encoding `k` times in a row (state 0 k times, then state 1, …): the
+    /// encodings of a batch of parents for their `k` children each.
+    pub fn repeat_each(&self, k: usize) -> Result<Encoded> {
+        let b = self.last.dim(0)?;
+        let idx: Vec<u32> = (0..b as u32)
+            .flat_map(|i| std::iter::repeat_n(i, k))
+            .collect();
+        let idx = Tensor::from_vec(idx, b * k, self.last.device())?;
+        let pick = |t: &Tensor| t.index_select(&idx, 0);
+        Ok(Encoded {
+            skips: self.skips.iter().map(pick).collect::<Result<_>>()?,
+            last: pick(&self.last)?,
+        })
     }
 }
 
@@ -197,6 +235,53 @@ mod tests {
         let range = y.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(range <= 1.0, "tanh output out of range: {range}");
         assert_grads_reach(&y.sqr()?.mean_all()?, &vars.all_vars())
+    }
+
+    /// Encode + decode is the whole net, bit for bit; one encoder pass shared by a
+    /// state's children gives what the whole net gives each child (with the same noise
+    /// plane) up to the rounding of batched GEMMs, which the whole net shows too between
+    /// batch sizes.
+    #[test]
+    fn a_shared_encoding_decodes_to_the_unsplit_outputs() -> Result<()> {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let g = Gdm::new(
+            GdmConfig {
+                ngf: 8,
+                frames: 4,
+                num_actions: 6,
+                residual: true,
+                delta_scale: 2.0,
+                noise_std: 0.1,
+            },
+            VarBuilder::from_varmap(&vars, DType::F32, &dev),
+        )?;
+        let bits = |t: &Tensor| -> Result<Vec<u32>> {
+            Ok(t.flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .map(|x| x.to_bits())
+                .collect())
+        };
+        let gap = |a: &Tensor, b: &Tensor| -> Result<f32> {
+            (a - b)?.abs()?.max_all()?.to_scalar::<f32>()
+        };
+        let k = 3;
+        let x = Tensor::rand(-1f32, 1.0, (2, 4, 84, 84), &dev)?;
+        let z = Tensor::randn(0f32, 1.0, (2, 1, 84, 84), &dev)?;
+        let a2 = crate::nets::one_hot(&[2, 3], 6, &dev)?;
+        assert_eq!(
+            bits(&g.forward(&x, &a2, &z)?)?,
+            bits(&g.decode(&g.encode(&x, &z)?, &a2)?)?
+        );
+        let idx = Tensor::from_vec(vec![0u32, 0, 0, 1, 1, 1], 6, &dev)?;
+        let acts = crate::nets::one_hot(&[0, 2, 3, 0, 2, 3], 6, &dev)?;
+        let (xs, zs) = (x.index_select(&idx, 0)?, z.index_select(&idx, 0)?);
+        let whole = g.forward(&xs, &acts, &zs)?;
+        let shared = g.decode(&g.encode(&x, &z)?.repeat_each(k)?, &acts)?;
+        let tol = 1e-5;
+        assert!(gap(&whole, &shared)? < tol, "{}", gap(&whole, &shared)?);
+        Ok(())
     }
 
     #[test]

@@ -135,6 +135,25 @@ pub trait WorldModel {
         actions: &[usize],
         rng: &mut Pcg64,
     ) -> BlockResult<Vec<Transition<Self::State>>>;
+
+    /// Every one of `actions` from each parent, parent by parent (what a tree level
+    /// asks): `parents.len() × actions.len()` transitions. A model that can share work
+    /// between a state's children (the GDM's encoder) does so here.
+    fn expand_children(
+        &self,
+        parents: &[Self::State],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> BlockResult<Vec<Transition<Self::State>>> {
+        let states: Vec<Self::State> = parents
+            .iter()
+            .flat_map(|p| std::iter::repeat_n(p.clone(), actions.len()))
+            .collect();
+        let acts: Vec<usize> = (0..parents.len())
+            .flat_map(|_| actions.iter().copied())
+            .collect();
+        self.expand(&states, &acts, rng)
+    }
 }
 
 /// A [`Dynamics`] and a [`RewardModel`] of its states as one [`WorldModel`]: the

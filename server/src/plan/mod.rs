@@ -183,6 +183,20 @@ pub struct Restricted<'a, M: ?Sized> {
     pub actions: &'a [usize],
 }
 
+impl<M: ?Sized> Restricted<'_, M> {
+    /// The model's actions for planner actions.
+    fn map(&self, actions: &[usize]) -> BlockResult<Vec<usize>> {
+        actions
+            .iter()
+            .map(|&a| {
+                self.actions.get(a).copied().ok_or_else(|| {
+                    BlockError::Shape(format!("action {a} of {}", self.actions.len()))
+                })
+            })
+            .collect()
+    }
+}
+
 impl<M: WorldModel + ?Sized> WorldModel for Restricted<'_, M> {
     type State = M::State;
 
@@ -196,15 +210,17 @@ impl<M: WorldModel + ?Sized> WorldModel for Restricted<'_, M> {
         actions: &[usize],
         rng: &mut Pcg64,
     ) -> BlockResult<Vec<Transition<M::State>>> {
-        let mapped = actions
-            .iter()
-            .map(|&a| {
-                self.actions.get(a).copied().ok_or_else(|| {
-                    BlockError::Shape(format!("action {a} of {}", self.actions.len()))
-                })
-            })
-            .collect::<BlockResult<Vec<usize>>>()?;
-        self.model.expand(states, &mapped, rng)
+        self.model.expand(states, &self.map(actions)?, rng)
+    }
+
+    fn expand_children(
+        &self,
+        parents: &[M::State],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> BlockResult<Vec<Transition<M::State>>> {
+        self.model
+            .expand_children(parents, &self.map(actions)?, rng)
     }
 }
 

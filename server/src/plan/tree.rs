@@ -40,12 +40,8 @@ impl Planner for FullTree {
         let mut rewards: Vec<Vec<f32>> = Vec::with_capacity(self.depth);
         let mut conts: Vec<Vec<f32>> = Vec::with_capacity(self.depth);
         for _ in 0..self.depth {
-            let parents: Vec<M::State> = frontier
-                .iter()
-                .flat_map(|s| std::iter::repeat_n(s.clone(), a))
-                .collect();
-            let actions: Vec<usize> = (0..frontier.len()).flat_map(|_| 0..a).collect();
-            let edges = world.model.expand(&parents, &actions, rng)?;
+            let actions: Vec<usize> = (0..a).collect();
+            let edges = world.model.expand_children(&frontier, &actions, rng)?;
             rewards.push(edges.iter().map(|e| e.outcome.expected()).collect());
             conts.push(
                 edges

@@ -67,11 +67,10 @@ impl Planner for Uct {
             }
             // Expand (unless at the depth limit, where the node keeps its Q value).
             if nodes[cur].depth < self.depth {
-                let parents = vec![nodes[cur].state.clone(); a];
                 let actions: Vec<usize> = (0..a).collect();
                 let (next, preds): (Vec<_>, Vec<_>) = world
                     .model
-                    .expand(&parents, &actions, rng)?
+                    .expand_children(std::slice::from_ref(&nodes[cur].state), &actions, rng)?
                     .into_iter()
                     .map(|e| (e.next, e.outcome))
                     .unzip();
