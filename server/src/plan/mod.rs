@@ -165,7 +165,11 @@ impl ActionClasses {
         if values.len() == self.class_of.len() {
             return values;
         }
-        self.class_of.iter().map(|&c| values[c]).collect()
+        // A value function of another width (a user's model) gives NaN, not a panic.
+        self.class_of
+            .iter()
+            .map(|&c| values.get(c).copied().unwrap_or(f32::NAN))
+            .collect()
     }
 
     /// An action per group as the planner's actions.
