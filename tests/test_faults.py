@@ -64,12 +64,15 @@ def test_kill_and_restart_old_ids_refused_new_sessions_untouched() -> None:
 
 def test_a_frozen_server_times_out_cleanly_and_recovers() -> None:
     s = start_server("--no-model", namespace="frozen")
-    kw = {"endpoint": s.endpoint, "namespace": s.namespace, "timeout": 0.5}
+    kw = {"endpoint": s.endpoint, "namespace": s.namespace}
     try:
+        # Set up with the default timeout (a loaded machine may take a while), then
+        # freeze with a short one.
         env = gats_client.RealPongEnv(**kw)
         env.reset(seed=0)
         envs = gym.make_vec("gats/RealPong-v0", num_envs=3, **kw)
         envs.reset(seed=0)
+        env.conn.timeout = envs.unwrapped.conn.timeout = 0.5
         os.kill(s.proc.pid, signal.SIGSTOP)
         try:
             t = time.monotonic()
