@@ -54,7 +54,24 @@ fn main() -> anyhow::Result<()> {
     let root = env.observation();
     let classes = ActionClasses::by_effect(&env.action_meanings());
     let all = ActionClasses::all(6);
-    let values = nets.leaves(Leaf::QPrime);
+    let plan_once = |model: &dyn WorldModel<State = Vec<u8>>,
+                     set: &ActionClasses,
+                     depth: usize,
+                     rng: &mut Pcg64|
+     -> anyhow::Result<()> {
+        let m = Restricted {
+            model,
+            actions: set.actions(),
+        };
+        let values = nets.leaves(Leaf::QPrime);
+        let w = World {
+            model: &m,
+            value: &values,
+            gamma: 0.99,
+        };
+        FullTree { depth }.plan(&root, &w, rng)?;
+        Ok(())
+    };
     println!("ROW depth actions encoder median_ms (of {reps})");
     let time = |depth: usize, set: &ActionClasses, shared: bool| -> anyhow::Result<f64> {
         let mut ms = Vec::new();
@@ -62,28 +79,9 @@ fn main() -> anyhow::Result<()> {
             let mut rng = Pcg64::seed_from_u64(r as u64);
             let t = Instant::now();
             if shared {
-                let m = Restricted {
-                    model: &nets,
-                    actions: set.actions(),
-                };
-                let w = World {
-                    model: &m,
-                    value: &values,
-                    gamma: 0.99,
-                };
-                FullTree { depth }.plan(&root, &w, &mut rng)?;
+                plan_once(&nets, set, depth, &mut rng)?;
             } else {
-                let per_child = PerChild(&nets);
-                let m = Restricted {
-                    model: &per_child,
-                    actions: set.actions(),
-                };
-                let w = World {
-                    model: &m,
-                    value: &values,
-                    gamma: 0.99,
-                };
-                FullTree { depth }.plan(&root, &w, &mut rng)?;
+                plan_once(&PerChild(&nets), set, depth, &mut rng)?;
             }
             ms.push(t.elapsed().as_secs_f64() * 1e3);
         }

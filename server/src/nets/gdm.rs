@@ -214,6 +214,22 @@ mod tests {
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
+    /// A small residual GDM (ngf 8) at candle's initialisation.
+    fn small_residual_gdm(dev: &Device) -> Result<Gdm> {
+        let cfg = GdmConfig {
+            ngf: 8,
+            frames: 4,
+            num_actions: 6,
+            residual: true,
+            delta_scale: 2.0,
+            noise_std: 0.1,
+        };
+        Gdm::new(
+            cfg,
+            VarBuilder::from_varmap(&VarMap::new(), DType::F32, dev),
+        )
+    }
+
     #[test]
     fn shapes_and_gradient_flow() -> Result<()> {
         let dev = Device::Cpu;
@@ -244,18 +260,7 @@ mod tests {
     #[test]
     fn a_shared_encoding_decodes_to_the_unsplit_outputs() -> Result<()> {
         let dev = Device::Cpu;
-        let vars = VarMap::new();
-        let g = Gdm::new(
-            GdmConfig {
-                ngf: 8,
-                frames: 4,
-                num_actions: 6,
-                residual: true,
-                delta_scale: 2.0,
-                noise_std: 0.1,
-            },
-            VarBuilder::from_varmap(&vars, DType::F32, &dev),
-        )?;
+        let g = small_residual_gdm(&dev)?;
         let bits = |t: &Tensor| -> Result<Vec<u32>> {
             Ok(t.flatten_all()?
                 .to_vec1::<f32>()?
@@ -287,18 +292,7 @@ mod tests {
     #[test]
     fn the_action_changes_the_prediction() -> Result<()> {
         let dev = Device::Cpu;
-        let vars = VarMap::new();
-        let g = Gdm::new(
-            GdmConfig {
-                ngf: 8,
-                frames: 4,
-                num_actions: 6,
-                residual: true,
-                delta_scale: 2.0,
-                noise_std: 0.1,
-            },
-            VarBuilder::from_varmap(&vars, DType::F32, &dev),
-        )?;
+        let g = small_residual_gdm(&dev)?;
         let x = Tensor::rand(-1f32, 1.0, (1, 4, 84, 84), &dev)?;
         let z = Tensor::zeros((1, 1, 84, 84), DType::F32, &dev)?;
         let y0 = g.forward(&x, &crate::nets::one_hot(&[0], 6, &dev)?, &z)?;

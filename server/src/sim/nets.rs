@@ -18,11 +18,6 @@ use std::time::{Duration, Instant};
 /// How long a job may wait in the worker's queue by default: a client's default timeout.
 pub const DEFAULT_JOB_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// How late an expired job is, for its error (the deadline's distance from `now`).
-fn timeout_of(deadline: &Instant, now: Instant) -> Duration {
-    now.saturating_duration_since(*deadline)
-}
-
 /// Input of dream steps: frame stacks, actions, noise planes.
 pub struct DreamIn {
     /// `n × FRAMES × PIX` bytes.
@@ -48,7 +43,7 @@ pub enum JobError {
     #[error("model worker stopped")]
     Stopped,
     /// The job waited in the queue past its deadline and was dropped unrun.
-    #[error("the model is overloaded: the job waited past its deadline of {0:?}")]
+    #[error("the model is overloaded: the job was dropped {0:?} past its deadline")]
     Expired(Duration),
     /// The nets failed.
     #[error("model: {0}")]
@@ -205,13 +200,10 @@ fn run_batch(nets: &Nets, jobs: Vec<Job>) {
     let now = Instant::now();
     for j in jobs {
         if j.deadline < now {
+            let late = JobError::Expired(now.saturating_duration_since(j.deadline));
             match j.work {
-                Work::Dream(_, tx) => {
-                    drop(tx.send(Err(JobError::Expired(timeout_of(&j.deadline, now)))))
-                }
-                Work::Values(_, _, tx) => {
-                    drop(tx.send(Err(JobError::Expired(timeout_of(&j.deadline, now)))))
-                }
+                Work::Dream(_, tx) => drop(tx.send(Err(late))),
+                Work::Values(_, _, tx) => drop(tx.send(Err(late))),
             }
             continue;
         }
