@@ -80,6 +80,7 @@ fn main() {
             residual: false,
             delta_scale: 2.0,
             noise_std: 0.1,
+            delta_shrink: 0.0,
         };
         let g = Gdm::new(cfg, VarBuilder::from_varmap(&gv, DType::F32, &dev)).unwrap();
         for b in [1, 6, 36] {

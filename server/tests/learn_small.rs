@@ -5,7 +5,7 @@
 use clap::Parser;
 use gats_schemas::EnvOptions;
 use gats_server::env::{AtariEnv, Rom};
-use gats_server::learn::nets::{Agent, FRAMES, SIDE};
+use gats_server::learn::nets::{Agent, Chains, FRAMES, SIDE};
 use gats_server::learn::replay::{Replay, Taken};
 use gats_server::learn::Config;
 use gats_server::nets::Leaf;
@@ -145,6 +145,7 @@ fn gdm_learns_the_motion_of_a_short_trajectory_and_rp_its_rewards() {
     let mut rng = Pcg64::seed_from_u64(2);
     let agent = Agent::new(&cfg, 6, &candle_core::Device::Cpu, &mut rng).unwrap();
     let mut opts = agent.optimisers(&cfg).unwrap();
+    let mut chains = Chains::default();
     let before = one_step_errors(&agent, &replay, &mut rng);
     let (before, copy) = (before.changed, before.copy_changed);
     // A residual GDM starts as "nothing moves".
@@ -153,7 +154,7 @@ fn gdm_learns_the_motion_of_a_short_trajectory_and_rp_its_rewards() {
     let mut last = None;
     for u in 0..150 {
         last = agent
-            .model_update(&mut opts, &replay, &cfg, u, &mut rng)
+            .model_update(&mut opts, &mut chains, &replay, &cfg, u, &mut rng)
             .unwrap();
     }
     let Rollout {
@@ -345,12 +346,13 @@ fn gdm_overfits_a_short_trajectory_to_a_low_8_step_error() {
     let mut rng = Pcg64::seed_from_u64(2);
     let agent = Agent::new(&cfg, 6, &candle_core::Device::Cpu, &mut rng).unwrap();
     let mut opts = agent.optimisers(&cfg).unwrap();
+    let mut chains = Chains::default();
     let starts = || (3..152u64).step_by(5);
     let before = rollout_errors(&agent, &replay, 8, starts(), &mut rng);
     let t0 = std::time::Instant::now();
     for u in 0..200 {
         agent
-            .model_update(&mut opts, &replay, &cfg, u, &mut rng)
+            .model_update(&mut opts, &mut chains, &replay, &cfg, u, &mut rng)
             .unwrap();
     }
     let r = rollout_errors(&agent, &replay, 8, starts(), &mut rng);

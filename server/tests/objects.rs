@@ -207,3 +207,42 @@ fn errors_and_changed_pixels_on_made_up_frames() {
     assert_eq!(changed_pixel_l1(&real, &real, &synced), (0.0, 2));
     assert_eq!(changed_pixel_l1(&pred, &real, &real), (0.0, 0));
 }
+
+#[test]
+fn off_background_counts_the_ball_on_real_frames_and_speckle_on_made_up_ones() {
+    use gats_server::env::objects::{off_background, FAINT};
+    let rom = Rom::locate(None).expect("ROM: run scripts/setup");
+    let mut env = AtariEnv::new(&rom, EnvOptions::default()).expect("env");
+    env.reset(Some(5));
+    let mut rng = Pcg64::seed_from_u64(5);
+    let (mut with_ball, mut most) = (0, 0);
+    for _ in 0..600 {
+        let s = env.step(rng.gen_range(0..6)).expect("step");
+        if s.terminated || s.truncated {
+            env.reset(None);
+        }
+        let frame = env.newest_frame();
+        let n = off_background(frame);
+        // The real playfield is the background but for the ball's few pixels.
+        if Objects::detect(frame).ball.is_some() {
+            assert!(n >= 1);
+            with_ball += 1;
+        }
+        most = most.max(n);
+    }
+    assert!(with_ball > 200, "the ball is often in play: {with_ball}");
+    assert!(most <= 12, "at most a ball's worth of pixels: {most}");
+
+    // Faint speckle the object detector ignores is counted; the walls and paddles' columns
+    // are not the playfield.
+    let mut f = blank();
+    assert_eq!(off_background(&f), 0);
+    for c in 20..40 {
+        f[30 * SIDE + c] = BACKGROUND + FAINT + 1;
+    }
+    f[30 * SIDE + 50] = BACKGROUND + FAINT;
+    f[5 * SIDE + 30] = 236;
+    f[40 * SIDE + 74] = 147;
+    assert_eq!(off_background(&f), 20);
+    assert_eq!(Objects::detect(&f).ball, None);
+}

@@ -44,6 +44,10 @@ fn tiny() -> Config {
         "60",
         "--self-feed-ramp",
         "4",
+        "--chain-batch",
+        "2",
+        "--chain-len",
+        "3",
     ])
     .config
 }

@@ -288,8 +288,8 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
         ],
     )?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
-    if let Some(rows) = eval::rollout_strip(agent, &held_out, a.horizon, &mut rng)? {
-        plot::frame_strip(&run.join("eval_frames.png"), &rows, 84)?;
+    if let Some(strip) = eval::rollout_strip(agent, &held_out, a.horizon, &mut rng)? {
+        plot::frame_strip(&run.join("eval_frames.png"), &strip, 84)?;
     }
     let mut json = serde_json::to_value(&f)?;
     if a.play_steps > 0 {
@@ -302,7 +302,7 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
         };
         let played = eval::long_horizon(&sim, q, rom, opts.clone(), a.play_steps, a.seed)?;
         let mut csv = String::from(
-            "env,steps,player_points_per_1k,opponent_points_per_1k,mean_rally_steps,ball_share,episodes\n",
+            "env,steps,player_points_per_1k,opponent_points_per_1k,mean_rally_steps,ball_share,off_background_px,episodes\n",
         );
         for (name, p) in [
             ("dream", played.dream),
@@ -310,12 +310,13 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
             ("real", played.real),
         ] {
             csv.push_str(&format!(
-                "{name},{},{:.3},{:.3},{:.2},{:.4},{}\n",
+                "{name},{},{:.3},{:.3},{:.2},{:.4},{:.2},{}\n",
                 p.steps,
                 p.player_points_per_1k,
                 p.opponent_points_per_1k,
                 p.mean_rally_steps,
                 p.ball_share,
+                p.off_background_px,
                 p.episodes
             ));
             for (k, v) in serde_json::to_value(p)?.as_object().into_iter().flatten() {
@@ -323,6 +324,19 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
             }
         }
         std::fs::write(run.join("eval_play.csv"), csv)?;
+        let [dreamed, real] = played.snapshots;
+        plot::frame_strip(
+            &run.join("eval_long.png"),
+            &plot::Strip {
+                title: "Long-horizon play, one policy: the self-fed dream and the real game",
+                columns: eval::SNAPSHOT_STEPS
+                    .iter()
+                    .map(|t| format!("step {t}"))
+                    .collect(),
+                rows: vec![("dream", dreamed), ("real", real)],
+            },
+            84,
+        )?;
     }
     json["eval_repeat_action_probability"] = opts.repeat_action_probability.into();
     // Record the figures in the checkpoint's metadata (served by gats-serve's info).

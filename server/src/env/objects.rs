@@ -123,6 +123,22 @@ fn ball_y(ram: f32) -> f32 {
     0.4 * ram - 5.17
 }
 
+/// How far from the background a playfield pixel may be and still count as background
+/// in [`off_background`]: resizing leaves real frames' empty playfield exactly at 87.
+pub const FAINT: u8 = 2;
+
+/// Playfield pixels (between the walls and the paddles' columns) further than [`FAINT`]
+/// from the background: the ball's few pixels in a real frame; in a generated one also
+/// whatever the generator leaves behind (trails, speckle) that the object detector's
+/// threshold does not see.
+pub fn off_background(frame: &[u8]) -> usize {
+    assert_eq!(frame.len(), SIDE * SIDE, "the detector reads 84×84 frames");
+    (ROWS.0..=ROWS.1)
+        .flat_map(|r| (BALL_COLS.0..=BALL_COLS.1).map(move |c| frame[r * SIDE + c]))
+        .filter(|v| v.abs_diff(BACKGROUND) > FAINT)
+        .count()
+}
+
 /// Pong's minimal-set action that moves the player's paddle up (RIGHT).
 pub const UP: usize = 2;
 /// The action that moves it down (LEFT).

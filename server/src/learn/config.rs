@@ -32,6 +32,10 @@ fn one_usize() -> usize {
     1
 }
 
+fn thirty_two() -> usize {
+    32
+}
+
 fn dqn_adam_eps() -> f64 {
     1.5e-4
 }
@@ -114,6 +118,12 @@ pub struct Config {
     #[arg(long, default_value_t = 2.0)]
     #[serde(default = "one")]
     pub gdm_delta_scale: f32,
+    /// Residual GDM: changes smaller than this many pixel levels (of 255) are dropped and
+    /// larger ones shrunk by it, so the background does not gather faint leftovers over a
+    /// long dream (see server/README.md). 0: every change kept (all runs before it).
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub gdm_delta_shrink: f32,
     /// Standard deviation of the GDM's Gaussian noise plane. At 1 it drowns the ball (a
     /// one- or two-pixel object) in the first layer. Runs saved before this flag used 1.
     #[arg(long, default_value_t = 0.1)]
@@ -146,12 +156,32 @@ pub struct Config {
     #[arg(long, default_value_t = 0.0)]
     #[serde(default)]
     pub motion_weight: f32,
+    /// Count the motion weights' changes against the newest frame the GDM was given (its
+    /// own, in self-fed steps and chains) instead of the real previous frame: its own
+    /// mistakes then weigh like the ball. Model stage 5 trained so; on small runs it
+    /// spreads the weight over every imperfect pixel and the GDM learns motion more slowly
+    /// (`server/tests/learn_small.rs` fails with it), so it is off by default.
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    #[serde(default)]
+    pub motion_against_fed: bool,
     /// Weight of the adversarial loss.
     #[arg(long, default_value_t = 1.0)]
     pub lambda_adv: f32,
     /// Self-fed steps of the multi-step GDM loss (authors: 3).
     #[arg(long, default_value_t = 3)]
     pub rollout_len: usize,
+    /// Long self-fed chains (not in the paper; see server/README.md): a pool of this many
+    /// rollouts, each advanced one step per model update on the GDM's own (u8-rounded,
+    /// as served) frames and trained toward the real frames of its sequence, so that the
+    /// generator learns to correct what it feeds itself far past `--rollout-len`. 0: none.
+    #[arg(long, default_value_t = 0)]
+    #[serde(default)]
+    pub chain_batch: usize,
+    /// Steps a chain lives before it restarts from a real stack (ages in the pool spread
+    /// evenly over 0..this).
+    #[arg(long, default_value_t = 32)]
+    #[serde(default = "thirty_two")]
+    pub chain_len: usize,
     /// Model updates over which scheduled sampling moves from real to self-fed inputs.
     #[arg(long, default_value_t = 20_000)]
     pub self_feed_ramp: u64,
@@ -205,6 +235,7 @@ impl Config {
             gdm_residual: self.gdm_residual,
             gdm_delta_scale: self.gdm_delta_scale,
             gdm_noise_std: self.gdm_noise_std,
+            gdm_delta_shrink: self.gdm_delta_shrink,
         }
     }
 
@@ -228,11 +259,12 @@ impl Config {
             || self.gan_batch == 0
             || self.ngf == 0
             || self.rollout_len == 0
+            || self.chain_len == 0
             || self.rp_updates == 0
             || self.n_step == 0
         {
             return Err(
-                "batch sizes, --ngf, --rollout-len, --rp-updates and --n-step must be positive"
+                "batch sizes, --ngf, --rollout-len, --chain-len, --rp-updates and --n-step must be positive"
                     .into(),
             );
         }

@@ -8,8 +8,9 @@
 //! The held-out play mixes the agent, a frame-based ball tracker and random actions
 //! ([`MixedPolicy`]), so that it has rallies, points to both sides and serves.
 
+use super::plot::Strip;
 use super::replay::{Replay, Taken};
-use crate::env::objects::{changed_pixel_l1, track, ObjectErrors};
+use crate::env::objects::{changed_pixel_l1, off_background, track, ObjectErrors};
 use crate::env::{AtariEnv, Objects, Rom};
 use crate::nets::rp::{reward_class, REWARD_CLASSES};
 use crate::nets::{one_hot, signed_frames};
@@ -254,9 +255,16 @@ pub struct PlayStats {
     pub mean_rally_steps: f64,
     /// Share of frames with a ball on the playfield.
     pub ball_share: f64,
+    /// Mean playfield pixels per frame off the background
+    /// ([`off_background`](crate::env::objects::off_background)): the ball's few in
+    /// the real game; more in a dream that leaves trails or speckle.
+    pub off_background_px: f64,
     /// Episodes begun (resets).
     pub episodes: u64,
 }
+
+/// The steps of a long-horizon run whose frames [`LongHorizon`] keeps, to show.
+pub const SNAPSHOT_STEPS: [u64; 8] = [1, 10, 25, 50, 100, 200, 400, 800];
 
 #[derive(Default)]
 struct Tally {
@@ -266,7 +274,9 @@ struct Tally {
     rally: u64,
     rallies: Vec<u64>,
     ball: u64,
+    off: u64,
     episodes: u64,
+    snapshots: Vec<Vec<u8>>,
 }
 
 impl Tally {
@@ -279,6 +289,10 @@ impl Tally {
         self.steps += 1;
         self.rally += 1;
         self.ball += Objects::detect(frame).ball.is_some() as u64;
+        self.off += off_background(frame) as u64;
+        if SNAPSHOT_STEPS.contains(&self.steps) {
+            self.snapshots.push(frame.to_vec());
+        }
         if reward != 0.0 {
             if reward > 0.0 {
                 self.won += 1;
@@ -302,13 +316,14 @@ impl Tally {
                 self.rallies.iter().sum::<u64>() as f64 / self.rallies.len() as f64
             },
             ball_share: self.ball as f64 / self.steps.max(1) as f64,
+            off_background_px: self.off as f64 / self.steps.max(1) as f64,
             episodes: self.episodes,
         }
     }
 }
 
 /// Long-horizon play in the dream and in the real env under one policy.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct LongHorizon {
     /// The dream as served: rewards drawn from the RP's probabilities.
     pub dream: PlayStats,
@@ -317,6 +332,9 @@ pub struct LongHorizon {
     pub dream_argmax: PlayStats,
     /// The real env.
     pub real: PlayStats,
+    /// The dream's and the real env's frames at [`SNAPSHOT_STEPS`] of the whole run (as
+    /// far as it went), in that order.
+    pub snapshots: [Vec<Vec<u8>>; 2],
 }
 
 /// [`MixedPolicy`] for `steps` agent steps in the dream of `sim` (reset from a real
@@ -354,6 +372,7 @@ pub fn long_horizon<S: Simulator>(
     }
 
     let dreamed = tally.stats();
+    let dream_snapshots = std::mem::take(&mut tally.snapshots);
     let mut env = AtariEnv::new(rom, opts)?;
     let mut policy = MixedPolicy::new(n, seed);
     let mut tally = Tally::default();
@@ -374,6 +393,7 @@ pub fn long_horizon<S: Simulator>(
         dream: dreamed,
         dream_argmax: argmax.stats(),
         real: tally.stats(),
+        snapshots: [dream_snapshots, tally.snapshots],
     })
 }
 
@@ -406,13 +426,14 @@ fn rollouts(
 }
 
 /// Rows real | generated | 3×|difference| of one `horizon`-step rollout from a random
-/// start in `replay`, for a PNG strip; `None` if no such sequence is stored yet.
+/// start in `replay`, for a PNG ([`plot::frame_strip`](super::plot::frame_strip));
+/// `None` if no such sequence is stored yet.
 pub fn rollout_strip(
     nets: &Nets,
     replay: &Replay,
     horizon: usize,
     rng: &mut Pcg64,
-) -> anyhow::Result<Option<Vec<Vec<Vec<u8>>>>> {
+) -> anyhow::Result<Option<Strip<'static>>> {
     let Some(ts) = replay.sample(rng, 1, horizon, 0.0) else {
         return Ok(None);
     };
@@ -430,7 +451,11 @@ pub fn rollout_strip(
                 .collect()
         })
         .collect();
-    Ok(Some(vec![real, gen, diff]))
+    Ok(Some(Strip {
+        title: "A self-fed GDM rollout from a held-out start, with the real actions",
+        columns: (1..=horizon).map(|k| format!("k={k}")).collect(),
+        rows: vec![("real", real), ("GDM", gen), ("|diff|x3", diff)],
+    }))
 }
 
 /// The figures of one rollout step k, pooled over rollouts: `[model, copy]`.

@@ -75,6 +75,8 @@ metrics_row! {
         rp_acc: "{:.4}",
         /// Q′'s TD loss.
         qp_loss: "{:.6}",
+        /// GDM L1 of the long self-fed chains' step (NaN without chains).
+        chain_l1: "{:.6}",
         /// Share of self-fed GDM inputs.
         self_fed: "{:.4}",
         /// Model updates per wall second.
@@ -134,16 +136,17 @@ mod tests {
             gdm_w: f64::NAN,
             rp_acc: 0.75,
             qp_loss: 0.125,
+            chain_l1: f64::NAN,
             self_fed: 1.0,
             updates_per_s: 0.2,
         };
         assert_eq!(
             ModelRow::header(),
-            "update,gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss,self_fed,updates_per_s"
+            "update,gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss,chain_l1,self_fed,updates_per_s"
         );
         assert_eq!(
             row.csv(),
-            "40,0.500000,0.250000,NaN,0.7500,0.125000,1.0000,0.200"
+            "40,0.500000,0.250000,NaN,0.7500,0.125000,NaN,1.0000,0.200"
         );
         let dir = std::env::temp_dir().join(format!("gats-metrics-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

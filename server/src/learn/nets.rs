@@ -5,12 +5,12 @@
 use super::config::Config;
 use super::optim::Optim;
 use super::replay::Replay;
-use crate::nets::bundle::{NetVars, Nets};
+use crate::nets::bundle::{next_stacks, NetVars, Nets};
 use crate::nets::critic::Critic;
 use crate::nets::q::QNet;
 use crate::nets::rp::reward_class;
 use crate::nets::sn::SN_SUFFIX;
-use crate::nets::{noise, one_hot, seeded_init, signed_frames, unit_frames};
+use crate::nets::{noise, one_hot, seeded_init, signed_frames, to_u8_frames, unit_frames};
 pub use crate::nets::{Leaf, FRAMES, PIX, SIDE};
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{VarBuilder, VarMap};
@@ -85,6 +85,79 @@ pub struct ModelStats {
     pub rp_acc: f32,
     /// Q′ Huber loss.
     pub qp_loss: f32,
+    /// Mean L1 of the long self-fed chains' step (NaN without chains).
+    pub chain_l1: f32,
+}
+
+/// A pool of long self-fed GDM rollouts (see `--chain-batch`): each chain holds a stack
+/// the GDM made itself (u8-rounded, as a served dream holds it) and the replay time of
+/// the real transition it predicts next. Saved in checkpoints, so a run resumes exactly.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Chains {
+    /// Per chain: the time of its stack's newest frame (the next transition's start).
+    at: Vec<u64>,
+    /// Per chain: steps it has lived, and the steps it lives.
+    age: Vec<u32>,
+    life: Vec<u32>,
+    /// The chains' stacks, `FRAMES·PIX` bytes each.
+    #[serde(with = "serde_bytes")]
+    stacks: Vec<u8>,
+}
+
+impl Chains {
+    /// Chains alive.
+    pub fn len(&self) -> usize {
+        self.at.len()
+    }
+
+    /// No chain yet.
+    pub fn is_empty(&self) -> bool {
+        self.at.is_empty()
+    }
+
+    /// The pool as bytes (MessagePack), for a checkpoint.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        rmp_serde::to_vec(self).expect("chains serialise")
+    }
+
+    /// A pool saved by [`Chains::to_bytes`].
+    pub fn from_bytes(bytes: &[u8]) -> std::result::Result<Chains, String> {
+        let c: Chains = rmp_serde::from_slice(bytes).map_err(|e| format!("chains: {e}"))?;
+        let n = c.at.len();
+        if c.age.len() != n || c.life.len() != n || c.stacks.len() != n * FRAMES * PIX {
+            return Err("chains: inconsistent lengths".into());
+        }
+        Ok(c)
+    }
+
+    /// Fills the pool to `n` chains and restarts every chain that has lived its life or
+    /// whose next transition is no longer stored (an episode's end, or the replay
+    /// overwrote it) from a real stack. A chain lives `len` steps; the first `n` live
+    /// 1..=len steps each, so that ages spread evenly over 0..len. `false` when the replay
+    /// has no sequence of `len` transitions.
+    fn refill(&mut self, replay: &Replay, n: usize, len: usize, rng: &mut Pcg64) -> bool {
+        let pix = FRAMES * PIX;
+        let fresh = |rng: &mut Pcg64| replay.sample(rng, 1, len, 0.0).map(|t| t[0]);
+        for i in 0..self.at.len() {
+            let alive = self.age[i] < self.life[i] && replay.valid_sequence(self.at[i], 1);
+            if alive {
+                continue;
+            }
+            let Some(t) = fresh(rng) else { return false };
+            let mut stack = Vec::with_capacity(pix);
+            replay.write_stack(t, &mut stack);
+            self.stacks[i * pix..(i + 1) * pix].copy_from_slice(&stack);
+            (self.at[i], self.age[i], self.life[i]) = (t, 0, len as u32);
+        }
+        while self.at.len() < n {
+            let Some(t) = fresh(rng) else { return false };
+            replay.write_stack(t, &mut self.stacks);
+            self.at.push(t);
+            self.age.push(0);
+            self.life.push(rng.gen_range(1..=len as u32));
+        }
+        true
+    }
 }
 
 fn stacks(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
@@ -103,13 +176,36 @@ fn frames_at(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
 }
 
 /// Per-pixel loss weights `1 + extra · [|real − prev| > 1/255]` for frames in [-1, 1]
-/// (one pixel level is 2/255 there): the pixels the true next frame changes.
+/// (one pixel level is 2/255 there), `prev` the real frame before (the pixels the true
+/// next frame changes) or, with `--motion-against-fed`, the newest frame the GDM was
+/// given.
 fn motion_weights(real: &Tensor, prev: &Tensor, extra: f32) -> Result<Tensor> {
     let changed = (real - prev)?
         .abs()?
         .gt(1.0 / 255.0)?
         .to_dtype(DType::F32)?;
     (changed * extra as f64)? + 1.0
+}
+
+/// The GDM's L1 and L2 of `pred` against `real` (frames in [-1, 1]), each pixel weighted
+/// by [`motion_weights`] against `prev` when `motion_weight > 0`.
+fn pixel_losses(
+    pred: &Tensor,
+    real: &Tensor,
+    prev: &Tensor,
+    motion_weight: f32,
+) -> Result<(Tensor, Tensor)> {
+    let diff = (pred - real)?;
+    if motion_weight > 0.0 {
+        let w = motion_weights(real, prev, motion_weight)?;
+        let mean_w = w.mean_all()?;
+        Ok((
+            (&w * diff.abs()?)?.mean_all()?.div(&mean_w)?,
+            (&w * diff.sqr()?)?.mean_all()?.div(&mean_w)?,
+        ))
+    } else {
+        Ok((diff.abs()?.mean_all()?, diff.sqr()?.mean_all()?))
+    }
 }
 
 fn huber(x: &Tensor, delta: f32) -> Result<Tensor> {
@@ -299,10 +395,12 @@ impl Agent {
         huber(&(q - y)?, cfg.huber_delta)
     }
 
-    /// One update of GDM (multi-step, scheduled sampling), critic, RP and Q′.
+    /// One update of GDM (multi-step, scheduled sampling, and the long `chains` when
+    /// `cfg.chain_batch > 0`), critic, RP and Q′.
     pub fn model_update(
         &self,
         opts: &mut Optimisers,
+        chains: &mut Chains,
         replay: &Replay,
         cfg: &Config,
         updates: u64,
@@ -337,25 +435,23 @@ impl Agent {
             let pred = self
                 .gdm
                 .forward(&cur, &one_hot(acts, self.num_actions, dev)?, &z)?;
-            let diff = (&pred - &real)?;
-            let (e1, e2) = if cfg.motion_weight > 0.0 {
-                let w = motion_weights(&real, &prev, cfg.motion_weight)?;
-                let mean_w = w.mean_all()?;
-                (
-                    (&w * diff.abs()?)?.mean_all()?.div(&mean_w)?,
-                    (&w * diff.sqr()?)?.mean_all()?.div(&mean_w)?,
-                )
-            } else {
-                (diff.abs()?.mean_all()?, diff.sqr()?.mean_all()?)
-            };
+            let (e1, e2) = pixel_losses(&pred, &real, &prev, cfg.motion_weight)?;
             l1 = (l1 + e1)?;
             l2 = (l2 + e2)?;
-            prev = real.clone();
             if k == 0 {
                 fake0 = Some(pred.clone());
                 real0 = Some(real.clone());
             }
-            let fed = if rng.gen_bool(p_self) { pred } else { real };
+            let fed = if rng.gen_bool(p_self) {
+                pred
+            } else {
+                real.clone()
+            };
+            prev = if cfg.motion_against_fed {
+                fed.detach()
+            } else {
+                real
+            };
             cur = Tensor::cat(&[&cur.narrow(1, 1, FRAMES - 1)?, &fed], 1)?;
         }
         let (l1, l2) = ((l1 / l as f64)?, (l2 / l as f64)?);
@@ -377,15 +473,20 @@ impl Agent {
         let w = (&d_real - &d_fake)?;
         opts.critic.backward_step(&w.neg()?)?;
 
-        // Generator: adversarial + λ1 L1 + λ2 L2.
+        // Generator: adversarial + λ1 L1 + λ2 L2 (of the rollout, and of the chains' step).
         let adv = self
             .critic
             .forward_t(&first, &fake0, &a0, false)?
             .mean_all()?
             .neg()?;
-        let g_loss = ((adv * cfg.lambda_adv as f64)?
+        let mut g_loss = ((adv * cfg.lambda_adv as f64)?
             + (&l1 * cfg.lambda_l1 as f64)?
             + (&l2 * cfg.lambda_l2 as f64)?)?;
+        let mut chain_l1 = f32::NAN;
+        if let Some((c1, c2)) = self.chain_step(chains, replay, cfg, rng)? {
+            chain_l1 = c1.to_scalar()?;
+            g_loss = ((g_loss + (c1 * cfg.lambda_l1 as f64)?)? + (c2 * cfg.lambda_l2 as f64)?)?;
+        }
         opts.gdm.backward_step(&g_loss)?;
 
         let mut rp_acc = None;
@@ -399,7 +500,50 @@ impl Agent {
             w: w.to_scalar()?,
             rp_acc: rp_acc.unwrap_or(f32::NAN),
             qp_loss: qp_loss.unwrap_or(f32::NAN),
+            chain_l1,
         }))
+    }
+
+    /// Advances every chain one step: the GDM's next frame from each chain's stack and
+    /// the real action, its losses against the real next frame (returned, for the
+    /// generator's loss), and the frame rounded to u8 and pushed onto the chain's stack
+    /// (no gradient flows back through a chain). `None` without chains.
+    fn chain_step(
+        &self,
+        chains: &mut Chains,
+        replay: &Replay,
+        cfg: &Config,
+        rng: &mut Pcg64,
+    ) -> Result<Option<(Tensor, Tensor)>> {
+        let n = cfg.chain_batch;
+        if n == 0 || !chains.refill(replay, n, cfg.chain_len, rng) {
+            return Ok(None);
+        }
+        let dev = &self.dev;
+        let cur = signed_frames(&chains.stacks, n, FRAMES, SIDE, dev)?;
+        let acts: Vec<usize> = chains
+            .at
+            .iter()
+            .map(|&t| replay.taken(t).map_or(0, |x| x.action as usize))
+            .collect();
+        let real = signed_frames(&frames_at(replay, &chains.at, 1), n, 1, SIDE, dev)?;
+        let prev = if cfg.motion_against_fed {
+            cur.narrow(1, FRAMES - 1, 1)?
+        } else {
+            signed_frames(&frames_at(replay, &chains.at, 0), n, 1, SIDE, dev)?
+        };
+        let z = noise(rng, n, SIDE, dev)?;
+        let pred = self
+            .gdm
+            .forward(&cur, &one_hot(&acts, self.num_actions, dev)?, &z)?;
+        let losses = pixel_losses(&pred, &real, &prev, cfg.motion_weight)?;
+        let frames = to_u8_frames(&pred.detach())?;
+        chains.stacks = next_stacks(&chains.stacks, &frames);
+        for i in 0..n {
+            chains.at[i] += 1;
+            chains.age[i] += 1;
+        }
+        Ok(Some(losses))
     }
 
     /// RP update on real transitions, oversampling nonzero rewards; returns accuracy.
@@ -478,5 +622,92 @@ impl Agent {
         let loss = self.td_loss(&self.q_prime, &gen, replay, &next_ts, cfg)?;
         opt.backward_step(&loss)?;
         Ok(Some(loss.to_scalar::<f32>()?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::replay::Taken;
+    use rand::SeedableRng;
+
+    /// Two episodes of 12 transitions; frame t is filled with the value t.
+    fn replay() -> Replay {
+        let mut r = Replay::new(2000, SIDE, FRAMES);
+        for episode in 0..2u8 {
+            let base = episode * 13;
+            r.push_start(&[base; PIX]);
+            for i in 1..=12u8 {
+                let taken = Taken {
+                    action: i % 6,
+                    reward: 0.0,
+                    terminal: i == 12,
+                };
+                r.push_step(taken, &[base + i; PIX]);
+            }
+        }
+        r
+    }
+
+    fn real_stack(r: &Replay, t: u64) -> Vec<u8> {
+        let mut s = Vec::new();
+        assert!(r.write_stack(t, &mut s));
+        s
+    }
+
+    #[test]
+    fn chains_start_real_stay_in_their_episode_and_spread_their_ages() {
+        let r = replay();
+        let mut rng = Pcg64::seed_from_u64(1);
+        let mut c = Chains::default();
+        assert!(c.refill(&r, 16, 4, &mut rng));
+        assert_eq!(c.len(), 16);
+        let pix = FRAMES * PIX;
+        for i in 0..c.len() {
+            assert_eq!(c.stacks[i * pix..(i + 1) * pix], real_stack(&r, c.at[i]));
+            assert_eq!(c.age[i], 0);
+        }
+        assert!(c.life.iter().all(|l| (1..=4).contains(l)));
+        assert!(
+            c.life.iter().any(|&l| l < 4),
+            "first lives spread: {:?}",
+            c.life
+        );
+        // Advance as chain_step does (the stacks as the GDM would leave them: all 200).
+        let mut ages = [0usize; 4];
+        for _ in 0..40 {
+            assert!(c.refill(&r, 16, 4, &mut rng));
+            for i in 0..c.len() {
+                assert!(r.valid_sequence(c.at[i], 1), "chain {i} at {}", c.at[i]);
+                assert!(c.age[i] < 4);
+                ages[c.age[i] as usize] += 1;
+                if c.age[i] == 0 {
+                    assert_eq!(c.stacks[i * pix..(i + 1) * pix], real_stack(&r, c.at[i]));
+                }
+            }
+            c.stacks.fill(200);
+            for i in 0..c.len() {
+                c.at[i] += 1;
+                c.age[i] += 1;
+            }
+        }
+        assert!(
+            ages.iter().all(|&n| n > 80),
+            "ages 0..4 all common: {ages:?}"
+        );
+        // A chain whose next transition is gone (an episode's end) restarts.
+        c.at[0] = 12;
+        c.age[0] = 1;
+        assert!(c.refill(&r, 16, 4, &mut rng));
+        assert_eq!(c.age[0], 0);
+        assert_ne!(c.at[0], 12);
+        // Saved and read back whole; a damaged pool is refused.
+        assert_eq!(Chains::from_bytes(&c.to_bytes()).unwrap(), c);
+        let mut bad = c.clone();
+        bad.stacks.truncate(10);
+        assert!(Chains::from_bytes(&bad.to_bytes()).is_err());
+        assert!(Chains::from_bytes(b"junk").is_err());
+        // No sequence of the chains' length: no chains.
+        assert!(!Chains::default().refill(&r, 2, 40, &mut rng));
     }
 }

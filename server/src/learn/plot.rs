@@ -3,7 +3,7 @@
 //! crate and an 8×8 bitmap font (`font8x8`). The CSV beside each PNG has the numbers.
 
 use font8x8::UnicodeFonts;
-use image::{GrayImage, Luma, Rgb, RgbImage};
+use image::{Rgb, RgbImage};
 use std::path::Path;
 
 /// Colours of the series, in order.
@@ -238,21 +238,55 @@ pub fn line_chart(
     charts(path, &panels)
 }
 
-/// A strip of grayscale frames: one row per entry of `rows` (e.g. real, generated,
-/// |difference|), frames side by side, 2 px gaps.
-pub fn frame_strip(path: &Path, rows: &[Vec<Vec<u8>>], side: usize) -> std::io::Result<()> {
-    let cols = rows.iter().map(Vec::len).max().unwrap_or(0);
-    let gap = 2;
-    let (w, h) = (
-        (cols * (side + gap)) as u32,
-        (rows.len() * (side + gap)) as u32,
-    );
-    let mut img = GrayImage::from_pixel(w.max(1), h.max(1), Luma([255]));
-    for (r, row) in rows.iter().enumerate() {
-        for (c, frame) in row.iter().enumerate() {
+/// A picture of frames: a title, one labelled row per entry of `rows` (e.g. real,
+/// generated, |difference|) and a label above each column (e.g. the step), each frame
+/// drawn at twice its size.
+pub struct Strip<'a> {
+    /// Drawn above everything.
+    pub title: &'a str,
+    /// Above each column, in order (fewer than the columns leaves the rest blank).
+    pub columns: Vec<String>,
+    /// `(label, frames)`: the label left of the row; frames are `side × side` grayscale.
+    pub rows: Vec<(&'a str, Vec<Vec<u8>>)>,
+}
+
+/// Writes `strip` as a PNG of `side × side` frames.
+pub fn frame_strip(path: &Path, strip: &Strip, side: usize) -> std::io::Result<()> {
+    const SCALE: usize = 2;
+    const GAP: usize = 4;
+    let cell = side * SCALE + GAP;
+    let cols = strip.rows.iter().map(|r| r.1.len()).max().unwrap_or(0);
+    let left = strip
+        .rows
+        .iter()
+        .map(|r| text_width(r.0) as usize)
+        .max()
+        .unwrap_or(0)
+        + 2 * GAP;
+    let top = 2 * 14;
+    let w = (left + cols * cell).max(text_width(strip.title) as usize + 2 * GAP);
+    let h = top + strip.rows.len() * cell + GAP;
+    let mut img = RgbImage::from_pixel(w as u32, h as u32, Rgb([255, 255, 255]));
+    text(&mut img, GAP as i64, 3, strip.title, INK);
+    for (c, name) in strip.columns.iter().enumerate().take(cols) {
+        let x = left + c * cell + (side * SCALE).saturating_sub(text_width(name) as usize) / 2;
+        text(&mut img, x as i64, 17, name, INK);
+    }
+    for (r, (name, frames)) in strip.rows.iter().enumerate() {
+        let y0 = top + r * cell;
+        text(
+            &mut img,
+            GAP as i64,
+            (y0 + side * SCALE / 2 - 4) as i64,
+            name,
+            INK,
+        );
+        for (c, frame) in frames.iter().enumerate() {
             for (i, &v) in frame.iter().take(side * side).enumerate() {
-                let (x, y) = (c * (side + gap) + i % side, r * (side + gap) + i / side);
-                img.put_pixel(x as u32, y as u32, Luma([v]));
+                let (x, y) = (left + c * cell + i % side * SCALE, y0 + i / side * SCALE);
+                for (dx, dy) in (0..SCALE).flat_map(|dx| (0..SCALE).map(move |dy| (dx, dy))) {
+                    img.put_pixel((x + dx) as u32, (y + dy) as u32, Rgb([v, v, v]));
+                }
             }
         }
     }
@@ -299,6 +333,33 @@ mod tests {
         let count = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
         assert!(count(COLOURS[0]) > 100 && count(COLOURS[1]) > 100);
         assert!(count(INK.0) > 500, "axes and text are drawn");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn frame_strips_are_labelled_and_show_every_frame_at_twice_its_size() {
+        let dir = std::env::temp_dir().join(format!("gats-strip-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("s.png");
+        let frame = |v: u8| vec![v; 16];
+        let strip = Strip {
+            title: "two rows",
+            columns: vec!["k=1".into(), "k=2".into()],
+            rows: vec![
+                ("real", vec![frame(10), frame(20)]),
+                ("model", vec![frame(30)]),
+            ],
+        };
+        frame_strip(&path, &strip, 4).unwrap();
+        let img = image::open(&path).unwrap().to_rgb8();
+        let count = |v: u8| img.pixels().filter(|p| p.0 == [v, v, v]).count();
+        for v in [10, 20, 30] {
+            assert_eq!(count(v), 64, "frame {v}: 4×4 at 2×");
+        }
+        assert!(
+            img.pixels().filter(|p| **p == INK).count() > 100,
+            "text is drawn"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -13,11 +13,12 @@
 use super::eval::{record, MixedPolicy, Shares};
 use super::meta::{Meta, RunCheckpoint};
 use super::metrics::{ModelRow, Table};
-use super::nets::{Agent, Leaf, ModelStats, Optimisers, FRAMES, NET_NAMES, SIDE};
+use super::nets::{Agent, Chains, Leaf, ModelStats, Optimisers, FRAMES, NET_NAMES, SIDE};
 use super::plot;
 use super::replay::Replay;
 use super::train::{
-    device, learning_state, load_learning_state, model_means, stats_mean, TrainResult,
+    device, learning_state, load_chains, load_learning_state, model_means, stats_mean, TrainResult,
+    CHAINS_BLOB,
 };
 use super::Config;
 use crate::ckpt::{self, Checkpoint};
@@ -219,6 +220,7 @@ pub struct ModelStage {
     /// The nets.
     pub agent: Agent,
     opts: Optimisers,
+    chains: Chains,
     data: Replay,
     /// What it trains on.
     pub info: StageInfo,
@@ -283,6 +285,7 @@ impl ModelStage {
             cfg,
             agent,
             opts,
+            chains: Chains::default(),
             data: replay,
             agent_steps: agent_steps(&info),
             info,
@@ -324,12 +327,14 @@ impl ModelStage {
             &mut Pcg64::seed_from_u64(0),
         )?;
         let opts = load_learning_state(&agent, &cfg, &ck)?;
+        let chains = load_chains(out, &cfg)?;
         let m = &ck.meta;
         truncate_rows(&out.join("metrics.csv"), m.model_updates)?;
         Ok(ModelStage {
             cfg,
             agent,
             opts,
+            chains,
             data: replay,
             agent_steps: agent_steps(&info).max(m.step),
             info,
@@ -344,6 +349,7 @@ impl ModelStage {
     pub fn update(&mut self) -> TrainResult<Option<ModelStats>> {
         let s = self.agent.model_update(
             &mut self.opts,
+            &mut self.chains,
             &self.data,
             &self.cfg,
             self.updates,
@@ -382,6 +388,7 @@ impl ModelStage {
                     gdm_w: m.w,
                     rp_acc: m.rp_acc,
                     qp_loss: m.qp_loss,
+                    chain_l1: m.chain_l1,
                     self_fed: self.cfg.self_feed(self.updates),
                     updates_per_s: rate,
                 };
@@ -421,10 +428,13 @@ impl ModelStage {
             wall_s: self.wall_s,
             fidelity: None,
         };
-        let blobs = [(
-            "stage.json".to_string(),
-            serde_json::to_vec_pretty(&self.info)?,
-        )]
+        let blobs = [
+            (
+                "stage.json".to_string(),
+                serde_json::to_vec_pretty(&self.info)?,
+            ),
+            (CHAINS_BLOB.to_string(), self.chains.to_bytes()),
+        ]
         .into_iter()
         .collect();
         Checkpoint {
@@ -444,14 +454,15 @@ impl ModelStage {
             "model update",
             &[
                 ("GDM L1 (self-fed rollout mean)", t.series("gdm_l1")),
+                ("GDM L1 (long chains' step)", t.series("chain_l1")),
                 ("critic Wasserstein estimate", t.series("gdm_w")),
                 ("RP accuracy (oversampled batches)", t.series("rp_acc")),
                 ("Q' TD loss", t.series("qp_loss")),
             ],
         )?;
         let mut rng = Pcg64::seed_from_u64(self.cfg.seed ^ self.updates);
-        if let Some(rows) = super::eval::rollout_strip(&self.agent, &self.data, 8, &mut rng)? {
-            plot::frame_strip(&self.out.join("frames.png"), &rows, SIDE)?;
+        if let Some(strip) = super::eval::rollout_strip(&self.agent, &self.data, 8, &mut rng)? {
+            plot::frame_strip(&self.out.join("frames.png"), &strip, SIDE)?;
         }
         Ok(())
     }

@@ -16,7 +16,7 @@
 use super::config::{Config, DeviceKind};
 use super::meta::{Meta, RunCheckpoint};
 use super::metrics::{Table, TrainRow};
-use super::nets::{Agent, Leaf, ModelStats, Optimisers, FRAMES, NET_NAMES, SIDE};
+use super::nets::{Agent, Chains, Leaf, ModelStats, Optimisers, FRAMES, NET_NAMES, SIDE};
 use super::plot;
 use super::replay::{Replay, Taken};
 use crate::ckpt::{self, Checkpoint};
@@ -79,6 +79,7 @@ pub struct Trainer {
     opts: Optimisers,
     /// Experience.
     pub replay: Replay,
+    chains: Chains,
     env: AtariEnv,
     rng: Pcg64,
     /// Agent steps done.
@@ -122,6 +123,7 @@ impl Trainer {
             agent,
             opts,
             replay,
+            chains: Chains::default(),
             env,
             rng,
             step: 0,
@@ -161,6 +163,7 @@ impl Trainer {
         env.load_state(&ck.blobs["env.bin"])
             .map_err(anyhow::Error::msg)?;
         let replay = Replay::from_bytes(&ck.blobs["replay.bin"]).map_err(anyhow::Error::msg)?;
+        let chains = load_chains(dir, &cfg)?;
         let out = if dir.join("meta.json").exists() {
             dir.parent().unwrap_or(dir).to_path_buf()
         } else {
@@ -174,6 +177,7 @@ impl Trainer {
             agent,
             opts,
             replay,
+            chains,
             env,
             rng: m.rng.clone(),
             step: m.step,
@@ -307,6 +311,7 @@ impl Trainer {
                 let u = self.model_updates;
                 if let Some(m) = self.agent.model_update(
                     &mut self.opts,
+                    &mut self.chains,
                     &self.replay,
                     &self.cfg,
                     u,
@@ -352,6 +357,7 @@ impl Trainer {
         let blobs = [
             ("env.bin".to_string(), self.env.save_state()),
             ("replay.bin".to_string(), self.replay.to_bytes()),
+            (CHAINS_BLOB.to_string(), self.chains.to_bytes()),
         ]
         .into_iter()
         .collect();
@@ -444,9 +450,9 @@ impl Trainer {
         if self.cfg.depth > 0 {
             // Its own RNG: drawing pictures must not change the training run.
             let mut rng = Pcg64::seed_from_u64(self.cfg.seed ^ self.step);
-            if let Some(rows) = super::eval::rollout_strip(&self.agent, &self.replay, 8, &mut rng)?
+            if let Some(strip) = super::eval::rollout_strip(&self.agent, &self.replay, 8, &mut rng)?
             {
-                plot::frame_strip(&self.out.join("frames.png"), &rows, SIDE)?;
+                plot::frame_strip(&self.out.join("frames.png"), &strip, SIDE)?;
             }
         }
         Ok(())
@@ -472,6 +478,7 @@ pub(crate) struct ModelMeans {
     pub w: f64,
     pub rp_acc: f64,
     pub qp_loss: f64,
+    pub chain_l1: f64,
 }
 
 pub(crate) fn model_means(window: &[ModelStats]) -> ModelMeans {
@@ -482,6 +489,7 @@ pub(crate) fn model_means(window: &[ModelStats]) -> ModelMeans {
         w: m(|x| x.w),
         rp_acc: m(|x| x.rp_acc),
         qp_loss: m(|x| x.qp_loss),
+        chain_l1: m(|x| x.chain_l1),
     }
 }
 
@@ -530,6 +538,19 @@ pub(crate) fn load_learning_state(
         o.load_state(&format!("o{i}"), optim, s)?;
     }
     Ok(opts)
+}
+
+/// The checkpoint blob of the long self-fed chains ([`Chains`]).
+pub(crate) const CHAINS_BLOB: &str = "chains.bin";
+
+/// The chains saved in the checkpoint at `dir`; an empty pool where `cfg` trains without
+/// them (so runs saved before chains existed resume).
+pub(crate) fn load_chains(dir: &Path, cfg: &Config) -> TrainResult<Chains> {
+    if cfg.chain_batch == 0 {
+        return Ok(Chains::default());
+    }
+    let ck = RunCheckpoint::load(dir, &[], &[CHAINS_BLOB])?;
+    Chains::from_bytes(&ck.blobs[CHAINS_BLOB]).map_err(anyhow::Error::msg)
 }
 
 /// Drops CSV rows past `step` (written after the checkpoint by a run that then died);

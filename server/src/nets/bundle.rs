@@ -30,6 +30,10 @@ pub struct NetConfig {
     /// Standard deviation of the GDM's noise plane.
     #[serde(default = "one")]
     pub gdm_noise_std: f32,
+    /// Residual GDM: changes below this many pixel levels dropped, larger ones shrunk by
+    /// it (0: none, as every model before it).
+    #[serde(default)]
+    pub gdm_delta_shrink: f32,
 }
 
 fn one() -> f32 {
@@ -50,6 +54,7 @@ impl NetConfig {
         for (name, v) in [
             ("gdm_delta_scale", self.gdm_delta_scale),
             ("gdm_noise_std", self.gdm_noise_std),
+            ("gdm_delta_shrink", self.gdm_delta_shrink),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("{name} {v} is not a finite non-negative number"));
@@ -209,6 +214,7 @@ impl Nets {
                 residual: cfg.gdm_residual,
                 delta_scale: cfg.gdm_delta_scale,
                 noise_std: cfg.gdm_noise_std,
+                delta_shrink: cfg.gdm_delta_shrink,
             },
             vb(&vars.gdm),
         )?;
@@ -451,6 +457,7 @@ mod tests {
             gdm_residual: true,
             gdm_delta_scale: 2.0,
             gdm_noise_std: 0.1,
+            gdm_delta_shrink: 0.0,
         };
         let nets = Nets::new(&cfg, 6, &Device::Cpu, NetVars::default()).unwrap();
         let mut rng = Pcg64::seed_from_u64(3);

@@ -35,6 +35,12 @@ pub struct GdmConfig {
     /// drowns one- and two-pixel objects (Pong's ball) in the first layer and the net
     /// learns nothing about them.
     pub noise_std: f32,
+    /// Residual GDM: changes smaller than this many pixel levels (of 255) are dropped and
+    /// larger ones shrunk by it (soft thresholding, a sparsity prior on what moves): the
+    /// background stays exactly as it was instead of taking on every step's faint
+    /// leftovers. 0 (the default, and every model before it) keeps every change.
+    #[serde(default)]
+    pub delta_shrink: f32,
 }
 
 fn groups(channels: usize) -> usize {
@@ -176,7 +182,14 @@ impl Gdm {
             }
         }
         if self.cfg.residual {
-            x = (&enc.last + (x * self.cfg.delta_scale as f64)?)?.clamp(-1f32, 1f32)?;
+            let mut delta = (x * self.cfg.delta_scale as f64)?;
+            if self.cfg.delta_shrink > 0.0 {
+                // One pixel level is 2/255 in [-1, 1].
+                let t = self.cfg.delta_shrink as f64 * 2.0 / 255.0;
+                let kept = gats_kernels::relu(&(delta.abs()? - t)?)?;
+                delta = (delta.sign()? * kept)?;
+            }
+            x = (&enc.last + delta)?.clamp(-1f32, 1f32)?;
         }
         Ok(x)
     }
@@ -222,6 +235,7 @@ mod tests {
             num_actions: 6,
             residual: true,
             delta_scale: 2.0,
+            delta_shrink: 0.0,
             noise_std: 0.1,
         };
         Gdm::new(
@@ -240,6 +254,7 @@ mod tests {
             num_actions: 6,
             residual: false,
             delta_scale: 2.0,
+            delta_shrink: 0.0,
             noise_std: 0.1,
         };
         let g = Gdm::new(cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev))?;
@@ -300,5 +315,51 @@ mod tests {
         let diff = (y0 - y1)?.abs()?.sum_all()?.to_scalar::<f32>()?;
         assert!(diff > 0.0);
         Ok(())
+    }
+
+    /// Soft thresholding: changes under the threshold leave the last frame exactly as it
+    /// was, larger ones are shrunk by it, and gradients still reach the net.
+    #[test]
+    fn delta_shrink_drops_small_changes_and_shrinks_large_ones() -> Result<()> {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let plain = small_residual_gdm(&dev)?.config();
+        let vb = || VarBuilder::from_varmap(&vars, DType::F32, &dev);
+        let keep = Gdm::new(plain, vb())?;
+        let shrink = Gdm::new(
+            GdmConfig {
+                delta_shrink: 4.0,
+                ..plain
+            },
+            vb(),
+        )?;
+        let x = Tensor::rand(-0.5f32, 0.5, (2, 4, 84, 84), &dev)?;
+        let z = Tensor::randn(0f32, 1.0, (2, 1, 84, 84), &dev)?;
+        let a = crate::nets::one_hot(&[1, 4], 6, &dev)?;
+        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let last = flat(&x.narrow(1, 3, 1)?)?;
+        let y_keep = flat(&keep.forward(&x, &a, &z)?)?;
+        let y = shrink.forward(&x, &a, &z)?;
+        let y_shrink = flat(&y)?;
+        let t = 4.0 * 2.0 / 255.0;
+        let (mut dropped, mut shrunk) = (0, 0);
+        for ((l, yk), ys) in last.iter().zip(&y_keep).zip(&y_shrink) {
+            if yk.abs() >= 1.0 || ys.abs() >= 1.0 {
+                continue; // clamped to the pixel range
+            }
+            let (k, s) = (yk - l, ys - l);
+            if k.abs() <= t {
+                assert_eq!(s, 0.0, "a change of {k} is dropped");
+                dropped += 1;
+            } else {
+                assert!((s - (k - t * k.signum())).abs() < 1e-5, "{k} → {s}");
+                shrunk += 1;
+            }
+        }
+        assert!(
+            dropped > 0 && shrunk > 0,
+            "{dropped} dropped, {shrunk} shrunk"
+        );
+        assert_grads_reach(&y.sqr()?.mean_all()?, &vars.all_vars())
     }
 }

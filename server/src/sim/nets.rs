@@ -370,6 +370,7 @@ mod tests {
             gdm_residual: true,
             gdm_delta_scale: 2.0,
             gdm_noise_std: 0.1,
+            gdm_delta_shrink: 0.0,
         };
         let nets = Nets::new(&cfg, 6, &Device::Cpu, NetVars::default()).unwrap();
         let mut rng = Pcg64::seed_from_u64(5);
