@@ -1,10 +1,11 @@
 //! End to end across the process boundary: the `gats-serve` binary on 127.0.0.1 and the
 //! Rust client, blocking and async.
 
+mod support;
+
 use gats_client::gats_schemas::{BatchOp, EnvKind, EnvOptions, ErrorCode};
 use gats_client::{blocking, Client, ClientError, ConnectOptions, Env};
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::Duration;
 
 struct Server {
@@ -20,16 +21,10 @@ impl Server {
             .unwrap()
             .port();
         let endpoint = format!("tcp/127.0.0.1:{port}");
-        let mut child = Command::new(env!("CARGO_BIN_EXE_gats-serve"))
-            .args(["--listen", &endpoint, "--namespace", namespace])
-            .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("spawn gats-serve");
-        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-        let ready = lines.next().expect("server printed nothing").unwrap();
-        assert!(ready.starts_with("gats-serve ready"), "{ready}");
+        let child = support::spawn_ready(
+            env!("CARGO_BIN_EXE_gats-serve"),
+            &["--listen", &endpoint, "--namespace", namespace],
+        );
         Server { child, endpoint }
     }
 
