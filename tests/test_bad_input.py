@@ -4,6 +4,8 @@ keeps serving every other session (checked after each case on a bystander env)."
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -217,7 +219,9 @@ def test_concurrent_clients_are_all_served(env_kwargs: dict[str, str]) -> None:
 
 
 def test_too_many_sessions_and_idle_expiry() -> None:
-    s = start_server("--max-sessions", "2", "--idle-timeout", "1", namespace="small")
+    s = start_server(
+        "--max-sessions", "2", "--max-sessions-per-client", "2", "--idle-timeout", "1", namespace="small"
+    )
     try:
         kw = {"endpoint": s.endpoint, "namespace": s.namespace}
         a, b = gats_client.RealPongEnv(**kw), gats_client.RealPongEnv(**kw)
@@ -235,6 +239,30 @@ def test_too_many_sessions_and_idle_expiry() -> None:
             b.reset()
         c.step(0)
         c.close()
+    finally:
+        stop_server(s)
+
+
+def test_one_client_cannot_take_every_session() -> None:
+    # This process is one client (its Zenoh session); another process is another.
+    s = start_server("--max-sessions", "4", namespace="quota")
+    try:
+        kw = {"endpoint": s.endpoint, "namespace": s.namespace}
+        envs = [gats_client.RealPongEnv(**kw) for _ in range(2)]  # half of 4 by default
+        assert envs[0].conn.server_info["max_sessions_per_client"] == 2
+        with pytest.raises(errors.TooManySessions, match="this client holds its maximum of 2"):
+            gats_client.RealPongVectorEnv(num_envs=1, **kw)
+        other = (
+            "import gats_client, sys\n"
+            f"env = gats_client.RealPongEnv(endpoint={s.endpoint!r}, namespace={s.namespace!r})\n"
+            "env.reset(seed=1); env.step(0); env.close(); print('stepped')\n"
+        )
+        out = subprocess.run([sys.executable, "-c", other], capture_output=True, text=True, timeout=60)
+        assert out.stdout.strip() == "stepped", out.stderr
+        envs.pop().close()  # closing frees a place in this client's quota
+        envs.append(gats_client.RealPongEnv(**kw))
+        for env in envs:
+            env.close()
     finally:
         stop_server(s)
 

@@ -53,6 +53,8 @@ def test_client_requests_encode_to_the_golden_bytes() -> None:
     assert protocol.encode(protocol.create_request("real")) == golden("create_request_default")
     opts = protocol.env_options(repeat_action_probability=0.0, noop_max=0, max_episode_steps=1000)
     assert protocol.encode(protocol.create_request("real", opts)) == golden("create_request_options")
+    client = protocol.create_request("dream", client="3f2a9c4e1b7d6a05")
+    assert protocol.encode(client) == golden("create_request_client")
     assert protocol.encode(protocol.reset_request(42)) == golden("reset_request_seed")
     assert protocol.encode(protocol.reset_request()) == golden("reset_request_empty")
     assert protocol.encode(protocol.step_request(3)) == golden("step_request")

@@ -218,10 +218,16 @@ impl Client {
         self.call(&self.keys.info(), None::<&()>).await
     }
 
-    /// Opens a session.
+    /// Opens a session. It counts against this client's share of the server
+    /// (`info.max_sessions_per_client`), the client being its Zenoh session's id.
     pub async fn create(&self, kind: EnvKind, options: Option<EnvOptions>) -> Result<CreateReply> {
-        self.call(&self.keys.create(), Some(&CreateRequest { kind, options }))
-            .await
+        let client = Some(self.session.zid().to_string());
+        let req = CreateRequest {
+            kind,
+            options,
+            client,
+        };
+        self.call(&self.keys.create(), Some(&req)).await
     }
 
     /// Resets a session.
@@ -290,6 +296,7 @@ fn placeholder_info() -> InfoReply {
         env_kinds: vec![],
         sessions: 0,
         max_sessions: 0,
+        max_sessions_per_client: 0,
         idle_timeout_s: 0.0,
         max_payload_bytes: 0,
         model: None,

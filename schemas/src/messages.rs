@@ -182,6 +182,9 @@ pub struct InfoReply {
     pub sessions: u64,
     /// Most sessions the server holds at once.
     pub max_sessions: u64,
+    /// Most sessions one client id holds at once (`CreateRequest::client`).
+    #[serde(default)]
+    pub max_sessions_per_client: u64,
     /// Seconds of inactivity after which a session is closed.
     pub idle_timeout_s: f64,
     /// Largest request payload accepted, in bytes.
@@ -277,6 +280,11 @@ pub struct CreateRequest {
     /// Options; omitted fields take their defaults.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub options: Option<EnvOptions>,
+    /// Who asks: an opaque id (at most 64 printable ASCII bytes) that the gats clients draw at
+    /// random per connection. The server holds at most `max_sessions_per_client` sessions
+    /// per id; creates without one share one quota.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub client: Option<String>,
 }
 
 /// A Gymnasium `Box` space.

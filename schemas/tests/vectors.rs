@@ -74,6 +74,7 @@ fn golden_vectors_match() {
                 env_kinds: vec![EnvKind::Real],
                 sessions: 2,
                 max_sessions: 64,
+                max_sessions_per_client: 32,
                 idle_timeout_s: 300.0,
                 max_payload_bytes: 1 << 20,
                 model: None,
@@ -84,6 +85,15 @@ fn golden_vectors_match() {
             CreateRequest {
                 kind: EnvKind::Real,
                 options: None,
+                client: None,
+            },
+        ),
+        check(
+            "create_request_client",
+            CreateRequest {
+                kind: EnvKind::Dream,
+                options: None,
+                client: Some("3f2a9c4e1b7d6a05".into()),
             },
         ),
         check(
@@ -96,6 +106,7 @@ fn golden_vectors_match() {
                     max_episode_steps: Some(1000),
                     ..EnvOptions::default()
                 }),
+                client: None,
             },
         ),
         check(
@@ -240,6 +251,7 @@ fn golden_vectors_match() {
                 env_kinds: vec![EnvKind::Real, EnvKind::Dream, EnvKind::Paired],
                 sessions: 0,
                 max_sessions: 64,
+                max_sessions_per_client: 32,
                 idle_timeout_s: 300.0,
                 max_payload_bytes: 1 << 20,
                 model: Some(ModelInfo {

@@ -68,6 +68,7 @@ fn session<S: Simulator>(svc: &Service<S>, kind: EnvKind, phase: Phase) -> u64 {
             &CreateRequest {
                 kind,
                 options: Some(options),
+                client: None,
             },
         )
         .unwrap(),
@@ -131,26 +132,33 @@ fn table() -> Vec<Row> {
 fn check_table<S: Simulator>(svc: &Service<S>) {
     let k = svc.keys().clone();
     for r in table() {
-        // A fresh session per route, so that one route's effect is not another's phase.
+        // A fresh session per route, so that one route's effect is not another's phase;
+        // each closed after its route (a closed one answers unknown_env, as it should).
         let fresh = || session(svc, r.kind, r.phase);
+        let done = |id| drop(call(svc, &k.close(id), &CloseRequest {}));
         let what = |route: &str| format!("{:?} {:?} {route}", r.kind, r.phase);
         let id = fresh();
         let got = call(svc, &k.reset(id), &ResetRequest { seed: None });
         assert_eq!(code(&got), r.reset, "{}", what("reset"));
+        done(id);
         let id = fresh();
         let got = call(svc, &k.step(id), &StepRequest { action: 2 });
         assert_eq!(code(&got), r.step, "{}", what("step"));
+        done(id);
         let id = fresh();
         let got = call(svc, &k.render(id), &RenderRequest {});
         assert_eq!(code(&got), r.render, "{}", what("render"));
+        done(id);
         let id = fresh();
         let got = call(svc, &k.resync(id), &ResyncRequest {});
         assert_eq!(code(&got), r.resync, "{}", what("resync"));
+        done(id);
         let id = fresh();
         let mut plan = gats_client_plan(Some(id));
         plan.depth = 1;
         let got = call(svc, &k.plan(), &plan);
         assert_eq!(code(&got), r.plan, "{}", what("plan"));
+        done(id);
         let id = fresh();
         let got = call(svc, &k.close(id), &CloseRequest {});
         let closed = (r.phase == Phase::Closed).then_some(ErrorCode::UnknownEnv);
@@ -160,9 +168,73 @@ fn check_table<S: Simulator>(svc: &Service<S>) {
         call(svc, &k.step(other), &StepRequest { action: 0 }).unwrap();
         call(svc, &k.close(other), &CloseRequest {}).unwrap();
     }
-    // Sessions left open by the table close by themselves after idling; here, the
-    // table must not have leaked past the limit.
-    assert!(svc.sessions().len() <= Limits::default().max_sessions);
+    assert_eq!(svc.sessions().len(), 0, "the table leaked sessions");
+}
+
+/// Creates a real env for `client`; the error code on refusal.
+fn create_for<S: Simulator>(svc: &Service<S>, client: Option<&str>) -> Result<u64, ErrorBody> {
+    let req = CreateRequest {
+        kind: EnvKind::Real,
+        options: None,
+        client: client.map(str::to_string),
+    };
+    let reply = call(svc, &svc.keys().create(), &req)?;
+    Ok(decode::<CreateReply>(&reply).unwrap().env_id)
+}
+
+#[test]
+fn one_client_holds_at_most_its_quota_and_the_others_still_get_sessions() {
+    let limits = Limits {
+        max_sessions: 5,
+        max_sessions_per_client: 2,
+        ..Limits::default()
+    };
+    let svc: Service<CopySim> = Service::new("t", rom(), limits);
+    let info: InfoReply = decode(&call(&svc, &svc.keys().info(), &()).unwrap()).unwrap();
+    assert_eq!((info.max_sessions, info.max_sessions_per_client), (5, 2));
+    let a1 = create_for(&svc, Some("a")).unwrap();
+    create_for(&svc, Some("a")).unwrap();
+    let refused = create_for(&svc, Some("a")).unwrap_err();
+    assert_eq!(refused.code, ErrorCode::TooManySessions);
+    assert!(
+        refused
+            .message
+            .contains("this client holds its maximum of 2"),
+        "{}",
+        refused.message
+    );
+    // Another client is not held back by the first one's loop.
+    create_for(&svc, Some("b")).unwrap();
+    create_for(&svc, Some("b")).unwrap();
+    // Closing frees a place in the client's own quota.
+    call(&svc, &svc.keys().close(a1), &CloseRequest {}).unwrap();
+    create_for(&svc, Some("a")).unwrap();
+    // Creates that name no client share one quota; past the table's limit every
+    // client is refused with the server's own message.
+    create_for(&svc, None).unwrap();
+    let full = create_for(&svc, Some("c")).unwrap_err();
+    assert_eq!(full.code, ErrorCode::TooManySessions);
+    assert!(
+        full.message.contains("server holds its maximum of 5"),
+        "{}",
+        full.message
+    );
+    assert_eq!(svc.sessions().len(), 5);
+}
+
+#[test]
+fn a_client_id_is_short_printable_ascii() {
+    let svc: Service<CopySim> = Service::new("t", rom(), Limits::default());
+    for bad in ["a b".to_string(), "é".to_string(), "x".repeat(65)] {
+        let got = create_for(&svc, Some(&bad)).unwrap_err();
+        assert_eq!(got.code, ErrorCode::InvalidArgument, "{bad:?}");
+    }
+    assert!(create_for(&svc, Some(&"x".repeat(64))).is_ok());
+    assert_eq!(
+        svc.sessions().len(),
+        1,
+        "a refused create leaves nothing behind"
+    );
 }
 
 fn gats_client_plan(env_id: Option<u64>) -> PlanRequest {
@@ -203,6 +275,7 @@ fn paired_steps<S: Simulator>(svc: &Service<S>, steps: usize) -> Vec<StepReply> 
             &CreateRequest {
                 kind: EnvKind::Paired,
                 options: Some(options),
+                client: None,
             },
         )
         .unwrap(),

@@ -75,6 +75,9 @@ class Connection:
         self.keys = protocol.Keys(namespace)
         self.timeout = float(timeout)
         self.session = _open(self.endpoint, zenoh_config or os.environ.get("GATS_ZENOH_CONFIG"))
+        # Who this process is to the server's per-client session quota: the Zenoh session's
+        # id, shared by every env this process opens on the same endpoint.
+        self.client_id = str(self.session.info.zid())
         self.server_info: dict[str, Any] = self.request(self.keys.info(), None)
         version = self.server_info.get("protocol_version")
         if version != protocol.PROTOCOL_VERSION:
@@ -134,6 +137,13 @@ class Connection:
         body = protocol.plan_request(stack, env_id, depth, gamma, planner, simulations, seed, actions)
         reply: dict[str, Any] = self.request(self.keys.plan(), body)
         return reply
+
+    def create(self, kind: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Opens a session of ``kind``; the reply of ``env/create``."""
+        created: dict[str, Any] = self.request(
+            self.keys.create(), protocol.create_request(kind, options, self.client_id)
+        )
+        return created
 
     def request(self, key: str, body: dict[str, Any] | None) -> Any:
         """Encodes ``body`` (None: empty payload), sends it, returns the decoded reply."""

@@ -55,9 +55,7 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
         self.render_mode = render_mode
         self.conn = Connection(endpoint, namespace, timeout, zenoh_config)
-        created = self.conn.request(
-            self.conn.keys.create(), protocol.create_request(self.kind, protocol.env_options(**options))
-        )
+        created = self.conn.create(self.kind, protocol.env_options(**options))
         self.env_id: int = int(created["env_id"])
         self.options: dict[str, Any] = created["options"]
         self.action_meanings: list[str] = list(created["action_meanings"])

@@ -87,10 +87,16 @@ def env_options(**kwargs: Any) -> dict[str, Any]:
     return out
 
 
-def create_request(kind: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
+def create_request(
+    kind: str, options: dict[str, Any] | None = None, client: str | None = None
+) -> dict[str, Any]:
+    """``client`` names who asks: the server holds at most ``max_sessions_per_client``
+    sessions per id (``Connection`` sends its Zenoh session id)."""
     body: dict[str, Any] = {"kind": kind}
     if options is not None:
         body["options"] = options
+    if client is not None:
+        body["client"] = client
     return body
 
 

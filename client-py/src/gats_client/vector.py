@@ -78,7 +78,7 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         created: dict[str, Any] = {}
         try:
             for _ in range(num_envs):
-                created = self.conn.request(self.conn.keys.create(), protocol.create_request(self.kind, opts))
+                created = self.conn.create(self.kind, opts)
                 self.env_ids.append(int(created["env_id"]))
         except GatsError:
             self.close()

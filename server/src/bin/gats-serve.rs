@@ -36,6 +36,11 @@ struct Args {
     /// Most env sessions held at once.
     #[arg(long, default_value_t = 64)]
     max_sessions: usize,
+    /// Most sessions one client holds at once (the id its creates name; the gats clients
+    /// draw one per connection) [default: half of --max-sessions]. A vector env's sub-envs
+    /// are its client's.
+    #[arg(long)]
+    max_sessions_per_client: Option<usize>,
     /// Seconds of inactivity after which a session is closed.
     #[arg(long, default_value_t = 300.0)]
     idle_timeout: f64,
@@ -108,6 +113,9 @@ async fn main() -> anyhow::Result<()> {
     let rom = Rom::locate(args.rom.as_deref())?;
     let limits = Limits {
         max_sessions: args.max_sessions,
+        max_sessions_per_client: args
+            .max_sessions_per_client
+            .unwrap_or(args.max_sessions.div_ceil(2)),
         idle_timeout,
         max_payload_bytes: args.max_payload_bytes,
         max_plan_states: args.max_plan_states,

@@ -73,10 +73,17 @@ pub fn unknown_env(id: u64) -> ErrorBody {
     )
 }
 
-/// The session table is full.
-pub fn too_many(max: usize) -> ErrorBody {
-    err(
-        ErrorCode::TooManySessions,
-        format!("the server holds its maximum of {max} sessions; close one first"),
-    )
+/// The session table, or the client's share of it, is full.
+pub fn too_many(full: super::sessions::Full) -> ErrorBody {
+    use super::sessions::Full;
+    let message = match full {
+        Full::Table(max) => {
+            format!("the server holds its maximum of {max} sessions; close one first")
+        }
+        Full::Client(max) => format!(
+            "this client holds its maximum of {max} sessions (--max-sessions-per-client); \
+             close one first"
+        ),
+    };
+    err(ErrorCode::TooManySessions, message)
 }

@@ -6,7 +6,7 @@
 use super::admission::Gate;
 use super::errors::{block_error, err, overloaded, parse, reply, too_many, unknown_env, Reply};
 use super::session::{fits_model, open, Session};
-use super::sessions::{Full, Sessions};
+use super::sessions::Sessions;
 use crate::env::{AtariEnv, Rom};
 use crate::plan::{ActionClasses, AnyPlanner, Planner, Restricted, World};
 use crate::sim::{LeafValues, Simulator};
@@ -21,6 +21,8 @@ use std::time::Duration;
 pub struct Limits {
     /// Most sessions held at once.
     pub max_sessions: usize,
+    /// Most sessions one client id holds at once.
+    pub max_sessions_per_client: usize,
     /// Sessions idle longer than this are closed.
     pub idle_timeout: Duration,
     /// Largest request payload accepted.
@@ -40,6 +42,7 @@ impl Default for Limits {
     fn default() -> Self {
         Limits {
             max_sessions: 64,
+            max_sessions_per_client: 32,
             idle_timeout: Duration::from_secs(300),
             max_payload_bytes: 1 << 20,
             max_plan_states: DEFAULT_MAX_PLAN_STATES,
@@ -66,6 +69,21 @@ pub struct Service<S: Simulator> {
     classes: ActionClasses,
 }
 
+/// Longest client id a create may name.
+pub const MAX_CLIENT_ID_BYTES: usize = 64;
+
+/// A client id is at most 64 printable ASCII bytes (it appears in messages and logs).
+fn check_client_id(client: &str) -> Result<(), ErrorBody> {
+    // An absent id is the empty string: the shared quota of anonymous creates.
+    if client.len() > MAX_CLIENT_ID_BYTES || !client.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(err(
+            ErrorCode::InvalidArgument,
+            format!("client must be at most {MAX_CLIENT_ID_BYTES} printable ASCII characters"),
+        ));
+    }
+    Ok(())
+}
+
 /// Deepest plan served by default: 6^3 = 216 leaves, about a second on 2 CPU cores
 /// (depth 4 is six times that, past a client's default 10 s timeout once queued).
 pub const DEFAULT_MAX_PLAN_DEPTH: u32 = 3;
@@ -88,7 +106,7 @@ impl<S: Simulator> Service<S> {
             keys: Keys::new(namespace),
             namespace: namespace.to_string(),
             rom,
-            sessions: Sessions::new(limits.max_sessions),
+            sessions: Sessions::new(limits.max_sessions, limits.max_sessions_per_client),
             model_lane: Gate::new(limits.max_model_requests),
             real_lane: Gate::new(limits.max_real_requests),
             classes: ActionClasses::all(0),
@@ -233,6 +251,7 @@ impl<S: Simulator> Service<S> {
             },
             sessions: self.sessions.len() as u64,
             max_sessions: self.sessions.max() as u64,
+            max_sessions_per_client: self.sessions.max_per_client() as u64,
             idle_timeout_s: self.limits.idle_timeout.as_secs_f64(),
             max_payload_bytes: self.limits.max_payload_bytes as u64,
             model: self.model_info.clone(),
@@ -251,10 +270,10 @@ impl<S: Simulator> Service<S> {
         } else if self.sim.is_some() {
             fits_model(&options)?;
         }
-        // Check the limit before paying for an emulator.
-        if self.sessions.len() >= self.sessions.max() {
-            return Err(too_many(self.sessions.max()));
-        }
+        let client = req.client.unwrap_or_default();
+        check_client_id(&client)?;
+        // Check the limits before paying for an emulator.
+        self.sessions.check_room(&client).map_err(too_many)?;
         let env = AtariEnv::new(&self.rom, options).map_err(super::errors::env_error)?;
         let observation_space = BoxSpace {
             low: 0.0,
@@ -268,10 +287,7 @@ impl<S: Simulator> Service<S> {
         let action_meanings = env.action_meanings();
         let options = env.options().clone();
         let session = open(req.kind, env, self.sim.as_ref())?;
-        let env_id = self
-            .sessions
-            .insert(session)
-            .map_err(|Full(max)| too_many(max))?;
+        let env_id = self.sessions.insert(session, &client).map_err(too_many)?;
         Ok(CreateReply {
             env_id,
             observation_space,

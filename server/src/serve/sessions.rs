@@ -5,6 +5,12 @@
 //! id is the capability to use its session: one client cannot reach another's without
 //! being given the id, and a restarted server knows none of the old ids (`unknown_env`),
 //! where a counter from 1 handed a stale client's `close` a new client's session.
+//!
+//! Each session is counted against the client id its create named (one shared quota for
+//! creates that named none), so that one client that leaks sessions in a loop cannot take
+//! the whole table from the others. The id is what the client says it is: the quota keeps
+//! honest clients from starving each other; who may connect at all is the transport's
+//! business (TLS and authentication, README "Security").
 
 use super::session::Session;
 use crate::sim::Simulator;
@@ -18,6 +24,7 @@ pub struct Entry<S: Simulator> {
     env: Mutex<Box<dyn Session<S>>>,
     last_used: Mutex<Instant>,
     uses_model: bool,
+    client: String,
 }
 
 impl<S: Simulator> Entry<S> {
@@ -41,23 +48,65 @@ impl<S: Simulator> Entry<S> {
 
 /// Sessions by env id.
 pub struct Sessions<S: Simulator> {
-    map: Mutex<HashMap<u64, Arc<Entry<S>>>>,
+    map: Mutex<Table<S>>,
     max: usize,
+    max_per_client: usize,
+}
+
+struct Table<S: Simulator> {
+    by_id: HashMap<u64, Arc<Entry<S>>>,
+    /// Sessions held per client id (ids holding none are removed).
+    per_client: HashMap<String, usize>,
+}
+
+impl<S: Simulator> Table<S> {
+    fn room(&self, client: &str, max: usize, max_per_client: usize) -> Result<(), Full> {
+        if self.by_id.len() >= max {
+            return Err(Full::Table(max));
+        }
+        if self.per_client.get(client).copied().unwrap_or(0) >= max_per_client {
+            return Err(Full::Client(max_per_client));
+        }
+        Ok(())
+    }
+
+    fn remove(&mut self, id: u64) -> bool {
+        let Some(entry) = self.by_id.remove(&id) else {
+            return false;
+        };
+        if let Some(n) = self.per_client.get_mut(&entry.client) {
+            *n -= 1;
+            if *n == 0 {
+                self.per_client.remove(&entry.client);
+            }
+        }
+        true
+    }
 }
 
 /// Ids are below this (2^53, JavaScript's exact-integer limit).
 pub const ID_LIMIT: u64 = 1 << 53;
 
-/// The table is full.
+/// Why a session was not added.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Full(pub usize);
+pub enum Full {
+    /// The table holds its maximum of this many sessions.
+    Table(usize),
+    /// The client holds its maximum of this many sessions.
+    Client(usize),
+}
 
 impl<S: Simulator> Sessions<S> {
-    /// An empty table holding at most `max` sessions.
-    pub fn new(max: usize) -> Self {
+    /// An empty table holding at most `max` sessions, at most `max_per_client` of them
+    /// per client id.
+    pub fn new(max: usize, max_per_client: usize) -> Self {
         Sessions {
-            map: Mutex::new(HashMap::new()),
+            map: Mutex::new(Table {
+                by_id: HashMap::new(),
+                per_client: HashMap::new(),
+            }),
             max,
+            max_per_client,
         }
     }
 
@@ -66,9 +115,20 @@ impl<S: Simulator> Sessions<S> {
         self.max
     }
 
+    /// Most sessions one client id holds at once.
+    pub fn max_per_client(&self) -> usize {
+        self.max_per_client
+    }
+
     /// Sessions open now.
     pub fn len(&self) -> usize {
-        self.map().len()
+        self.map().by_id.len()
+    }
+
+    /// Whether a create by `client` would be refused now, and why (checked before paying
+    /// for an emulator; [`Sessions::insert`] checks again).
+    pub fn check_room(&self, client: &str) -> Result<(), Full> {
+        self.map().room(client, self.max, self.max_per_client)
     }
 
     /// No session is open.
@@ -76,42 +136,42 @@ impl<S: Simulator> Sessions<S> {
         self.len() == 0
     }
 
-    fn map(&self) -> MutexGuard<'_, HashMap<u64, Arc<Entry<S>>>> {
+    fn map(&self) -> MutexGuard<'_, Table<S>> {
         self.map.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Adds a session under a fresh random id.
-    pub fn insert(&self, env: Box<dyn Session<S>>) -> Result<u64, Full> {
+    /// Adds a session of `client` under a fresh random id.
+    pub fn insert(&self, env: Box<dyn Session<S>>, client: &str) -> Result<u64, Full> {
         let mut map = self.map();
-        if map.len() >= self.max {
-            return Err(Full(self.max));
-        }
+        map.room(client, self.max, self.max_per_client)?;
         let mut rng = rand::thread_rng();
         let id = loop {
             let id = rand::Rng::gen_range(&mut rng, 1..ID_LIMIT);
-            if !map.contains_key(&id) {
+            if !map.by_id.contains_key(&id) {
                 break id;
             }
         };
-        map.insert(
+        map.by_id.insert(
             id,
             Arc::new(Entry {
                 uses_model: env.steps_model(),
                 env: Mutex::new(env),
                 last_used: Mutex::new(Instant::now()),
+                client: client.to_string(),
             }),
         );
+        *map.per_client.entry(client.to_string()).or_insert(0) += 1;
         Ok(id)
     }
 
     /// The session with that id.
     pub fn get(&self, id: u64) -> Option<Arc<Entry<S>>> {
-        self.map().get(&id).cloned()
+        self.map().by_id.get(&id).cloned()
     }
 
     /// Removes a session; false when there was none.
     pub fn remove(&self, id: u64) -> bool {
-        self.map().remove(&id).is_some()
+        self.map().remove(id)
     }
 
     /// Closes every session idle for longer than `timeout`; returns their ids.
@@ -119,11 +179,12 @@ impl<S: Simulator> Sessions<S> {
         let now = Instant::now();
         let mut map = self.map();
         let stale: Vec<u64> = map
+            .by_id
             .iter()
             .filter(|(_, s)| s.idle_for(now) > timeout)
             .map(|(&id, _)| id)
             .collect();
-        for id in &stale {
+        for &id in &stale {
             map.remove(id);
         }
         stale
