@@ -38,6 +38,8 @@ static QUIET: Once = Once::new();
 /// One emulator. Not shared between threads at once (`Send`, not `Sync`).
 pub struct Ale {
     ptr: *mut ale_sys::ALEInterface,
+    /// The state the ROM loaded into, for [`Ale::reload`].
+    loaded: Option<AleState>,
 }
 
 // SAFETY: an ALEInterface is a self-contained C++ object; it is only ever used through
@@ -119,13 +121,27 @@ impl Ale {
             let _global = global_lock();
             unsafe { ale_sys::ALE_new() }
         };
-        let mut ale = Ale { ptr };
+        let mut ale = Ale { ptr, loaded: None };
         ale.load(rom, seed);
         ale
     }
 
+    /// Puts the emulator back to the state [`Ale::new`]'s ROM load left it in, in
+    /// microseconds where loading again takes 70–200 ms (under the global lock: it
+    /// serialised every env creation and seeded reset of a server). Equal bit for bit to
+    /// loading the ROM again with any seed, frames, RAM and frame counters alike
+    /// (`reload_equals_loading_the_rom_again`): the state holds the whole console, and
+    /// ALE's RNG, the one thing it leaves out, drives only sticky actions (off here) and
+    /// the RIOT timer at reset, which Pong's frames do not depend on.
+    pub fn reload(&mut self) {
+        if let Some(state) = &self.loaded {
+            // SAFETY: both pointers are valid; ALE copies from the state.
+            unsafe { ale_sys::restoreState(self.ptr, state.ptr) }
+        }
+    }
+
     /// (Re)loads the ROM with ALE's RNG seeded by `seed`, as ale-py does on a seeded reset.
-    pub fn load(&mut self, rom: &Rom, seed: i32) {
+    fn load(&mut self, rom: &Rom, seed: i32) {
         let _global = global_lock();
         let path = cstr(&rom.path().to_string_lossy());
         // SAFETY: valid object and NUL-terminated strings; the ROM was md5-checked, so
@@ -137,6 +153,8 @@ impl Ale {
             ale_sys::setInt(self.ptr, cstr("max_num_frames_per_episode").as_ptr(), 0);
             ale_sys::loadROM(self.ptr, path.as_ptr());
         }
+        drop(_global);
+        self.loaded = Some(self.clone_state());
     }
 
     /// Emulates one frame with ALE action id `action`; returns the reward.
@@ -239,8 +257,51 @@ impl Ale {
 
 impl Drop for Ale {
     fn drop(&mut self) {
+        // The saved state goes before its emulator.
+        self.loaded = None;
         let _global = global_lock();
         // SAFETY: ptr came from ALE_new and is freed once.
         unsafe { ale_sys::ALE_del(self.ptr) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Frames, RAM and both frame counters of `frames` emulator frames from a reset, with
+    /// actions from a fixed xorshift stream.
+    fn play(ale: &mut Ale, frames: usize) -> Vec<(Vec<u8>, Ram, u64, u64)> {
+        let actions = ale.minimal_actions();
+        ale.reset_game();
+        let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+        let mut screen = vec![0u8; SCREEN_HEIGHT * SCREEN_WIDTH];
+        (0..frames)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                ale.act(actions[(x >> 40) as usize % actions.len()]);
+                ale.screen_grayscale(&mut screen);
+                let counters = (ale.frame_number(), ale.episode_frame_number());
+                (screen.clone(), ale.ram(), counters.0, counters.1)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn reload_equals_loading_the_rom_again() {
+        let rom = Rom::locate(None).expect("these tests need the ROM: run scripts/setup");
+        // One emulator played far from its load, then reloaded, against fresh loads
+        // seeded differently: every frame of a long episode the same.
+        let mut used = Ale::new(&rom, 0);
+        play(&mut used, 3000);
+        for seed in [0, 1, 42, -7, i32::MAX] {
+            let mut fresh = Ale::new(&rom, seed);
+            used.reload();
+            let (a, b) = (play(&mut used, 4000), play(&mut fresh, 4000));
+            let first = a.iter().zip(&b).position(|(x, y)| x != y);
+            assert_eq!(first, None, "seed {seed}: first differing frame");
+        }
     }
 }

@@ -144,7 +144,6 @@ impl EnvSnapshot {
 /// One real Atari environment.
 pub struct AtariEnv {
     ale: Ale,
-    rom: Rom,
     options: EnvOptions,
     /// ALE ids of the action space, indexed by agent action.
     actions: Vec<i32>,
@@ -178,7 +177,6 @@ impl AtariEnv {
         let s = options.screen_size as usize;
         Ok(AtariEnv {
             ale,
-            rom: rom.clone(),
             actions,
             rng: Pcg64::seed_from_u64(0),
             seeded: false,
@@ -222,8 +220,10 @@ impl AtariEnv {
         ]
     }
 
-    /// Starts an episode. `Some(seed)` reseeds the RNG and reloads the ROM, as ale-py
-    /// does; `None` continues the RNG stream (seeding from entropy the first time).
+    /// Starts an episode. `Some(seed)` reseeds the RNG and puts the emulator back to the
+    /// state the ROM loads into, as ale-py's reload does (bit for bit: ALE's seed
+    /// moves nothing in Pong, see [`Ale::reload`]); `None` continues the RNG stream
+    /// (seeding from entropy the first time).
     pub fn reset(&mut self, seed: Option<u64>) {
         let seed = match (seed, self.seeded) {
             (Some(s), _) => Some(s),
@@ -232,8 +232,7 @@ impl AtariEnv {
         };
         if let Some(s) = seed {
             self.rng = Pcg64::seed_from_u64(s);
-            // ALE's own RNG only drives its sticky actions, which are off.
-            self.ale.load(&self.rom, s as u32 as i32);
+            self.ale.reload();
             self.seeded = true;
         }
         self.ale.reset_game();

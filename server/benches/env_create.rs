@@ -1,0 +1,46 @@
+//! What a real env costs to make and to reset with a seed, in process:
+//!
+//! ```text
+//! cargo bench -p gats-server --bench env_create -- [--rounds 20]
+//! ```
+//! Prints `MEDIAN create_ms` (an `AtariEnv`: one emulator, its ROM loaded),
+//! `MEDIAN rom_load_ms` (a fresh emulator made and its ROM loaded: about what every seeded
+//! reset paid when it loaded the ROM again) and `MEDIAN seeded_reset_ms` (a seeded reset
+//! as it is: the loaded state restored, then the noop starts), side by side in one run.
+//! Creating and loading emulators is serialised by ALE's global lock, so the first two
+//! are also what each create costs a whole server.
+
+mod common;
+use common::arg;
+use gats_schemas::EnvOptions;
+use gats_server::env::ale::Ale;
+use gats_server::env::{AtariEnv, Rom};
+use std::time::Instant;
+
+fn ms(f: &mut dyn FnMut()) -> f64 {
+    let t = Instant::now();
+    f();
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() {
+    let rounds: usize = arg("--rounds", 20);
+    let rom = Rom::locate(None).expect("ROM: run scripts/setup");
+    let mut env = AtariEnv::new(&rom, EnvOptions::default()).expect("env");
+    let (mut create, mut load, mut reset) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..rounds.max(1) {
+        create.push(ms(&mut || {
+            drop(AtariEnv::new(&rom, EnvOptions::default()).expect("env"))
+        }));
+        load.push(ms(&mut || drop(Ale::new(&rom, i as i32))));
+        reset.push(ms(&mut || env.reset(Some(i as u64))));
+    }
+    println!("MEDIAN create_ms {:.3}", median(create));
+    println!("MEDIAN rom_load_ms {:.3}", median(load));
+    println!("MEDIAN seeded_reset_ms {:.3}", median(reset));
+}
