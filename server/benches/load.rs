@@ -32,7 +32,7 @@ fn main() {
     );
     let r = support::run(&server, &cfg);
     let most = r.setup_ms.iter().copied().fold(f64::NAN, f64::max);
-    let rows: [(&str, f64); 18] = [
+    let rows: [(&str, f64); 19] = [
         ("envs_open", r.envs as f64),
         ("setup_p50_ms", quantile(&r.setup_ms, 0.5)),
         ("setup_max_ms", most),
@@ -41,6 +41,7 @@ fn main() {
         ("plans", r.plans() as f64),
         ("overloaded_steps", r.overloaded_steps as f64),
         ("overloaded_plans", r.overloaded_plans as f64),
+        ("overloaded_creates", r.overloaded_creates as f64),
         ("other_errors", r.errors.len() as f64),
         ("lost", r.lost as f64),
         ("wrong", r.wrong as f64),

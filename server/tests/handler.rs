@@ -623,3 +623,37 @@ fn model_load_is_shed_with_overloaded_and_never_stalls_real_steps() {
         decode(&call(&svc, &k.step(dream), &StepRequest { action: 0 }).unwrap()).unwrap();
     assert_eq!(s.info.elapsed_steps, 1);
 }
+
+#[test]
+fn a_burst_of_creates_past_the_create_lane_is_overloaded_and_leaves_nothing_behind() {
+    // Creates load a ROM each under ALE's global lock: past a few at once they are
+    // answered `overloaded` at their admission time rather than queued until their
+    // clients give up (which left orphaned sessions).
+    let limits = Limits {
+        admission_wait: std::time::Duration::ZERO,
+        ..Limits::default()
+    };
+    let svc: Service<CopySim> = Service::new("t", rom(), limits);
+    let burst = 4 * gats_server::serve::CREATE_LANE;
+    let results: Vec<Result<u64, ErrorBody>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..burst)
+            .map(|i| {
+                let svc = &svc;
+                s.spawn(move || create_for(svc, Some(&format!("c{i}"))))
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let created = results.iter().filter(|r| r.is_ok()).count();
+    let overloaded = results
+        .iter()
+        .filter(|r| code(r) == Some(ErrorCode::Overloaded))
+        .count();
+    assert_eq!(created + overloaded, burst, "{results:?}");
+    assert!(created >= 1 && overloaded >= 1, "{results:?}");
+    assert_eq!(
+        svc.sessions().len(),
+        created,
+        "a refused create holds no session"
+    );
+}

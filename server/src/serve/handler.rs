@@ -66,7 +66,32 @@ pub struct Service<S: Simulator> {
     model_info: Option<ModelInfo>,
     model_lane: Gate,
     real_lane: Gate,
+    create_lane: Gate,
     classes: ActionClasses,
+}
+
+/// Creates admitted at once. Each loads the ROM into a new emulator, about 0.1 s under
+/// ALE's global lock, so creates run one after the other however many are admitted; past
+/// these few a create waits its admission time and is then `overloaded` (retry), where it
+/// used to queue until its client gave up and leave an orphaned session behind.
+pub const CREATE_LANE: usize = 4;
+
+/// Which bounded lane a request runs in.
+#[derive(Debug, Clone, Copy)]
+enum Lane {
+    Model,
+    Real,
+    Create,
+}
+
+impl Lane {
+    fn of(uses_model: bool) -> Lane {
+        if uses_model {
+            Lane::Model
+        } else {
+            Lane::Real
+        }
+    }
 }
 
 /// Longest client id a create may name.
@@ -109,6 +134,7 @@ impl<S: Simulator> Service<S> {
             sessions: Sessions::new(limits.max_sessions, limits.max_sessions_per_client),
             model_lane: Gate::new(limits.max_model_requests),
             real_lane: Gate::new(limits.max_real_requests),
+            create_lane: Gate::new(CREATE_LANE),
             classes: ActionClasses::all(0),
             limits,
             threads,
@@ -176,13 +202,14 @@ impl<S: Simulator> Service<S> {
             .ok_or_else(|| err(ErrorCode::Unsupported, format!("no such key: {key}")))?;
         // A place in the request's lane (batches take theirs once they know their ops).
         let lane = match route {
-            Route::Plan => Some(true),
+            Route::Plan => Some(Lane::Model),
+            Route::Create => Some(Lane::Create),
             Route::Reset(id) | Route::Step(id) | Route::Render(id) | Route::Resync(id) => {
-                self.sessions.get(id).map(|e| e.uses_model())
+                self.sessions.get(id).map(|e| Lane::of(e.uses_model()))
             }
             _ => None,
         };
-        let _pass = lane.map(|model| self.admit(model)).transpose()?;
+        let _pass = lane.map(|lane| self.admit(lane)).transpose()?;
         match route {
             Route::Info => reply(&self.info()),
             Route::Create => reply(&self.create(parse(payload)?)?),
@@ -216,11 +243,11 @@ impl<S: Simulator> Service<S> {
     }
 
     /// A place in the model lane or the real one, or `overloaded`.
-    fn admit(&self, model: bool) -> Result<super::admission::Pass<'_>, ErrorBody> {
-        let (gate, name) = if model {
-            (&self.model_lane, "model")
-        } else {
-            (&self.real_lane, "real-env")
+    fn admit(&self, lane: Lane) -> Result<super::admission::Pass<'_>, ErrorBody> {
+        let (gate, name) = match lane {
+            Lane::Model => (&self.model_lane, "model"),
+            Lane::Real => (&self.real_lane, "real-env"),
+            Lane::Create => (&self.create_lane, "create"),
         };
         gate.enter(self.limits.admission_wait)
             .ok_or_else(|| overloaded(name, gate.max()))
@@ -453,7 +480,7 @@ impl<S: Simulator> Service<S> {
             .iter()
             .filter(|op| self.sessions.get(op.env_id).is_some_and(|s| s.uses_model()))
             .count();
-        let _pass = self.admit(model_ops > 0)?;
+        let _pass = self.admit(Lane::of(model_ops > 0))?;
         let workers = model_ops
             .min(MAX_BATCH_THREADS)
             .max(self.threads)

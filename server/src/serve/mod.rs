@@ -8,5 +8,5 @@ pub mod session;
 pub mod sessions;
 pub mod zenoh;
 
-pub use handler::{Limits, Service};
+pub use handler::{Limits, Service, CREATE_LANE};
 pub use zenoh::{serve, shutdown_signal, zenoh_config, ZenohOptions, DEFAULT_ENDPOINT};

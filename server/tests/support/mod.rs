@@ -40,6 +40,8 @@ pub struct Report {
     pub overloaded_steps: u64,
     /// Plans answered with the typed `overloaded`.
     pub overloaded_plans: u64,
+    /// Creates answered with the typed `overloaded` during setup (each retried).
+    pub overloaded_creates: u64,
     /// Other typed errors (text of the first few).
     pub errors: Vec<String>,
     /// Requests without a reply within the timeout.
@@ -197,6 +199,7 @@ fn count_err(r: &mut Report, e: ClientError, plan: bool) {
 fn merge(into: &mut Report, r: Report) {
     into.overloaded_steps += r.overloaded_steps;
     into.overloaded_plans += r.overloaded_plans;
+    into.overloaded_creates += r.overloaded_creates;
     into.lost += r.lost;
     into.wrong += r.wrong;
     into.envs += r.envs;
@@ -234,7 +237,7 @@ async fn open_envs(
         } else {
             EnvKind::Dream
         };
-        let created = client.create(kind, None).await;
+        let created = create_retrying(&client, kind, r).await;
         let Ok(c) = created.map_err(|e| count_err(r, e, false)) else {
             continue;
         };
@@ -246,6 +249,30 @@ async fn open_envs(
         }
     }
     Some((client, envs))
+}
+
+/// How long a client keeps retrying a create answered `overloaded`.
+const CREATE_PATIENCE: Duration = Duration::from_secs(120);
+
+/// A create, retried after a short pause while the server answers `overloaded` (as a
+/// client should: nothing was done), for at most [`CREATE_PATIENCE`].
+async fn create_retrying(
+    client: &Client,
+    kind: EnvKind,
+    r: &mut Report,
+) -> Result<gats_client::gats_schemas::CreateReply, ClientError> {
+    let give_up = Instant::now() + CREATE_PATIENCE;
+    loop {
+        match client.create(kind, None).await {
+            Err(ClientError::Server(b))
+                if b.code == ErrorCode::Overloaded && Instant::now() < give_up =>
+            {
+                r.overloaded_creates += 1;
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            other => return other,
+        }
+    }
 }
 
 /// One client: connects, opens its envs, then steps them round-robin with varied actions
@@ -293,9 +320,13 @@ async fn stepper(endpoint: String, load: Load, index: usize, barrier: Arc<Barrie
 }
 
 /// A real env's first observation, from a client of its own.
-async fn first_obs(endpoint: &str, load: &Load) -> Result<(Client, Observation), ClientError> {
+async fn first_obs(
+    endpoint: &str,
+    load: &Load,
+    r: &mut Report,
+) -> Result<(Client, Observation), ClientError> {
     let client = Client::connect(opts(endpoint, load.timeout)).await?;
-    let c = client.create(EnvKind::Real, None).await?;
+    let c = create_retrying(&client, EnvKind::Real, r).await?;
     let obs = client.reset(c.env_id, Some(7)).await?.obs;
     Ok((client, obs))
 }
@@ -304,7 +335,7 @@ async fn first_obs(endpoint: &str, load: &Load) -> Result<(Client, Observation),
 /// time.
 async fn planner(endpoint: String, load: Load, barrier: Arc<Barrier>) -> Report {
     let mut r = Report::default();
-    let setup = first_obs(&endpoint, &load).await;
+    let setup = first_obs(&endpoint, &load, &mut r).await;
     let until = start_together(&barrier, &load).await;
     let (client, obs) = match setup {
         Ok(x) => x,
