@@ -41,6 +41,10 @@ struct Args {
     /// are its client's.
     #[arg(long)]
     max_sessions_per_client: Option<usize>,
+    /// Loaded emulators kept ready (and kept from closed envs) so that a create costs a
+    /// state restore instead of a ROM load (~0.1 s, one at a time); 0 = none.
+    #[arg(long, default_value_t = 8)]
+    spare_emulators: usize,
     /// Seconds of inactivity after which a session is closed.
     #[arg(long, default_value_t = 300.0)]
     idle_timeout: f64,
@@ -110,7 +114,10 @@ async fn main() -> anyhow::Result<()> {
                 "--idle-timeout must be a positive number of seconds, at most {MAX_IDLE_TIMEOUT_S}"
             )
         })?;
-    let rom = Rom::locate(args.rom.as_deref())?;
+    let mut rom = Rom::locate(args.rom.as_deref())?;
+    if args.spare_emulators > 0 {
+        rom = rom.with_spares(args.spare_emulators);
+    }
     let limits = Limits {
         max_sessions: args.max_sessions,
         max_sessions_per_client: args

@@ -4,7 +4,8 @@
 
 use super::rom::Rom;
 use std::ffi::CString;
-use std::sync::Once;
+use std::sync::{Arc, Condvar, Mutex, Once, Weak};
+use std::time::Duration;
 
 /// Raw screen height of the Atari 2600.
 pub const SCREEN_HEIGHT: usize = 210;
@@ -40,6 +41,105 @@ pub struct Ale {
     ptr: *mut ale_sys::ALEInterface,
     /// The state the ROM loaded into, for [`Ale::reload`].
     loaded: Option<AleState>,
+    /// Where the emulator goes back to when dropped, if it has room.
+    spares: Option<Arc<Spares>>,
+}
+
+/// A loaded emulator not in use.
+struct Idle {
+    ptr: *mut ale_sys::ALEInterface,
+    loaded: AleState,
+}
+
+// SAFETY: an idle emulator is owned by the pool alone until it is handed out.
+unsafe impl Send for Idle {}
+
+/// Loaded emulators kept for reuse ([`Rom::with_spares`]): taking one is a state restore
+/// where making one loads the ROM (about 0.1 s under ALE's global lock, so a server made
+/// its envs one at a time, ~9 a second, however many clients asked).
+pub struct Spares {
+    idle: Mutex<Vec<Idle>>,
+    taken: Condvar,
+    keep: usize,
+}
+
+impl std::fmt::Debug for Spares {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Spares {{ keep: {}, idle: {} }}", self.keep, self.len())
+    }
+}
+
+impl Drop for Spares {
+    fn drop(&mut self) {
+        for Idle { ptr, loaded } in self.lock().drain(..) {
+            drop(loaded);
+            let _global = global_lock();
+            // SAFETY: ptr came from ALE_new and was owned by the pool alone.
+            unsafe { ale_sys::ALE_del(ptr) }
+        }
+    }
+}
+
+impl Spares {
+    /// An empty pool that keeps at most `keep` emulators.
+    pub fn new(keep: usize) -> Arc<Spares> {
+        Arc::new(Spares {
+            idle: Mutex::new(Vec::new()),
+            taken: Condvar::new(),
+            keep,
+        })
+    }
+
+    /// Emulators ready now.
+    pub fn len(&self) -> usize {
+        self.lock().len()
+    }
+
+    /// None are ready.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<Idle>> {
+        self.idle.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn take(&self) -> Option<Idle> {
+        let idle = self.lock().pop();
+        self.taken.notify_one();
+        idle
+    }
+
+    /// Keeps the pool full from a background thread, which ends with the pool.
+    pub fn fill_in_background(self: &Arc<Self>, rom: Rom) {
+        let pool: Weak<Spares> = Arc::downgrade(self);
+        let spawned = std::thread::Builder::new()
+            .name("ale-spares".into())
+            .spawn(move || loop {
+                let Some(pool) = pool.upgrade() else { return };
+                let short = {
+                    let idle = pool.lock();
+                    let (idle, _) = pool
+                        .taken
+                        .wait_timeout_while(idle, Duration::from_millis(500), |v| {
+                            v.len() >= pool.keep
+                        })
+                        .unwrap_or_else(|p| p.into_inner());
+                    idle.len() < pool.keep
+                };
+                if short {
+                    let fresh = Ale::loaded(&rom, 0);
+                    let mut idle = pool.lock();
+                    if idle.len() < pool.keep {
+                        idle.push(fresh.into_idle());
+                    }
+                }
+            });
+        // Without the thread the pool only keeps what dropped envs give back.
+        if let Err(e) = spawned {
+            tracing::warn!("no thread to load spare emulators: {e}");
+        }
+    }
 }
 
 // SAFETY: an ALEInterface is a self-contained C++ object; it is only ever used through
@@ -112,8 +212,27 @@ fn cstr(s: &str) -> CString {
 }
 
 impl Ale {
-    /// Starts an emulator on a checked ROM with ALE's RNG seeded by `seed`.
+    /// Starts an emulator on a checked ROM with ALE's RNG seeded by `seed`: one of the
+    /// ROM's spares, reloaded, if it has one ready (the seed moves nothing in Pong, see
+    /// [`Ale::reload`]), else a new one.
     pub fn new(rom: &Rom, seed: i32) -> Ale {
+        let spares = rom.spares().cloned();
+        if let Some(Idle { ptr, loaded }) = spares.as_ref().and_then(|s| s.take()) {
+            let mut ale = Ale {
+                ptr,
+                loaded: Some(loaded),
+                spares,
+            };
+            ale.reload();
+            return ale;
+        }
+        let mut ale = Ale::loaded(rom, seed);
+        ale.spares = spares;
+        ale
+    }
+
+    /// A new emulator with the ROM loaded (never from spares).
+    fn loaded(rom: &Rom, seed: i32) -> Ale {
         // SAFETY: setLoggerMode only sets a global; Once makes it race-free.
         QUIET.call_once(|| unsafe { ale_sys::setLoggerMode(2) });
         // SAFETY: ALE_new returns a fresh object, freed in Drop.
@@ -121,9 +240,23 @@ impl Ale {
             let _global = global_lock();
             unsafe { ale_sys::ALE_new() }
         };
-        let mut ale = Ale { ptr, loaded: None };
+        let mut ale = Ale {
+            ptr,
+            loaded: None,
+            spares: None,
+        };
         ale.load(rom, seed);
         ale
+    }
+
+    /// The emulator as an idle spare (it must have been loaded, and be no spare's).
+    fn into_idle(mut self) -> Idle {
+        debug_assert!(self.spares.is_none());
+        let loaded = self.loaded.take().expect("a loaded emulator");
+        let ptr = self.ptr;
+        // The emulator lives on in the spare: nothing of it is freed here.
+        std::mem::forget(self);
+        Idle { ptr, loaded }
     }
 
     /// Puts the emulator back to the state [`Ale::new`]'s ROM load left it in, in
@@ -257,6 +390,16 @@ impl Ale {
 
 impl Drop for Ale {
     fn drop(&mut self) {
+        if let (Some(pool), Some(loaded)) = (self.spares.take(), self.loaded.take()) {
+            let mut idle = pool.lock();
+            if idle.len() < pool.keep {
+                idle.push(Idle {
+                    ptr: self.ptr,
+                    loaded,
+                });
+                return;
+            }
+        }
         // The saved state goes before its emulator.
         self.loaded = None;
         let _global = global_lock();
@@ -266,12 +409,12 @@ impl Drop for Ale {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
     /// Frames, RAM and both frame counters of `frames` emulator frames from a reset, with
     /// actions from a fixed xorshift stream.
-    fn play(ale: &mut Ale, frames: usize) -> Vec<(Vec<u8>, Ram, u64, u64)> {
+    pub(super) fn play(ale: &mut Ale, frames: usize) -> Vec<(Vec<u8>, Ram, u64, u64)> {
         let actions = ale.minimal_actions();
         ale.reset_game();
         let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
@@ -303,5 +446,53 @@ mod tests {
             let first = a.iter().zip(&b).position(|(x, y)| x != y);
             assert_eq!(first, None, "seed {seed}: first differing frame");
         }
+    }
+}
+
+#[cfg(test)]
+mod spare_tests {
+    use super::*;
+
+    #[test]
+    fn a_dropped_emulator_is_kept_and_handed_out_again_reloaded() {
+        let plain = Rom::locate(None).expect("these tests need the ROM: run scripts/setup");
+        // A pool without its filling thread: it holds only what dropped envs give back.
+        let spares = Spares::new(1);
+        let rom = plain.clone().sharing(spares.clone());
+        let mut used = Ale::new(&rom, 0);
+        tests::play(&mut used, 3000);
+        drop(used);
+        assert_eq!(spares.len(), 1, "the dropped emulator was kept");
+        let spare = Ale::new(&rom, 5);
+        assert_eq!(spares.len(), 0, "and handed out again");
+        let mut spare = spare;
+        let mut fresh = Ale::new(&plain, 5);
+        assert!(tests::play(&mut spare, 2000) == tests::play(&mut fresh, 2000));
+        // A full pool deletes what it cannot keep.
+        let extra = Ale::new(&rom, 0);
+        drop(spare);
+        drop(extra);
+        assert_eq!(spares.len(), 1);
+    }
+
+    #[test]
+    fn a_pool_with_spares_fills_itself_up_to_its_size() {
+        let rom = Rom::locate(None)
+            .expect("these tests need the ROM: run scripts/setup")
+            .with_spares(2);
+        let spares = rom.spares().unwrap().clone();
+        let ready = |n: usize| {
+            let deadline = std::time::Instant::now() + Duration::from_secs(60);
+            while spares.len() < n && std::time::Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            spares.len()
+        };
+        assert_eq!(ready(2), 2);
+        let taken: Vec<Ale> = (0..3).map(|i| Ale::new(&rom, i)).collect();
+        // Two came from the pool (and the third was loaded); the thread fills it again.
+        assert_eq!(ready(2), 2);
+        drop(taken);
+        assert_eq!(spares.len(), 2, "never more than its size");
     }
 }

@@ -2,7 +2,9 @@
 //! from the `ale-py` wheel on PyPI. Everything is checked here, before ALE sees the
 //! file, because ALE aborts the process on a bad ROM.
 
+use super::ale::Spares;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// md5 of the Pong ROM that ale-py ships (`ale_py/roms/pong.bin`).
 pub const PONG_MD5: &str = "60e0ea3cbe0913d39803477945e9e5ec";
@@ -46,10 +48,22 @@ pub enum RomError {
 
 /// A checked Pong ROM on disk, in a file named `pong.bin` as ALE requires (ALE picks
 /// the game's settings by file name).
-#[derive(Debug, Clone, PartialEq, Eq)]
+///
+/// A ROM may carry [`Spares`] ([`Rom::with_spares`]): emulators of every env made on it are
+/// then taken from loaded ones kept ready and given back when the env goes.
+#[derive(Debug, Clone)]
 pub struct Rom {
     path: PathBuf,
+    spares: Option<Arc<Spares>>,
 }
+
+impl PartialEq for Rom {
+    fn eq(&self, other: &Rom) -> bool {
+        self.path == other.path
+    }
+}
+
+impl Eq for Rom {}
 
 impl Rom {
     /// Finds the ROM: `explicit`, else `$GATS_ROM`, else [`DEFAULT_ROM`] under the
@@ -100,6 +114,7 @@ impl Rom {
         if path.file_name().and_then(|n| n.to_str()) == Some("pong.bin") {
             return Ok(Rom {
                 path: path.to_path_buf(),
+                spares: None,
             });
         }
         let dir = private_dir().map_err(io)?;
@@ -111,12 +126,37 @@ impl Rom {
             .open(&renamed)
             .and_then(|mut f| f.write_all(&bytes))
             .map_err(io)?;
-        Ok(Rom { path: renamed })
+        Ok(Rom {
+            path: renamed,
+            spares: None,
+        })
     }
 
     /// The file ALE loads.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// This ROM with `keep` loaded emulators kept ready by a background thread (it loads
+    /// one whenever one is taken) and emulators of dropped envs kept for reuse: an env
+    /// made on it costs a state restore, microseconds, instead of a ROM load (about
+    /// 0.1 s, one at a time under ALE's global lock) while spares last.
+    pub fn with_spares(mut self, keep: usize) -> Rom {
+        let spares = Spares::new(keep);
+        spares.fill_in_background(self.clone());
+        self.spares = Some(spares);
+        self
+    }
+
+    /// The spares envs on this ROM draw from, if any.
+    pub fn spares(&self) -> Option<&Arc<Spares>> {
+        self.spares.as_ref()
+    }
+
+    /// This ROM handing out emulators from `spares` (filled by whoever made them).
+    pub fn sharing(mut self, spares: Arc<Spares>) -> Rom {
+        self.spares = Some(spares);
+        self
     }
 }
 
