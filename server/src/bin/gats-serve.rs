@@ -37,8 +37,8 @@ struct Args {
     #[arg(long, default_value_t = 64)]
     max_sessions: usize,
     /// Most sessions one client holds at once (the id its creates name; the gats clients
-    /// draw one per connection) [default: half of --max-sessions]. A vector env's sub-envs
-    /// are its client's.
+    /// send their Zenoh session's, one per process and endpoint) [default: half of
+    /// --max-sessions]. A vector env's sub-envs are its client's.
     #[arg(long)]
     max_sessions_per_client: Option<usize>,
     /// Loaded emulators kept ready (and kept from closed envs) so that a create costs a

@@ -54,6 +54,17 @@ struct Idle {
 // SAFETY: an idle emulator is owned by the pool alone until it is handed out.
 unsafe impl Send for Idle {}
 
+impl Idle {
+    /// The emulator in use again, going back to `spares` when dropped.
+    fn into_ale(self, spares: Option<Arc<Spares>>) -> Ale {
+        Ale {
+            ptr: self.ptr,
+            loaded: Some(self.loaded),
+            spares,
+        }
+    }
+}
+
 /// Loaded emulators kept for reuse ([`Rom::with_spares`]): taking one is a state restore
 /// where making one loads the ROM (about 0.1 s under ALE's global lock, so a server made
 /// its envs one at a time, ~9 a second, however many clients asked).
@@ -71,11 +82,9 @@ impl std::fmt::Debug for Spares {
 
 impl Drop for Spares {
     fn drop(&mut self) {
-        for Idle { ptr, loaded } in self.lock().drain(..) {
-            drop(loaded);
-            let _global = global_lock();
-            // SAFETY: ptr came from ALE_new and was owned by the pool alone.
-            unsafe { ale_sys::ALE_del(ptr) }
+        // Each goes as an emulator of no pool: deleted.
+        for idle in self.lock().drain(..) {
+            drop(idle.into_ale(None));
         }
     }
 }
@@ -110,6 +119,16 @@ impl Spares {
         idle
     }
 
+    /// Keeps `idle` if the pool has room, else hands it back.
+    fn put(&self, idle: Idle) -> Result<(), Idle> {
+        let mut kept = self.lock();
+        if kept.len() >= self.keep {
+            return Err(idle);
+        }
+        kept.push(idle);
+        Ok(())
+    }
+
     /// Keeps the pool full from a background thread, which ends with the pool.
     pub fn fill_in_background(self: &Arc<Self>, rom: Rom) {
         let pool: Weak<Spares> = Arc::downgrade(self);
@@ -128,10 +147,9 @@ impl Spares {
                     idle.len() < pool.keep
                 };
                 if short {
-                    let fresh = Ale::loaded(&rom, 0);
-                    let mut idle = pool.lock();
-                    if idle.len() < pool.keep {
-                        idle.push(fresh.into_idle());
+                    // Filled meanwhile by a dropped env: the new one is deleted.
+                    if let Err(extra) = pool.put(Ale::loaded(&rom, 0).into_idle()) {
+                        drop(extra.into_ale(None));
                     }
                 }
             });
@@ -217,12 +235,8 @@ impl Ale {
     /// [`Ale::reload`]), else a new one.
     pub fn new(rom: &Rom, seed: i32) -> Ale {
         let spares = rom.spares().cloned();
-        if let Some(Idle { ptr, loaded }) = spares.as_ref().and_then(|s| s.take()) {
-            let mut ale = Ale {
-                ptr,
-                loaded: Some(loaded),
-                spares,
-            };
+        if let Some(idle) = spares.as_ref().and_then(|s| s.take()) {
+            let mut ale = idle.into_ale(spares);
             ale.reload();
             return ale;
         }
@@ -275,7 +289,7 @@ impl Ale {
 
     /// (Re)loads the ROM with ALE's RNG seeded by `seed`, as ale-py does on a seeded reset.
     fn load(&mut self, rom: &Rom, seed: i32) {
-        let _global = global_lock();
+        let global = global_lock();
         let path = cstr(&rom.path().to_string_lossy());
         // SAFETY: valid object and NUL-terminated strings; the ROM was md5-checked, so
         // loadROM cannot hit ALE's abort paths.
@@ -286,7 +300,7 @@ impl Ale {
             ale_sys::setInt(self.ptr, cstr("max_num_frames_per_episode").as_ptr(), 0);
             ale_sys::loadROM(self.ptr, path.as_ptr());
         }
-        drop(_global);
+        drop(global);
         self.loaded = Some(self.clone_state());
     }
 
@@ -391,13 +405,13 @@ impl Ale {
 impl Drop for Ale {
     fn drop(&mut self) {
         if let (Some(pool), Some(loaded)) = (self.spares.take(), self.loaded.take()) {
-            let mut idle = pool.lock();
-            if idle.len() < pool.keep {
-                idle.push(Idle {
-                    ptr: self.ptr,
-                    loaded,
-                });
-                return;
+            let idle = Idle {
+                ptr: self.ptr,
+                loaded,
+            };
+            match pool.put(idle) {
+                Ok(()) => return,
+                Err(idle) => self.loaded = Some(idle.loaded),
             }
         }
         // The saved state goes before its emulator.
@@ -463,9 +477,8 @@ mod spare_tests {
         tests::play(&mut used, 3000);
         drop(used);
         assert_eq!(spares.len(), 1, "the dropped emulator was kept");
-        let spare = Ale::new(&rom, 5);
+        let mut spare = Ale::new(&rom, 5);
         assert_eq!(spares.len(), 0, "and handed out again");
-        let mut spare = spare;
         let mut fresh = Ale::new(&plain, 5);
         assert!(tests::play(&mut spare, 2000) == tests::play(&mut fresh, 2000));
         // A full pool deletes what it cannot keep.

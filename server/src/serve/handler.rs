@@ -70,8 +70,9 @@ pub struct Service<S: Simulator> {
     classes: ActionClasses,
 }
 
-/// Creates admitted at once. Each loads the ROM into a new emulator, about 0.1 s under
-/// ALE's global lock, so creates run one after the other however many are admitted; past
+/// Creates admitted at once. Past the ROM's spare emulators each loads the ROM into a new
+/// one, about 0.1 s under ALE's global lock, so creates run one after the other however
+/// many are admitted; past
 /// these few a create waits its admission time and is then `overloaded` (retry), where it
 /// used to queue until its client gave up and leave an orphaned session behind.
 pub const CREATE_LANE: usize = 4;
@@ -242,7 +243,7 @@ impl<S: Simulator> Service<S> {
         }
     }
 
-    /// A place in the model lane or the real one, or `overloaded`.
+    /// A place in the request's lane (model, real-env or create), or `overloaded`.
     fn admit(&self, lane: Lane) -> Result<super::admission::Pass<'_>, ErrorBody> {
         let (gate, name) = match lane {
             Lane::Model => (&self.model_lane, "model"),
