@@ -131,6 +131,13 @@ enum Cmd {
         /// Value the leaves with Q′ (as gats-serve's plan queries do) instead of Q.
         #[arg(long)]
         q_prime: bool,
+        /// Plan in the learned model or in the true game (the emulator: the bound on
+        /// what any model can reach with these leaf values).
+        #[arg(long, value_enum, default_value_t = eval::PlayWorld::Model)]
+        world: eval::PlayWorld,
+        /// Expand every action, not one per distinct effect (FIRE variants apart).
+        #[arg(long)]
+        all_actions: bool,
         /// Episodes, reset seeds --seed, --seed + 1, ….
         #[arg(long, default_value_t = 10)]
         episodes: u64,
@@ -139,6 +146,29 @@ enum Cmd {
         seed: u64,
         /// Sticky-action probability (v5: 0.25).
         #[arg(long, default_value_t = 0.25)]
+        repeat_action_probability: f64,
+        /// Truncate each episode after this many agent steps.
+        #[arg(long)]
+        max_episode_steps: Option<u64>,
+    },
+    /// Splits depth-1 plan values into reward and leaf terms against the true game (the
+    /// emulator) on states of Q-greedy real play: `plan_check.csv` (one row per state and
+    /// action) and a summary of each term's error beside the signal a plan must resolve.
+    PlanCheck {
+        /// A run, checkpoint or export directory.
+        #[arg(long)]
+        model: PathBuf,
+        /// Value the leaves with Q′ instead of Q.
+        #[arg(long)]
+        q_prime: bool,
+        /// Episodes, reset seeds --seed, --seed + 1, ….
+        #[arg(long, default_value_t = 1)]
+        episodes: u64,
+        /// First reset seed (kept apart from training seeds).
+        #[arg(long, default_value_t = 9001)]
+        seed: u64,
+        /// Sticky-action probability of the play the states come from.
+        #[arg(long, default_value_t = 0.0)]
         repeat_action_probability: f64,
         /// Truncate each episode after this many agent steps.
         #[arg(long)]
@@ -157,6 +187,17 @@ enum Cmd {
         #[arg(long)]
         f32: bool,
     },
+}
+
+/// A spinner counting steps, with `msg` beside it.
+fn spinner(msg: String) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} {pos} steps {per_sec} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+    );
+    bar.set_message(msg);
+    bar
 }
 
 /// For `--model` (a run, checkpoint or export directory): the directory holding
@@ -470,6 +511,8 @@ fn main() -> anyhow::Result<()> {
             model,
             depth,
             q_prime,
+            world,
+            all_actions,
             episodes,
             seed,
             repeat_action_probability,
@@ -481,33 +524,41 @@ fn main() -> anyhow::Result<()> {
                 max_episode_steps,
                 ..gats_schemas::EnvOptions::default()
             };
-            let bar = indicatif::ProgressBar::new_spinner();
-            bar.set_style(
-                indicatif::ProgressStyle::with_template("{spinner} {pos} steps {per_sec} {msg}")
-                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
-            );
-            bar.set_message(format!("{episodes} episodes at depth {depth}"));
+            let bar = spinner(format!(
+                "{episodes} episodes at depth {depth} in the {}",
+                world.name()
+            ));
             let spec = eval::PlaySpec {
                 depth,
                 leaf: if q_prime { Leaf::QPrime } else { Leaf::Q },
                 episodes,
                 seed,
+                world,
+                all_actions,
             };
             let played = eval::play(&nets, &rom, opts, spec, || bar.inc(1))?;
             bar.finish_and_clear();
             let (_, run) = model_dirs(&model);
-            let mut csv = String::from("seed,depth,leaves,sticky,return,steps\n");
+            let mut csv = String::from("seed,depth,leaves,world,sticky,return,steps\n");
             for e in &played {
                 csv.push_str(&format!(
-                    "{},{depth},{},{repeat_action_probability},{},{}\n",
+                    "{},{depth},{},{},{repeat_action_probability},{},{}\n",
                     e.seed,
                     if q_prime { "q_prime" } else { "q" },
+                    world.name(),
                     e.ret,
                     e.steps
                 ));
             }
             let leaves = if q_prime { "_qprime" } else { "" };
-            std::fs::write(run.join(format!("play_depth{depth}{leaves}.csv")), csv)?;
+            let in_game = match world {
+                eval::PlayWorld::Model => String::new(),
+                other => format!("_{}", other.name()),
+            };
+            std::fs::write(
+                run.join(format!("play_depth{depth}{leaves}{in_game}.csv")),
+                csv,
+            )?;
             let mean = played.iter().map(|e| e.ret).sum::<f64>() / played.len().max(1) as f64;
             println!(
                 "depth {depth}: mean return {mean:+.2} over {} episodes ({})",
@@ -518,6 +569,63 @@ fn main() -> anyhow::Result<()> {
                     .collect::<Vec<_>>()
                     .join(" ")
             );
+        }
+        Cmd::PlanCheck {
+            model,
+            q_prime,
+            episodes,
+            seed,
+            repeat_action_probability,
+            max_episode_steps,
+        } => {
+            use gats_server::learn::plancheck;
+            let (nets, _) = Nets::load(&model)?;
+            let opts = gats_schemas::EnvOptions {
+                repeat_action_probability,
+                max_episode_steps,
+                ..gats_schemas::EnvOptions::default()
+            };
+            let bar = spinner(format!(
+                "{episodes} episodes, depth 1 in the model and the game"
+            ));
+            let leaf = if q_prime { Leaf::QPrime } else { Leaf::Q };
+            let rows =
+                plancheck::plan_check(&nets, &rom, opts, leaf, episodes, seed, || bar.inc(1))?;
+            bar.finish_and_clear();
+            let mut csv = String::from(
+                "episode,step,action,q,p_minus,p_zero,p_plus,p_terminal,leaf,true_reward,true_terminal,true_leaf\n",
+            );
+            for r in &rows {
+                for i in 0..r.actions.len() {
+                    let p = r.predicted[i];
+                    csv.push_str(&format!(
+                        "{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                        r.episode,
+                        r.step,
+                        r.actions[i],
+                        r.q[r.actions[i]],
+                        p.probs[0],
+                        p.probs[1],
+                        p.probs[2],
+                        p.p_terminal,
+                        r.leaf[i],
+                        r.true_reward[i],
+                        r.true_terminal[i] as u8,
+                        r.true_leaf[i]
+                    ));
+                }
+            }
+            let (_, run) = model_dirs(&model);
+            let name = if q_prime {
+                "plan_check_qprime"
+            } else {
+                "plan_check"
+            };
+            std::fs::write(run.join(format!("{name}.csv")), csv)?;
+            let summary = plancheck::summarise(&rows, 0.99);
+            let json = serde_json::to_string_pretty(&summary)?;
+            std::fs::write(run.join(format!("{name}.json")), &json)?;
+            println!("{json}");
         }
         Cmd::Export { model, out, f32 } => {
             use gats_server::nets::bundle::SERVED_NETS;

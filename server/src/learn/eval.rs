@@ -642,11 +642,37 @@ pub struct PlaySpec {
     pub episodes: u64,
     /// Reset seed of the first episode; the others follow it.
     pub seed: u64,
+    /// What the plans are made in.
+    pub world: PlayWorld,
+    /// Expand every action, not one per distinct effect (as `gats-serve` plans do by
+    /// default).
+    pub all_actions: bool,
+}
+
+/// What [`play`] plans in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PlayWorld {
+    /// The learned model (GDM + RP).
+    Model,
+    /// The true game (the emulator restored to each state, sticky actions off): the
+    /// bound no learned model can beat with the same leaf values.
+    Emulator,
+}
+
+impl PlayWorld {
+    /// The name `gats-train play --world` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            PlayWorld::Model => "model",
+            PlayWorld::Emulator => "emulator",
+        }
+    }
 }
 
 /// Plays `spec.episodes` real episodes, seeds `seed, seed + 1, …`, greedily on the
-/// full-tree planner of `spec.depth` over the learned model. `on_step` is called after
-/// every step (for progress).
+/// full-tree planner of `spec.depth` over `spec.world` (the learned model or the true
+/// game), leaves valued by `spec.leaf`. `on_step` is called after every step (for
+/// progress).
 pub fn play(
     nets: &Nets,
     rom: &Rom,
@@ -654,28 +680,63 @@ pub fn play(
     spec: PlaySpec,
     mut on_step: impl FnMut(),
 ) -> anyhow::Result<Vec<Episode>> {
-    use crate::plan::{AnyPlanner, Planner, PlannerKind, World};
+    use crate::plan::oracle::{Emulator, OnObservations};
+    use crate::plan::{ActionClasses, AnyPlanner, Planner, PlannerKind, Restricted, World};
     let PlaySpec {
         depth,
         leaf,
         episodes,
         seed,
+        world,
+        all_actions,
     } = spec;
     let planner = AnyPlanner::new(PlannerKind::Tree, depth, 1)?;
-    let values = nets.leaves(leaf);
-    let world = World {
+    let mut env = AtariEnv::new(rom, opts.clone())?;
+    let classes = if all_actions {
+        ActionClasses::all(env.num_actions())
+    } else {
+        ActionClasses::by_effect(&env.action_meanings())
+    };
+    let restricted = Restricted {
         model: nets,
+        actions: classes.actions(),
+    };
+    let values = nets.leaves(leaf);
+    let model = World {
+        model: &restricted,
         value: &values,
         gamma: 0.99,
     };
-    let mut env = AtariEnv::new(rom, opts)?;
+    let oracle = match world {
+        PlayWorld::Model => None,
+        PlayWorld::Emulator => {
+            Some(Emulator::new(rom, opts)?.with_actions(classes.actions().to_vec()))
+        }
+    };
+    let on_obs = OnObservations(&values);
     let mut rng = Pcg64::seed_from_u64(seed ^ 0x706c_6179);
     let mut out = Vec::new();
     for e in 0..episodes {
         env.reset(Some(seed + e));
         let (mut ret, mut steps) = (0.0, 0);
         loop {
-            let action = planner.plan(&env.observation(), &world, &mut rng)?.action;
+            let plan = match &oracle {
+                None => planner.plan(&env.observation(), &model, &mut rng)?,
+                Some(emu) => {
+                    let game = World {
+                        model: emu,
+                        value: &on_obs,
+                        gamma: model.gamma,
+                    };
+                    planner.plan(&Emulator::state_of(&mut env), &game, &mut rng)?
+                }
+            };
+            // Depth 0 values every action; a deeper plan's action is a planned one.
+            let action = if depth == 0 {
+                plan.action
+            } else {
+                classes.actions()[plan.action]
+            };
             let s = env.step(action as i64)?;
             ret += s.reward;
             steps += 1;

@@ -6,6 +6,7 @@ pub mod meta;
 pub mod metrics;
 pub mod nets;
 pub mod optim;
+pub mod plancheck;
 pub mod plot;
 pub mod replay;
 pub mod stages;

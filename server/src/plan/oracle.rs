@@ -3,7 +3,7 @@
 //! compared against, the ground truth the planners are tested on, and a dream that is
 //! exact (`gats-serve --model emulator`).
 
-use super::blocks::{BlockResult, RewardPrediction, Transition, WorldModel};
+use super::blocks::{BlockResult, RewardPrediction, Transition, ValueFn, WorldModel};
 use crate::env::atari::EnvSnapshot;
 use crate::env::{AtariEnv, EnvError, Rom};
 use gats_schemas::EnvOptions;
@@ -124,6 +124,17 @@ impl WorldModel for Emulator {
                 Ok(Transition { next, outcome })
             })
             .collect()
+    }
+}
+
+/// A value function of frame stacks as one of oracle states (valued on their
+/// observations): the same Q at the leaves of a plan in the true game.
+pub struct OnObservations<'a>(pub &'a dyn ValueFn<Vec<u8>>);
+
+impl ValueFn<OracleState> for OnObservations<'_> {
+    fn values(&self, states: &[OracleState]) -> BlockResult<Vec<Vec<f32>>> {
+        let obs: Vec<Vec<u8>> = states.iter().map(|s| s.snapshot.observation()).collect();
+        self.0.values(&obs)
     }
 }
 
