@@ -39,6 +39,8 @@ class Server:
     namespace: str
     proc: subprocess.Popen[str]
     stderr: list[str]
+    #: What the server printed before it was ready (the viewer's URL, for one).
+    banner: list[str]
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -57,11 +59,13 @@ def start_server(*extra: str, namespace: str = "test", endpoint: str | None = No
     stderr: list[str] = []
     threading.Thread(target=lambda: stderr.extend(proc.stderr or []), daemon=True).start()
     deadline = time.monotonic() + 30
+    banner: list[str] = []
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
+        banner.append(line.strip())
         if line.startswith("gats-serve ready"):
             threading.Thread(target=lambda: [None for _ in proc.stdout or []], daemon=True).start()
-            return Server(endpoint, namespace, proc, stderr)
+            return Server(endpoint, namespace, proc, stderr, banner)
         if not line and proc.poll() is not None:
             break
     proc.kill()

@@ -102,6 +102,15 @@ impl Keys {
     pub fn plan(&self) -> String {
         format!("{}/plan", self.prefix)
     }
+    /// `gats/<ns>/env/<id>/events`: where the session's [`crate::EnvEvent`]s are
+    /// published (subscribe; it is not a query).
+    pub fn events(&self, env_id: u64) -> String {
+        format!("{}/env/{env_id}/events", self.prefix)
+    }
+    /// `gats/<ns>/env/*/events`: every session's events.
+    pub fn all_events(&self) -> String {
+        format!("{}/env/*/events", self.prefix)
+    }
 
     /// Parses a concrete key of this namespace into its route; `None` for keys that
     /// are not part of the protocol.
@@ -155,6 +164,9 @@ mod tests {
         assert_eq!(k.route("gats/lab/env/1/jump"), None);
         assert_eq!(k.route("gats/labx/info"), None);
         assert_eq!(k.route("gats/lab/env/-1/step"), None);
+        // Events are published, never queried.
+        assert_eq!(k.route(&k.events(3)), None);
+        assert_eq!(k.events(3), "gats/lab/env/3/events");
     }
 
     #[test]

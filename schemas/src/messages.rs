@@ -590,3 +590,40 @@ pub struct PlanReply {
     #[serde(default)]
     pub expanded: Vec<u32>,
 }
+
+/// What happened to a session, as its event stream tells it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventKind {
+    /// `reset` (and the first observation of the episode).
+    Reset,
+    /// `step`, alone or in a batch.
+    Step,
+    /// `resync` of a paired session: the dream restarted from the real frames.
+    Resync,
+    /// The session was closed (by its client or for idling); the last event.
+    Close,
+}
+
+/// One event of `gats/<ns>/env/<id>/events`: published by the server after each reset,
+/// step and resync of the session, and once when it closes, while anyone subscribes
+/// (nothing is built or sent otherwise).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvEvent {
+    /// The session.
+    pub env_id: u64,
+    /// The session's operations so far, this one included (its first reset is 1): two
+    /// events a subscriber receives back to back differ by 1 unless it missed some.
+    pub seq: u64,
+    /// What happened.
+    pub kind: EventKind,
+    /// The session's kind.
+    pub env_kind: EnvKind,
+    /// The action of a step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<i64>,
+    /// What the client was answered: a step's reply, or a reset's or resync's as a step
+    /// with reward 0 and both flags false (as batch results); absent for `close`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub result: Option<StepReply>,
+}

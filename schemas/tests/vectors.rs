@@ -242,6 +242,34 @@ fn golden_vectors_match() {
             },
         ),
         check(
+            "env_event",
+            EnvEvent {
+                env_id: 9,
+                seq: 12,
+                kind: EventKind::Step,
+                env_kind: EnvKind::Paired,
+                action: Some(2),
+                result: Some(StepReply {
+                    obs: obs(&[4, 2, 3]),
+                    reward: 1.0,
+                    terminated: false,
+                    truncated: false,
+                    info: info(),
+                }),
+            },
+        ),
+        check(
+            "env_event_close",
+            EnvEvent {
+                env_id: 9,
+                seq: 13,
+                kind: EventKind::Close,
+                env_kind: EnvKind::Real,
+                action: None,
+                result: None,
+            },
+        ),
+        check(
             "info_reply_model",
             InfoReply {
                 server: "gats-serve".into(),

@@ -18,7 +18,6 @@ use gats_server::plan::{BlockError, BlockResult, RewardPrediction, Transition, W
 use gats_server::serve::{self, Limits, Service, ZenohOptions};
 use gats_server::sim::Simulator;
 use rand_pcg::Pcg64;
-use std::sync::Arc;
 
 /// Constant-velocity extrapolation of the last two frames.
 struct Extrapolate {
@@ -110,5 +109,5 @@ async fn main() -> anyhow::Result<()> {
         connect: vec![],
         max_message_bytes: Some(serve::zenoh::max_message_bytes(1 << 20)),
     })?;
-    serve::serve(Arc::new(service), config, serve::shutdown_signal()).await
+    serve::serve(service, config, None, serve::shutdown_signal()).await
 }

@@ -657,3 +657,133 @@ fn a_burst_of_creates_past_the_create_lane_is_overloaded_and_leaves_nothing_behi
         "a refused create holds no session"
     );
 }
+
+/// A sink that records what it is asked and given; it watches only `watched`.
+#[derive(Default)]
+struct Recorder {
+    watched: std::sync::Mutex<std::collections::HashSet<u64>>,
+    events: std::sync::Mutex<Vec<EnvEvent>>,
+    asked: std::sync::atomic::AtomicUsize,
+    opened: std::sync::Mutex<Vec<u64>>,
+    closed: std::sync::Mutex<Vec<u64>>,
+}
+
+impl gats_server::serve::events::EventSink for Recorder {
+    fn wants(&self, env_id: u64) -> bool {
+        self.asked
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.watched.lock().unwrap().contains(&env_id)
+    }
+    fn publish(&self, event: &EnvEvent) {
+        self.events.lock().unwrap().push(event.clone());
+    }
+    fn opened(&self, env_id: u64) {
+        self.opened.lock().unwrap().push(env_id);
+    }
+    fn closed(&self, env_id: u64) {
+        self.closed.lock().unwrap().push(env_id);
+    }
+}
+
+#[test]
+fn a_watched_session_tells_every_operation_in_order_and_an_unwatched_one_nothing() {
+    let rec = std::sync::Arc::new(Recorder::default());
+    let svc = emulator_service().with_events(rec.clone());
+    let k = svc.keys().clone();
+    let watched = create_for(&svc, None).unwrap();
+    let other = create_for(&svc, None).unwrap();
+    assert_eq!(*rec.opened.lock().unwrap(), vec![watched, other]);
+    rec.watched.lock().unwrap().insert(watched);
+    // Paired: the event carries the dream's side of each step.
+    let paired: CreateReply = decode(
+        &call(
+            &svc,
+            &k.create(),
+            &CreateRequest {
+                kind: EnvKind::Paired,
+                options: None,
+                client: None,
+            },
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let paired = paired.env_id;
+    rec.watched.lock().unwrap().insert(paired);
+    for id in [watched, other, paired] {
+        call(&svc, &k.reset(id), &ResetRequest { seed: Some(1) }).unwrap();
+    }
+    let mut replies = Vec::new();
+    for a in [2, 3, 0] {
+        let r: StepReply =
+            decode(&call(&svc, &k.step(watched), &StepRequest { action: a }).unwrap()).unwrap();
+        replies.push(r);
+        call(&svc, &k.step(other), &StepRequest { action: a }).unwrap();
+    }
+    // A batch step counts as one operation of each of its sessions.
+    call(
+        &svc,
+        &k.batch(),
+        &BatchRequest {
+            ops: vec![
+                BatchOp {
+                    env_id: watched,
+                    action: Some(1),
+                    reset: false,
+                    seed: None,
+                },
+                BatchOp {
+                    env_id: paired,
+                    action: Some(2),
+                    reset: false,
+                    seed: None,
+                },
+            ],
+        },
+    )
+    .unwrap();
+    call(&svc, &k.resync(paired), &ResyncRequest {}).unwrap();
+    // A failed step is no operation and tells nothing.
+    assert!(call(&svc, &k.step(watched), &StepRequest { action: 99 }).is_err());
+    call(&svc, &k.close(watched), &CloseRequest {}).unwrap();
+    let events = rec.events.lock().unwrap().clone();
+    assert!(
+        events.iter().all(|e| e.env_id != other),
+        "the unwatched session told"
+    );
+    let mine: Vec<&EnvEvent> = events.iter().filter(|e| e.env_id == watched).collect();
+    let kinds: Vec<EventKind> = mine.iter().map(|e| e.kind).collect();
+    use EventKind::*;
+    assert_eq!(kinds, vec![Reset, Step, Step, Step, Step, Close]);
+    assert_eq!(
+        mine.iter().map(|e| e.seq).collect::<Vec<_>>(),
+        vec![1, 2, 3, 4, 5, 6]
+    );
+    assert_eq!(
+        mine.iter().map(|e| e.action).collect::<Vec<_>>(),
+        vec![None, Some(2), Some(3), Some(0), Some(1), None]
+    );
+    for (e, r) in mine[1..4].iter().zip(&replies) {
+        assert_eq!(
+            e.result.as_ref(),
+            Some(r),
+            "an event carries the client's reply"
+        );
+    }
+    assert!(mine[5].result.is_none());
+    assert!(mine.iter().all(|e| e.env_kind == EnvKind::Real));
+    let pe: Vec<&EnvEvent> = events.iter().filter(|e| e.env_id == paired).collect();
+    assert_eq!(
+        pe.iter().map(|e| e.kind).collect::<Vec<_>>(),
+        vec![Reset, Step, Resync]
+    );
+    let step = pe[1].result.as_ref().unwrap();
+    let dream = &step.info.paired.as_ref().expect("paired info").dream_obs;
+    assert_eq!(dream.shape, step.obs.shape);
+    assert_eq!(*rec.closed.lock().unwrap(), vec![watched]);
+    // Idle expiry closes with an event too.
+    let expired = svc.expire_idle(std::time::Duration::ZERO);
+    assert_eq!(expired.len(), 2);
+    let last = rec.events.lock().unwrap().last().cloned().unwrap();
+    assert_eq!((last.env_id, last.kind), (paired, Close));
+}

@@ -13,6 +13,7 @@ from .connection import Connection
 from .env import DreamPongEnv, PairedPongEnv, RealPongEnv
 from .errors import (
     BadRequest,
+    EventsMissed,
     GatsError,
     InvalidAction,
     InvalidArgument,
@@ -27,6 +28,7 @@ from .errors import (
     UnknownSession,
     Unsupported,
 )
+from .events import EventStream
 from .protocol import DEFAULT_ENDPOINT, PROTOCOL_VERSION
 from .vector import DreamPongVectorEnv, RealPongVectorEnv
 
@@ -37,6 +39,8 @@ __all__ = [
     "Connection",
     "DreamPongEnv",
     "DreamPongVectorEnv",
+    "EventStream",
+    "EventsMissed",
     "GatsError",
     "InvalidAction",
     "InvalidArgument",

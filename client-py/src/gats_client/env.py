@@ -12,6 +12,7 @@ import numpy.typing as npt
 from . import protocol
 from .connection import DEFAULT_TIMEOUT, Connection
 from .errors import GatsError, InvalidAction
+from .events import EventStream
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +94,11 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
     def plan(self, depth: int = 1, **kwargs: Any) -> dict[str, Any]:
         """The server's planner from this env's current observation (see ``Connection.plan``)."""
         return self.conn.plan(env_id=self.env_id, depth=depth, **kwargs)
+
+    def events(self, capacity: int = 1024) -> EventStream:
+        """Subscribes to this session's event stream (see ``EventStream``): every reset,
+        step and resync, whoever makes them, as the server answered them."""
+        return EventStream(self.conn, self.env_id, capacity)
 
     def render(self) -> Obs | None:
         if self.render_mode != "rgb_array":

@@ -26,6 +26,12 @@ class RequestTimeout(GatsError):
     code = "timeout"
 
 
+class EventsMissed(GatsError):
+    """An event stream skipped events (its subscriber fell behind, or they were lost)."""
+
+    code = "events_missed"
+
+
 class ProtocolVersionMismatch(GatsError):
     """The server speaks another protocol version than this client."""
 

@@ -10,7 +10,6 @@ use gats_server::plan::oracle::Emulator;
 use gats_server::serve::{self, Limits, Service, ZenohOptions};
 use gats_server::sim::{CopySim, EmulatorSim, NetSim, Simulator};
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::Duration;
 
 /// Serve gats environments (real ALE Pong) over Zenoh.
@@ -24,6 +23,11 @@ struct Args {
     /// Zenoh endpoints to connect to (routers or peers; repeatable).
     #[arg(long)]
     connect: Vec<String>,
+    /// Serve the live viewer (a web page of the sessions, real | dream | difference and
+    /// error curves) on this address, e.g. 127.0.0.1:8080 (port 0: any free port; the
+    /// URL is printed). Session ids are capabilities: keep it on loopback.
+    #[arg(long)]
+    viewer: Option<std::net::SocketAddr>,
     /// A JSON5 Zenoh config file; --listen and --connect override its endpoints.
     #[arg(long)]
     zenoh_config: Option<PathBuf>,
@@ -152,19 +156,24 @@ async fn main() -> anyhow::Result<()> {
         Some("emulator") => {
             let emu = Emulator::new(&rom, Default::default())?;
             let service = Service::new(&args.namespace, rom, limits);
-            run(service.with_model(EmulatorSim(emu), depth)?, config).await
+            run(
+                service.with_model(EmulatorSim(emu), depth)?,
+                config,
+                args.viewer,
+            )
+            .await
         }
         Some("copy") => {
             let sim = CopySim::new(
                 gats_server::env::AtariEnv::new(&rom, Default::default())?.num_actions(),
             );
             let service = Service::new(&args.namespace, rom, limits);
-            run(service.with_model(sim, depth)?, config).await
+            run(service.with_model(sim, depth)?, config, args.viewer).await
         }
         _ => {
             let service = Service::<NetSim>::new(&args.namespace, rom, limits);
             let Some(path) = model else {
-                return run(service, config).await;
+                return run(service, config, args.viewer).await;
             };
             let t = std::time::Instant::now();
             let sim =
@@ -176,11 +185,15 @@ async fn main() -> anyhow::Result<()> {
                 sim.meta().step,
                 sim.meta().config.nets.ngf
             );
-            run(service.with_model(sim, depth)?, config).await
+            run(service.with_model(sim, depth)?, config, args.viewer).await
         }
     }
 }
 
-async fn run<S: Simulator>(service: Service<S>, config: zenoh::Config) -> anyhow::Result<()> {
-    serve::serve(Arc::new(service), config, serve::shutdown_signal()).await
+async fn run<S: Simulator>(
+    service: Service<S>,
+    config: zenoh::Config,
+    viewer: Option<std::net::SocketAddr>,
+) -> anyhow::Result<()> {
+    serve::serve(service, config, viewer, serve::shutdown_signal()).await
 }

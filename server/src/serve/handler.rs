@@ -5,8 +5,9 @@
 
 use super::admission::Gate;
 use super::errors::{block_error, err, overloaded, parse, reply, too_many, unknown_env, Reply};
+use super::events::EventSink;
 use super::session::{fits_model, open, Session};
-use super::sessions::Sessions;
+use super::sessions::{Entry, Sessions};
 use crate::env::{AtariEnv, Rom};
 use crate::plan::{ActionClasses, AnyPlanner, Planner, Restricted, World};
 use crate::sim::{LeafValues, Simulator};
@@ -68,6 +69,7 @@ pub struct Service<S: Simulator> {
     real_lane: Gate,
     create_lane: Gate,
     classes: ActionClasses,
+    events: Vec<Arc<dyn EventSink>>,
 }
 
 /// Creates admitted at once. Past the ROM's spare emulators each loads the ROM into a new
@@ -92,6 +94,18 @@ impl Lane {
         } else {
             Lane::Real
         }
+    }
+}
+
+/// A reset's (or resync's) reply as a step's: reward 0, both flags false (batch results
+/// and events carry resets so).
+fn reset_as_step(r: ResetReply) -> StepReply {
+    StepReply {
+        obs: r.obs,
+        reward: 0.0,
+        terminated: false,
+        truncated: false,
+        info: r.info,
     }
 }
 
@@ -141,7 +155,15 @@ impl<S: Simulator> Service<S> {
             threads,
             sim: None,
             model_info: None,
+            events: Vec::new(),
         }
+    }
+
+    /// Tells `sink` of every session's resets, steps, resyncs and closing, as
+    /// [`EnvEvent`]s, for the sessions it [wants](EventSink::wants).
+    pub fn with_events(mut self, sink: Arc<dyn EventSink>) -> Self {
+        self.events.push(sink);
+        self
     }
 
     /// Serves `sim` too: dream and paired sessions, and plan queries up to
@@ -216,11 +238,11 @@ impl<S: Simulator> Service<S> {
             Route::Create => reply(&self.create(parse(payload)?)?),
             Route::Reset(id) => {
                 let req: ResetRequest = parse(payload)?;
-                reply(&self.with_session(id, |s| s.reset(req.seed))?)
+                reply(&self.reset(id, req.seed)?)
             }
             Route::Step(id) => {
                 let req: StepRequest = parse(payload)?;
-                reply(&self.with_session(id, |s| s.step(req.action))?)
+                reply(&self.step(id, req.action)?)
             }
             Route::Render(id) => {
                 let _: RenderRequest = parse(payload)?;
@@ -228,16 +250,21 @@ impl<S: Simulator> Service<S> {
             }
             Route::Close(id) => {
                 let _: CloseRequest = parse(payload)?;
-                if self.sessions.remove(id) {
-                    reply(&CloseReply { env_id: id })
-                } else {
-                    Err(unknown_env(id))
-                }
+                let entry = self.sessions.remove(id).ok_or_else(|| unknown_env(id))?;
+                self.closed(id, &entry);
+                reply(&CloseReply { env_id: id })
             }
             Route::Batch => reply(&self.batch(parse(payload)?)?),
             Route::Resync(id) => {
                 let _: ResyncRequest = parse(payload)?;
-                reply(&self.with_session(id, |s| s.resync())?)
+                let r = self.operate(
+                    id,
+                    EventKind::Resync,
+                    None,
+                    |s| s.resync(),
+                    |r| reset_as_step(r.clone()),
+                )?;
+                reply(&r)
             }
             Route::Plan => reply(&self.plan(parse(payload)?)?),
         }
@@ -252,6 +279,96 @@ impl<S: Simulator> Service<S> {
         };
         gate.enter(self.limits.admission_wait)
             .ok_or_else(|| overloaded(name, gate.max()))
+    }
+
+    /// Resets session `id`.
+    fn reset(&self, id: u64, seed: Option<u64>) -> Result<ResetReply, ErrorBody> {
+        self.operate(
+            id,
+            EventKind::Reset,
+            None,
+            |s| s.reset(seed),
+            |r| reset_as_step(r.clone()),
+        )
+    }
+
+    /// Steps session `id`.
+    fn step(&self, id: u64, action: i64) -> Result<StepReply, ErrorBody> {
+        self.operate(
+            id,
+            EventKind::Step,
+            Some(action),
+            |s| s.step(action),
+            StepReply::clone,
+        )
+    }
+
+    /// Runs `f` on session `id` under its lock and, still holding it (so that events
+    /// leave in the order the session ran them), counts the operation and gives the
+    /// sinks watching the session an event of `kind` with the reply as `result` makes it
+    /// (built only when one watches).
+    fn operate<T>(
+        &self,
+        id: u64,
+        kind: EventKind,
+        action: Option<i64>,
+        f: impl FnOnce(&mut dyn Session<S>) -> Result<T, ErrorBody>,
+        result: impl FnOnce(&T) -> StepReply,
+    ) -> Result<T, ErrorBody> {
+        let entry = self.sessions.get(id).ok_or_else(|| unknown_env(id))?;
+        let mut session = entry.lock();
+        let out = f(session.as_mut())?;
+        let seq = entry.count_op();
+        self.emit(id, &entry, seq, kind, action, || Some(result(&out)));
+        Ok(out)
+    }
+
+    /// Gives the sinks watching session `id` an event (built by `result` only if one does).
+    fn emit(
+        &self,
+        id: u64,
+        entry: &Entry<S>,
+        seq: u64,
+        kind: EventKind,
+        action: Option<i64>,
+        result: impl FnOnce() -> Option<StepReply>,
+    ) {
+        if !self.events.iter().any(|s| s.wants(id)) {
+            return;
+        }
+        let event = EnvEvent {
+            env_id: id,
+            seq,
+            kind,
+            env_kind: entry.kind(),
+            action,
+            result: result(),
+        };
+        for sink in self.events.iter().filter(|s| s.wants(id)) {
+            sink.publish(&event);
+        }
+    }
+
+    /// Session `id` (just removed) is gone: its last event, and the sinks let it go.
+    fn closed(&self, id: u64, entry: &Entry<S>) {
+        let seq = entry.count_op();
+        self.emit(id, entry, seq, EventKind::Close, None, || None);
+        for sink in &self.events {
+            sink.closed(id);
+        }
+    }
+
+    /// Closes every session idle for longer than `timeout` (their watchers get the
+    /// close event); returns their ids.
+    pub fn expire_idle(&self, timeout: Duration) -> Vec<u64> {
+        self.sessions
+            .expire_idle(timeout)
+            .into_iter()
+            .map(|(id, entry)| {
+                self.closed(id, &entry);
+                id
+            })
+            .collect()
     }
 
     /// Runs `f` on session `id` under its lock.
@@ -315,7 +432,13 @@ impl<S: Simulator> Service<S> {
         let action_meanings = env.action_meanings();
         let options = env.options().clone();
         let session = open(req.kind, env, self.sim.as_ref())?;
-        let env_id = self.sessions.insert(session, &client).map_err(too_many)?;
+        let env_id = self
+            .sessions
+            .insert(session, req.kind, &client)
+            .map_err(too_many)?;
+        for sink in &self.events {
+            sink.opened(env_id);
+        }
         Ok(CreateReply {
             env_id,
             observation_space,
@@ -424,17 +547,10 @@ impl<S: Simulator> Service<S> {
 
     fn batch_op(&self, op: &BatchOp) -> BatchResult {
         let result = if op.reset {
-            self.with_session(op.env_id, |s| s.reset(op.seed))
-                .map(|r| StepReply {
-                    obs: r.obs,
-                    reward: 0.0,
-                    terminated: false,
-                    truncated: false,
-                    info: r.info,
-                })
+            self.reset(op.env_id, op.seed).map(reset_as_step)
         } else {
             match op.action {
-                Some(a) => self.with_session(op.env_id, |s| s.step(a)),
+                Some(a) => self.step(op.env_id, a),
                 None => Err(err(
                     ErrorCode::BadRequest,
                     format!("op for env {} has neither action nor reset", op.env_id),

@@ -3,9 +3,11 @@
 
 pub mod admission;
 pub mod errors;
+pub mod events;
 pub mod handler;
 pub mod session;
 pub mod sessions;
+pub mod viewer;
 pub mod zenoh;
 
 pub use handler::{Limits, Service, CREATE_LANE};

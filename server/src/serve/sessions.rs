@@ -14,7 +14,9 @@
 
 use super::session::Session;
 use crate::sim::Simulator;
+use gats_schemas::EnvKind;
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -25,9 +27,23 @@ pub struct Entry<S: Simulator> {
     last_used: Mutex<Instant>,
     uses_model: bool,
     client: String,
+    kind: EnvKind,
+    /// Resets, steps and resyncs run (the `seq` of its events).
+    ops: AtomicU64,
 }
 
 impl<S: Simulator> Entry<S> {
+    /// The session's kind.
+    pub fn kind(&self) -> EnvKind {
+        self.kind
+    }
+
+    /// Counts one more operation and returns the count (call under the session's lock,
+    /// so that counts follow the order the operations ran in).
+    pub fn count_op(&self) -> u64 {
+        self.ops.fetch_add(1, Ordering::Relaxed) + 1
+    }
+
     /// Its steps run the model (known without taking the session's lock).
     pub fn uses_model(&self) -> bool {
         self.uses_model
@@ -70,18 +86,31 @@ impl<S: Simulator> Table<S> {
         Ok(())
     }
 
-    fn remove(&mut self, id: u64) -> bool {
-        let Some(entry) = self.by_id.remove(&id) else {
-            return false;
-        };
+    fn remove(&mut self, id: u64) -> Option<Arc<Entry<S>>> {
+        let entry = self.by_id.remove(&id)?;
         if let Some(n) = self.per_client.get_mut(&entry.client) {
             *n -= 1;
             if *n == 0 {
                 self.per_client.remove(&entry.client);
             }
         }
-        true
+        Some(entry)
     }
+}
+
+/// One open session as [`Sessions::list`] shows it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Listed {
+    /// Its id.
+    pub env_id: u64,
+    /// Its kind.
+    pub kind: EnvKind,
+    /// The client id its create named.
+    pub client: String,
+    /// Resets, steps and resyncs run.
+    pub ops: u64,
+    /// Seconds since its last request.
+    pub idle_s: f64,
 }
 
 /// Ids are below this (2^53, JavaScript's exact-integer limit).
@@ -140,8 +169,13 @@ impl<S: Simulator> Sessions<S> {
         self.map.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Adds a session of `client` under a fresh random id.
-    pub fn insert(&self, env: Box<dyn Session<S>>, client: &str) -> Result<u64, Full> {
+    /// Adds a session of `kind` for `client` under a fresh random id.
+    pub fn insert(
+        &self,
+        env: Box<dyn Session<S>>,
+        kind: EnvKind,
+        client: &str,
+    ) -> Result<u64, Full> {
         let mut map = self.map();
         map.room(client, self.max, self.max_per_client)?;
         let mut rng = rand::thread_rng();
@@ -158,6 +192,8 @@ impl<S: Simulator> Sessions<S> {
                 env: Mutex::new(env),
                 last_used: Mutex::new(Instant::now()),
                 client: client.to_string(),
+                kind,
+                ops: AtomicU64::new(0),
             }),
         );
         *map.per_client.entry(client.to_string()).or_insert(0) += 1;
@@ -169,13 +205,33 @@ impl<S: Simulator> Sessions<S> {
         self.map().by_id.get(&id).cloned()
     }
 
-    /// Removes a session; false when there was none.
-    pub fn remove(&self, id: u64) -> bool {
+    /// Removes a session and returns it; `None` when there was none.
+    pub fn remove(&self, id: u64) -> Option<Arc<Entry<S>>> {
         self.map().remove(id)
     }
 
-    /// Closes every session idle for longer than `timeout`; returns their ids.
-    pub fn expire_idle(&self, timeout: Duration) -> Vec<u64> {
+    /// Every open session, for a person looking at the server (the live viewer): ids are
+    /// capabilities, so this never goes over the network protocol.
+    pub fn list(&self) -> Vec<Listed> {
+        let now = Instant::now();
+        let mut out: Vec<Listed> = self
+            .map()
+            .by_id
+            .iter()
+            .map(|(&env_id, e)| Listed {
+                env_id,
+                kind: e.kind,
+                client: e.client.clone(),
+                ops: e.ops.load(Ordering::Relaxed),
+                idle_s: e.idle_for(now).as_secs_f64(),
+            })
+            .collect();
+        out.sort_by_key(|l| l.env_id);
+        out
+    }
+
+    /// Closes every session idle for longer than `timeout`; returns them.
+    pub fn expire_idle(&self, timeout: Duration) -> Vec<(u64, Arc<Entry<S>>)> {
         let now = Instant::now();
         let mut map = self.map();
         let stale: Vec<u64> = map
@@ -184,9 +240,9 @@ impl<S: Simulator> Sessions<S> {
             .filter(|(_, s)| s.idle_for(now) > timeout)
             .map(|(&id, _)| id)
             .collect();
-        for &id in &stale {
-            map.remove(id);
-        }
         stale
+            .into_iter()
+            .filter_map(|id| Some((id, map.remove(id)?)))
+            .collect()
     }
 }

@@ -1,10 +1,16 @@
 //! The Zenoh side: open a peer, declare one queryable over the namespace, answer every
 //! query on the blocking pool, expire idle sessions, stop cleanly on SIGINT/SIGTERM.
 
+use super::events::{EventSink, Watchers};
 use super::handler::Service;
 use crate::sim::Simulator;
-use std::sync::Arc;
+use gats_schemas::{EnvEvent, Keys};
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
+use zenoh::Wait;
 
 /// How the Zenoh peer is set up.
 #[derive(Debug, Clone)]
@@ -81,21 +87,131 @@ pub fn zenoh_config(opts: &ZenohOptions) -> anyhow::Result<zenoh::Config> {
     Ok(config)
 }
 
-/// Serves until `shutdown` resolves.
+/// Each session's events on `gats/<ns>/env/<id>/events`: a publisher per session,
+/// declared when it is created, whose matching listener keeps a flag of whether any
+/// subscriber matches it, so that an unwatched session's operation costs one map lookup.
+pub struct ZenohEvents {
+    session: zenoh::Session,
+    keys: Keys,
+    publishers: Mutex<HashMap<u64, Arc<SessionPublisher>>>,
+}
+
+struct SessionPublisher {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    matching: Arc<AtomicBool>,
+}
+
+impl ZenohEvents {
+    /// Events of `keys`' sessions, published on `session`.
+    pub fn new(session: zenoh::Session, keys: Keys) -> Self {
+        ZenohEvents {
+            session,
+            keys,
+            publishers: Mutex::new(HashMap::new()),
+        }
+    }
+
+    fn get(&self, env_id: u64) -> Option<Arc<SessionPublisher>> {
+        let map = self.publishers.lock().unwrap_or_else(|p| p.into_inner());
+        map.get(&env_id).cloned()
+    }
+
+    fn declare(&self, env_id: u64) -> zenoh::Result<SessionPublisher> {
+        let publisher = self
+            .session
+            .declare_publisher(self.keys.events(env_id))
+            .wait()?;
+        let matching = Arc::new(AtomicBool::new(
+            publisher.matching_status().wait()?.matching(),
+        ));
+        let flag = matching.clone();
+        publisher
+            .matching_listener()
+            .callback(move |s| flag.store(s.matching(), Ordering::Relaxed))
+            .background()
+            .wait()?;
+        Ok(SessionPublisher {
+            publisher,
+            matching,
+        })
+    }
+}
+
+impl EventSink for ZenohEvents {
+    fn wants(&self, env_id: u64) -> bool {
+        self.get(env_id)
+            .is_some_and(|p| p.matching.load(Ordering::Relaxed))
+    }
+
+    fn publish(&self, event: &EnvEvent) {
+        let Some(p) = self.get(event.env_id) else {
+            return;
+        };
+        match gats_schemas::encode(event) {
+            Ok(bytes) => {
+                if let Err(e) = p.publisher.put(bytes).wait() {
+                    tracing::warn!(env_id = event.env_id, "event not published: {e}");
+                }
+            }
+            Err(e) => tracing::error!("cannot encode an event: {e}"),
+        }
+    }
+
+    fn opened(&self, env_id: u64) {
+        match self.declare(env_id) {
+            Ok(p) => {
+                let mut map = self.publishers.lock().unwrap_or_else(|p| p.into_inner());
+                map.insert(env_id, Arc::new(p));
+            }
+            // The session works without its stream; say so once.
+            Err(e) => tracing::warn!(env_id, "no event stream for this session: {e}"),
+        }
+    }
+
+    fn closed(&self, env_id: u64) {
+        let mut map = self.publishers.lock().unwrap_or_else(|p| p.into_inner());
+        map.remove(&env_id);
+    }
+}
+
+/// Serves until `shutdown` resolves; with `viewer`, also the live viewer's web page on
+/// that address.
 pub async fn serve<S: Simulator>(
-    service: Arc<Service<S>>,
+    service: Service<S>,
     config: zenoh::Config,
+    viewer: Option<SocketAddr>,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
     let session = zenoh::open(config)
         .await
         .map_err(|e| anyhow::anyhow!("cannot open zenoh session: {e}"))?;
+    let events = ZenohEvents::new(session.clone(), service.keys().clone());
+    let mut service = service.with_events(Arc::new(events));
+    let watchers = Arc::new(Watchers::default());
+    if viewer.is_some() {
+        service = service.with_events(watchers.clone());
+    }
+    let service = Arc::new(service);
     let key = service.keys().all();
     let queryable = session
         .declare_queryable(&key)
         .await
         .map_err(|e| anyhow::anyhow!("cannot declare {key}: {e}"))?;
     let zid = session.info().zid().await;
+    let view = match viewer {
+        Some(addr) => {
+            let listener = tokio::net::TcpListener::bind(addr)
+                .await
+                .map_err(|e| anyhow::anyhow!("cannot listen for the viewer on {addr}: {e}"))?;
+            let url = format!("http://{}/", listener.local_addr()?);
+            let task = tokio::spawn(super::viewer::run(listener, service.clone(), watchers));
+            Some((url, task))
+        }
+        None => None,
+    };
+    if let Some((url, _)) = &view {
+        println!("gats-serve viewer: {url}");
+    }
     // Tests and scripts wait for this line on stdout.
     println!("gats-serve ready: key {key}, zenoh id {zid}");
 
@@ -108,7 +224,10 @@ pub async fn serve<S: Simulator>(
             );
             loop {
                 tick.tick().await;
-                for id in service.sessions().expire_idle(idle) {
+                let service = service.clone();
+                // Blocking: the close events are published with Zenoh's blocking calls.
+                let expired = tokio::task::spawn_blocking(move || service.expire_idle(idle)).await;
+                for id in expired.unwrap_or_default() {
                     tracing::info!(env_id = id, "closed idle session");
                 }
             }
@@ -128,6 +247,9 @@ pub async fn serve<S: Simulator>(
     }
     tracing::info!("shutting down");
     sweeper.abort();
+    if let Some((_, task)) = view {
+        task.abort();
+    }
     queryable.undeclare().await.map_err(anyhow::Error::msg)?;
     session.close().await.map_err(anyhow::Error::msg)?;
     Ok(())

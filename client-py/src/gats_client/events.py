@@ -1,0 +1,85 @@
+"""A session's event stream: what the server publishes on ``gats/<ns>/env/<id>/events``
+after each reset, step and resync of the session (and once when it closes), while
+someone subscribes (``schemas/PROTOCOL.md``, "Event streams")."""
+
+from __future__ import annotations
+
+import queue
+import time
+from types import TracebackType
+from typing import Any
+
+import zenoh
+
+from . import protocol
+from .connection import Connection
+from .errors import EventsMissed, RequestTimeout
+
+
+class EventStream:
+    """Subscribes to one session's events and yields them as decoded dicts, in order.
+
+    Each event is ``{env_id, seq, kind, env_kind, action?, result?}``; ``kind`` is
+    ``"reset"``, ``"step"``, ``"resync"`` or ``"close"``, and ``result`` is what the
+    session's client was answered (a reset's as a step with reward 0). ``seq`` counts the
+    session's operations: a jump past the next one raises :class:`EventsMissed` (the
+    subscriber fell more than ``capacity`` events behind, or the network lost some), never
+    a silent gap. The server starts publishing once it sees the subscription, a few
+    milliseconds after it is declared. After the ``close`` event the stream ends.
+    """
+
+    def __init__(self, connection: Connection, env_id: int, capacity: int = 1024) -> None:
+        self.env_id = int(env_id)
+        self.key = connection.keys.env(self.env_id, "events")
+        self._queue: queue.Queue[bytes] = queue.Queue(maxsize=capacity)
+        self._overflowed = False
+        self._last_seq: int | None = None
+        self._closed = False
+        self._subscriber = connection.session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._queue.put_nowait(sample.payload.to_bytes())
+        except queue.Full:
+            self._overflowed = True
+
+    def next(self, timeout: float | None = None) -> dict[str, Any]:
+        """The next event, waiting up to ``timeout`` seconds (None: forever)."""
+        if self._closed:
+            raise StopIteration
+        start = time.monotonic()
+        try:
+            raw = self._queue.get(timeout=timeout)
+        except queue.Empty:
+            waited = time.monotonic() - start
+            raise RequestTimeout(f"no event on {self.key} within {waited:.1f} s") from None
+        event: dict[str, Any] = protocol.decode(raw)
+        seq = int(event["seq"])
+        if self._last_seq is not None and seq != self._last_seq + 1:
+            why = "this subscriber fell behind" if self._overflowed else "events were lost"
+            raise EventsMissed(f"{self.key}: event {seq} after {self._last_seq} ({why})")
+        self._last_seq = seq
+        if event["kind"] == "close":
+            self._closed = True
+        return event
+
+    def __iter__(self) -> EventStream:
+        return self
+
+    def __next__(self) -> dict[str, Any]:
+        return self.next()
+
+    def close(self) -> None:
+        """Unsubscribes (the server stops publishing when no one else listens)."""
+        self._subscriber.undeclare()  # type: ignore[no-untyped-call]
+
+    def __enter__(self) -> EventStream:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
