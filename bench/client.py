@@ -3,6 +3,8 @@
 - in-process ``ALE/Pong-v5`` + AtariPreprocessing + FrameStackObservation (one env);
 - ``gats/RealPong-v0`` over Zenoh, one env stepped sequentially (latency p50/p99);
 - the gats vector env with 8 and 16 sub-envs (one batched query per step);
+- the same single env and 16-env vector env with ``stream=True`` (steps published and
+  answered on the session's event stream), each beside its query-stepped twin;
 - EnvPool 1.2.5 in-process, 16 Pong-v5 envs on 2 threads: the fastest engine a user would
   pick instead (a reference row, skipped with a note where ``envpool`` is not installed:
   ``pip install envpool==1.2.5``).
@@ -90,6 +92,13 @@ def main() -> None:
     vecs = {n: gats_client.RealPongVectorEnv(n, endpoint=args.endpoint) for n in (8, 16)}
     for v in vecs.values():
         v.reset(seed=0)
+    streamed = gats_client.RealPongEnv(endpoint=args.endpoint, stream=True)
+    streamed.reset(seed=0)
+    svec = gats_client.RealPongVectorEnv(16, endpoint=args.endpoint, stream=True)
+    svec.reset(seed=0)
+    stream_lat: list[float] = []
+    stream_rate: list[float] = []
+    svec_rate: list[float] = []
     pool = make_envpool()
     pool_rate: list[float] = []
     single_round(remote, 100, rng)  # warm-up
@@ -106,6 +115,10 @@ def main() -> None:
         remote_rate.append(len(lat) / sum(lat))
         for n, v in vecs.items():
             vec_rate[n].append(vector_round(v, args.steps * 2, rng))
+        lat = single_round(streamed, args.steps, rng)
+        stream_lat += lat
+        stream_rate.append(len(lat) / sum(lat))
+        svec_rate.append(vector_round(svec, args.steps * 2, rng))
         if pool is not None:
             pool_rate.append(envpool_round(pool, args.steps * 2, rng))
     base = statistics.median(local_rate)
@@ -123,10 +136,18 @@ def main() -> None:
     for n, rates in vec_rate.items():
         m = statistics.median(rates)
         print(f"ROW vector{n}_steps_per_s {m:.0f} {base:.0f} {m / base:.2f}")
+    s50, q50 = pct(stream_lat, 0.5), pct(remote_lat, 0.5)
+    print(f"ROW streamed_vs_query_step_latency_p50_ms {s50 * 1e3:.3f} {q50 * 1e3:.3f} {s50 / q50:.2f}")
+    sr = statistics.median(stream_rate)
+    print(f"ROW streamed_vs_query_sequential_steps_per_s {sr:.0f} {r:.0f} {sr / r:.2f}")
+    sv, qv = statistics.median(svec_rate), statistics.median(vec_rate[16])
+    print(f"ROW streamed_vs_query_vector16_steps_per_s {sv:.0f} {qv:.0f} {sv / qv:.2f}")
     if pool_rate:
         m, ep = statistics.median(vec_rate[16]), statistics.median(pool_rate)
         print(f"ROW vector16_vs_envpool16_steps_per_s {m:.0f} {ep:.0f} {m / ep:.2f}")
     remote.close()
+    streamed.close()
+    svec.close()
     for v in vecs.values():
         v.close()
 

@@ -79,3 +79,67 @@ def test_a_subscriber_that_falls_behind_is_told_not_fed_a_gap(emulator_server: S
     finally:
         stream.close()
         env.close()
+
+
+@pytest.mark.parametrize("kind", ["real", "paired"])
+def test_a_streamed_env_steps_as_the_queried_one(emulator_server: Server, kind: str) -> None:
+    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    cls = gats_client.RealPongEnv if kind == "real" else gats_client.PairedPongEnv
+    queried = cls(repeat_action_probability=0.25, **kw)
+    streamed = cls(repeat_action_probability=0.25, stream=True, **kw)
+    try:
+        a, _ = queried.reset(seed=11)
+        b, _ = streamed.reset(seed=11)
+        assert np.array_equal(a, b)
+        rng = np.random.default_rng(0)
+        for _ in range(60):
+            act = int(rng.integers(6))
+            qa = queried.step(act)
+            sa = streamed.step(act)
+            assert np.array_equal(qa[0], sa[0])
+            assert qa[1:4] == sa[1:4]
+            assert qa[4]["elapsed_steps"] == sa[4]["elapsed_steps"]
+            if kind == "paired":
+                assert np.array_equal(qa[4]["dream_obs"], sa[4]["dream_obs"])
+        # A failed streamed op is its typed error; the session is as it was.
+        with pytest.raises(gats_client.InvalidAction):
+            streamed.step(17)
+        assert np.array_equal(streamed.step(0)[0], queried.step(0)[0])
+    finally:
+        queried.close()
+        streamed.close()
+
+
+def test_another_client_driving_a_streamed_session_is_an_error_not_a_wrong_step(
+    emulator_server: Server,
+) -> None:
+    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    env = gats_client.RealPongEnv(stream=True, **kw)
+    try:
+        env.reset(seed=2)
+        env.step(2)
+        # A step by query: its event arrives where the streamed step's outcome is awaited.
+        env.conn.request(env.conn.keys.env(env.env_id, "step"), {"action": 3})
+        with pytest.raises(EventsMissed):
+            env.step(2)
+    finally:
+        env.close()
+
+
+def test_the_streamed_vector_env_matches_the_batched_one(emulator_server: Server) -> None:
+    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    streamed = gym.make_vec("gats/RealPong-v0", num_envs=4, stream=True, max_episode_steps=30, **kw)
+    plain = gym.make_vec("gats/RealPong-v0", num_envs=4, max_episode_steps=30, **kw)
+    try:
+        a, _ = streamed.reset(seed=7)
+        b, _ = plain.reset(seed=7)
+        assert np.array_equal(a, b)
+        for t in range(45):  # past each sub-env's end: the autoreset goes through the stream
+            acts = np.array([(t + i) % 6 for i in range(4)])
+            sa, sr, st, su, _ = streamed.step(acts)
+            pa, pr, pt, pu, _ = plain.step(acts)
+            assert np.array_equal(sa, pa) and np.array_equal(sr, pr)
+            assert np.array_equal(st, pt) and np.array_equal(su, pu)
+    finally:
+        streamed.close()
+        plain.close()

@@ -51,6 +51,8 @@ pub enum Route {
     Close(u64),
     /// `gats/<ns>/env/<id>/resync`
     Resync(u64),
+    /// `gats/<ns>/env/<id>/watched`
+    Watched(u64),
     /// `gats/<ns>/plan`
     Plan,
 }
@@ -98,6 +100,10 @@ impl Keys {
     pub fn resync(&self, env_id: u64) -> String {
         format!("{}/env/{env_id}/resync", self.prefix)
     }
+    /// `gats/<ns>/env/<id>/watched`
+    pub fn watched(&self, env_id: u64) -> String {
+        format!("{}/env/{env_id}/watched", self.prefix)
+    }
     /// `gats/<ns>/plan`
     pub fn plan(&self) -> String {
         format!("{}/plan", self.prefix)
@@ -106,6 +112,19 @@ impl Keys {
     /// published (subscribe; it is not a query).
     pub fn events(&self, env_id: u64) -> String {
         format!("{}/env/{env_id}/events", self.prefix)
+    }
+    /// `gats/<ns>/env/<id>/act`: where a streaming client publishes [`crate::StreamOp`]s.
+    pub fn act(&self, env_id: u64) -> String {
+        format!("{}/env/{env_id}/act", self.prefix)
+    }
+    /// `gats/<ns>/env/*/act`: what the server subscribes to.
+    pub fn all_acts(&self) -> String {
+        format!("{}/env/*/act", self.prefix)
+    }
+    /// The session of an `act` key of this namespace.
+    pub fn act_env(&self, key: &str) -> Option<u64> {
+        let rest = key.strip_prefix(&self.prefix)?.strip_prefix("/env/")?;
+        rest.strip_suffix("/act")?.parse().ok()
     }
     /// `gats/<ns>/env/*/events`: every session's events.
     pub fn all_events(&self) -> String {
@@ -130,6 +149,7 @@ impl Keys {
                     "render" => Some(Route::Render(id)),
                     "close" => Some(Route::Close(id)),
                     "resync" => Some(Route::Resync(id)),
+                    "watched" => Some(Route::Watched(id)),
                     _ => None,
                 }
             }
@@ -153,6 +173,7 @@ mod tests {
         assert_eq!(k.route(&k.render(3)), Some(Route::Render(3)));
         assert_eq!(k.route(&k.close(0)), Some(Route::Close(0)));
         assert_eq!(k.route(&k.resync(4)), Some(Route::Resync(4)));
+        assert_eq!(k.route(&k.watched(5)), Some(Route::Watched(5)));
         assert_eq!(k.route(&k.plan()), Some(Route::Plan));
     }
 
@@ -167,6 +188,10 @@ mod tests {
         // Events are published, never queried.
         assert_eq!(k.route(&k.events(3)), None);
         assert_eq!(k.events(3), "gats/lab/env/3/events");
+        assert_eq!(k.act_env(&k.act(12)), Some(12));
+        assert_eq!(k.act_env("gats/lab/env/x/act"), None);
+        assert_eq!(k.act_env("gats/other/env/1/act"), None);
+        assert_eq!(k.act_env(&k.step(1)), None);
     }
 
     #[test]

@@ -626,4 +626,39 @@ pub struct EnvEvent {
     /// with reward 0 and both flags false (as batch results); absent for `close`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub result: Option<StepReply>,
+    /// Why a streamed operation ([`StreamOp`]) failed; `result` is then absent and the
+    /// session is as it was (`seq` is the count of operations that did run).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<ErrorBody>,
+}
+
+/// A streamed operation, published on `gats/<ns>/env/<id>/act`: a step (`action`) or a
+/// reset (`reset`, with `seed`). Its outcome is the session's next event (or an event
+/// with `error`), published whether or not the server has yet seen the subscription
+/// (a streaming client subscribes first).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StreamOp {
+    /// The action of a step; ignored for a reset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<i64>,
+    /// Reset instead of step.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reset: bool,
+    /// Seed of a reset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+}
+
+/// `env/<id>/watched` request (no fields).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WatchedRequest {}
+
+/// Reply to `env/<id>/watched`: whether the server sees a Zenoh subscriber on the
+/// session's events key (a streaming client waits for this before its first op).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WatchedReply {
+    /// Someone subscribes to `gats/<ns>/env/<id>/events`, as the server's routing sees it.
+    pub watched: bool,
 }

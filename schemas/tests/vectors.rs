@@ -256,6 +256,7 @@ fn golden_vectors_match() {
                     truncated: false,
                     info: info(),
                 }),
+                error: None,
             },
         ),
         check(
@@ -267,6 +268,39 @@ fn golden_vectors_match() {
                 env_kind: EnvKind::Real,
                 action: None,
                 result: None,
+                error: None,
+            },
+        ),
+        check(
+            "env_event_error",
+            EnvEvent {
+                env_id: 9,
+                seq: 13,
+                kind: EventKind::Step,
+                env_kind: EnvKind::Real,
+                action: Some(7),
+                result: None,
+                error: Some(ErrorBody::new(
+                    ErrorCode::InvalidAction,
+                    "action 7 is not in 0..6",
+                )),
+            },
+        ),
+        check("watched_reply", WatchedReply { watched: true }),
+        check(
+            "stream_op_step",
+            StreamOp {
+                action: Some(3),
+                reset: false,
+                seed: None,
+            },
+        ),
+        check(
+            "stream_op_reset",
+            StreamOp {
+                action: None,
+                reset: true,
+                seed: Some(42),
             },
         ),
         check(

@@ -13,6 +13,7 @@ from . import protocol
 from .connection import DEFAULT_TIMEOUT, Connection
 from .errors import GatsError, InvalidAction
 from .events import EventStream
+from .streaming import Streamer
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +34,9 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
     ``AtariPreprocessing`` + ``FrameStackObservation`` semantics.
 
     Keywords: ``endpoint`` (else ``$GATS_ENDPOINT``, else ``tcp/127.0.0.1:7447``),
-    ``namespace``, ``timeout`` (seconds), ``zenoh_config`` (a JSON5 file), ``render_mode``
+    ``namespace``, ``timeout`` (seconds), ``zenoh_config`` (a JSON5 file), ``stream``
+    (True: resets and steps are published and answered on the session's event stream
+    instead of one query each; see ``gats_client.streaming``), ``render_mode``
     (``"rgb_array"`` or None), and the env options of ``protocol.ENV_OPTION_DEFAULTS``
     (``repeat_action_probability``, ``frameskip``, ``noop_max``, ``full_action_space``,
     ``max_episode_steps``, ``max_num_frames_per_episode``, ``screen_size``, ``stack_size``).
@@ -50,6 +53,7 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
         namespace: str = protocol.DEFAULT_NAMESPACE,
         timeout: float = DEFAULT_TIMEOUT,
         zenoh_config: str | None = None,
+        stream: bool = False,
         **options: Any,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -64,6 +68,13 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
         self.observation_space = cast(gym.spaces.Space[Obs], obs_space)
         self.metadata = {**self.metadata, "render_fps": max(1, 60 // int(self.options["frameskip"]))}
         self._closed = False
+        self._stream: Streamer | None = None
+        if stream:
+            try:
+                self._stream = Streamer(self.conn, self.env_id)
+            except GatsError:
+                self.close()
+                raise
 
     def get_action_meanings(self) -> list[str]:
         """ALE names of the actions, as ale-py's ``AtariEnv.get_action_meanings``."""
@@ -75,14 +86,20 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
         super().reset(seed=seed)
         if options:
             raise ValueError(f"reset options are not supported by gats real envs: {options}")
-        r = self.conn.request(self.conn.keys.env(self.env_id, "reset"), protocol.reset_request(seed))
+        if self._stream is not None:
+            r = self._stream.run(protocol.stream_op(reset=True, seed=seed))
+        else:
+            r = self.conn.request(self.conn.keys.env(self.env_id, "reset"), protocol.reset_request(seed))
         return protocol.to_array(r["obs"]), dict(r["info"])
 
     def step(self, action: Any) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
         a = np.asarray(action)
         if a.shape != () or not np.issubdtype(a.dtype, np.integer):
             raise InvalidAction(f"action must be an integer scalar, got {action!r}", "invalid_action")
-        r = self.conn.request(self.conn.keys.env(self.env_id, "step"), protocol.step_request(int(a)))
+        if self._stream is not None:
+            r = self._stream.run(protocol.stream_op(action=int(a)))
+        else:
+            r = self.conn.request(self.conn.keys.env(self.env_id, "step"), protocol.step_request(int(a)))
         return (
             protocol.to_array(r["obs"]),
             float(r["reward"]),
@@ -110,6 +127,8 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
         if getattr(self, "_closed", True):
             return
         self._closed = True
+        if self._stream is not None:
+            self._stream.close()
         try:
             self.conn.request(self.conn.keys.env(self.env_id, "close"), {})
         except GatsError as e:  # closing must not raise: the session may have expired

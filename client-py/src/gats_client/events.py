@@ -22,7 +22,8 @@ class EventStream:
     Each event is ``{env_id, seq, kind, env_kind, action?, result?}``; ``kind`` is
     ``"reset"``, ``"step"``, ``"resync"`` or ``"close"``, and ``result`` is what the
     session's client was answered (a reset's as a step with reward 0). ``seq`` counts the
-    session's operations: a jump past the next one raises :class:`EventsMissed` (the
+    session's operations (an event with ``error``, a streamed operation that failed,
+    repeats the last count): a jump past the next one raises :class:`EventsMissed` (the
     subscriber fell more than ``capacity`` events behind, or the network lost some), never
     a silent gap. The server starts publishing once it sees the subscription, a few
     milliseconds after it is declared. After the ``close`` event the stream ends.
@@ -55,7 +56,9 @@ class EventStream:
             raise RequestTimeout(f"no event on {self.key} within {waited:.1f} s") from None
         event: dict[str, Any] = protocol.decode(raw)
         seq = int(event["seq"])
-        if self._last_seq is not None and seq != self._last_seq + 1:
+        # A failed streamed op ran nothing: its event repeats the count.
+        step = 0 if event.get("error") is not None else 1
+        if self._last_seq is not None and seq != self._last_seq + step:
             why = "this subscriber fell behind" if self._overflowed else "events were lost"
             raise EventsMissed(f"{self.key}: event {seq} after {self._last_seq} ({why})")
         self._last_seq = seq

@@ -121,6 +121,18 @@ def batch_op(
     return op
 
 
+def stream_op(action: int | None = None, reset: bool = False, seed: int | None = None) -> dict[str, Any]:
+    """A ``StreamOp``: a step of ``action``, or a reset (with ``seed``)."""
+    op: dict[str, Any] = {}
+    if action is not None:
+        op["action"] = int(action)
+    if reset:
+        op["reset"] = True
+    if seed is not None:
+        op["seed"] = int(seed)
+    return op
+
+
 def observation(array: npt.NDArray[np.uint8]) -> dict[str, Any]:
     """A uint8 numpy array as an ``Observation`` body."""
     a = np.ascontiguousarray(array)

@@ -1,5 +1,6 @@
 """A ``gymnasium.vector.VectorEnv`` over many server sessions, stepped in one batched
-query per step (the server runs the envs in parallel).
+query per step (the server runs the envs in parallel), or with ``stream=True`` by one
+publication per sub-env and their event streams.
 
 Autoreset mode is ``NEXT_STEP`` (Gymnasium's default): after a sub-env terminates or
 truncates, the *next* ``step`` resets it instead of stepping it, returning the reset
@@ -21,6 +22,7 @@ from . import protocol
 from .connection import DEFAULT_TIMEOUT, Connection
 from .env import spaces_of
 from .errors import GatsError, from_body
+from .streaming import Streamer
 
 ArrayU8 = npt.NDArray[np.uint8]
 
@@ -64,6 +66,7 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         timeout: float = DEFAULT_TIMEOUT,
         zenoh_config: str | None = None,
         render_mode: str | None = None,
+        stream: bool = False,
         **options: Any,
     ) -> None:
         if num_envs < 1:
@@ -88,8 +91,24 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self._needs_reset = np.zeros(num_envs, dtype=bool)
         self._closed = False
+        self._streams: list[Streamer] = []
+        if stream:
+            try:
+                self._streams = [Streamer(self.conn, e) for e in self.env_ids]
+            except GatsError:
+                self.close()
+                raise
 
     def _run(self, ops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        if self._streams:
+            # Every sub-env's op published, then every outcome taken: the server runs them
+            # in parallel, as a batch.
+            sops = [
+                protocol.stream_op(op.get("action"), op.get("reset", False), op.get("seed")) for op in ops
+            ]
+            for streamer, sop in zip(self._streams, sops, strict=True):
+                streamer.send(sop)
+            return [s.receive(sop) for s, sop in zip(self._streams, sops, strict=True)]
         reply = self.conn.request(self.conn.keys.batch(), {"ops": ops})
         out = []
         for r in reply["results"]:
@@ -144,6 +163,9 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         return obs, rewards, terminated, truncated, infos
 
     def close_extras(self, **kwargs: Any) -> None:
+        for streamer in getattr(self, "_streams", []):
+            streamer.close()
+        self._streams = []
         for e in self.env_ids:
             with contextlib.suppress(GatsError):  # closing never raises; sessions may have expired
                 self.conn.request(self.conn.keys.env(e, "close"), {})

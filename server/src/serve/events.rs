@@ -18,6 +18,12 @@ pub trait EventSink: Send + Sync {
     fn wants(&self, env_id: u64) -> bool;
     /// Sends one event (only called after [`EventSink::wants`] said yes).
     fn publish(&self, event: &EnvEvent);
+    /// This sink carries streamed operations' outcomes: it takes them even when
+    /// [`EventSink::wants`] says no (the streaming client's subscription may not have
+    /// reached the server yet).
+    fn streams(&self) -> bool {
+        false
+    }
     /// A session was created.
     fn opened(&self, _env_id: u64) {}
     /// The session is gone: drop what was kept for it.
@@ -99,6 +105,7 @@ mod tests {
             env_kind: EnvKind::Real,
             action: Some(0),
             result: None,
+            error: None,
         }
     }
 

@@ -97,6 +97,16 @@ impl Lane {
     }
 }
 
+/// What an event is about, before it is built (and only built if someone takes it).
+#[derive(Debug, Clone, Copy)]
+struct Told {
+    seq: u64,
+    kind: EventKind,
+    action: Option<i64>,
+    /// The outcome of a streamed operation: the streaming sinks take it in any case.
+    streamed: bool,
+}
+
 /// A reset's (or resync's) reply as a step's: reward 0, both flags false (batch results
 /// and events carry resets so).
 fn reset_as_step(r: ResetReply) -> StepReply {
@@ -267,6 +277,12 @@ impl<S: Simulator> Service<S> {
                 reply(&r)
             }
             Route::Plan => reply(&self.plan(parse(payload)?)?),
+            Route::Watched(id) => {
+                let _: WatchedRequest = parse(payload)?;
+                self.sessions.get(id).ok_or_else(|| unknown_env(id))?;
+                let watched = self.events.iter().any(|s| s.streams() && s.wants(id));
+                reply(&WatchedReply { watched })
+            }
         }
     }
 
@@ -319,40 +335,110 @@ impl<S: Simulator> Service<S> {
         let mut session = entry.lock();
         let out = f(session.as_mut())?;
         let seq = entry.count_op();
-        self.emit(id, &entry, seq, kind, action, || Some(result(&out)));
+        let told = Told {
+            seq,
+            kind,
+            action,
+            streamed: false,
+        };
+        self.emit(id, &entry, told, || (Some(result(&out)), None));
         Ok(out)
     }
 
-    /// Gives the sinks watching session `id` an event (built by `result` only if one does).
+    /// Gives the sinks watching session `id` (and, for a streamed operation, the sinks
+    /// that carry streams) the event `told` describes, its result and error built by
+    /// `body` only if one takes it.
     fn emit(
         &self,
         id: u64,
         entry: &Entry<S>,
-        seq: u64,
-        kind: EventKind,
-        action: Option<i64>,
-        result: impl FnOnce() -> Option<StepReply>,
+        told: Told,
+        body: impl FnOnce() -> (Option<StepReply>, Option<ErrorBody>),
     ) {
-        if !self.events.iter().any(|s| s.wants(id)) {
+        let to = |s: &&Arc<dyn EventSink>| (told.streamed && s.streams()) || s.wants(id);
+        if !self.events.iter().any(|s| to(&s)) {
             return;
         }
+        let (result, error) = body();
         let event = EnvEvent {
             env_id: id,
-            seq,
-            kind,
+            seq: told.seq,
+            kind: told.kind,
             env_kind: entry.kind(),
-            action,
-            result: result(),
+            action: told.action,
+            result,
+            error,
         };
-        for sink in self.events.iter().filter(|s| s.wants(id)) {
+        for sink in self.events.iter().filter(to) {
             sink.publish(&event);
+        }
+    }
+
+    /// Runs a streamed operation (a [`StreamOp`] published on `env/<id>/act`): its
+    /// outcome is the session's next event, published to the streaming sinks even before
+    /// they see the subscription (a streaming client subscribes before it publishes); a
+    /// failure is an event with `error` that leaves the session as it was. An unknown
+    /// session has no stream to answer on: the op is dropped and its client times out.
+    pub fn stream_op(&self, id: u64, payload: &[u8]) {
+        let Some(entry) = self.sessions.get(id) else {
+            return;
+        };
+        let op: Result<StreamOp, ErrorBody> = if payload.len() > self.limits.max_payload_bytes {
+            Err(err(
+                ErrorCode::PayloadTooLarge,
+                "a stream op past the payload limit",
+            ))
+        } else {
+            parse(payload)
+        };
+        let (kind, action) = match &op {
+            Ok(StreamOp { reset: true, .. }) => (EventKind::Reset, None),
+            Ok(o) => (EventKind::Step, o.action),
+            Err(_) => (EventKind::Step, None),
+        };
+        let outcome = op.and_then(|op| {
+            let _pass = self.admit(Lane::of(entry.uses_model()))?;
+            let mut session = entry.lock();
+            let r = match (op.reset, op.action) {
+                (true, _) => session.reset(op.seed).map(reset_as_step),
+                (false, Some(a)) => session.step(a),
+                (false, None) => Err(err(
+                    ErrorCode::BadRequest,
+                    "a stream op needs an action or reset",
+                )),
+            }?;
+            // Counted and told under the session's lock, as every other operation.
+            let seq = entry.count_op();
+            let told = Told {
+                seq,
+                kind,
+                action,
+                streamed: true,
+            };
+            self.emit(id, &entry, told, || (Some(r), None));
+            Ok(())
+        });
+        if let Err(e) = outcome {
+            let seq = entry.ops();
+            let told = Told {
+                seq,
+                kind,
+                action,
+                streamed: true,
+            };
+            self.emit(id, &entry, told, || (None, Some(e)));
         }
     }
 
     /// Session `id` (just removed) is gone: its last event, and the sinks let it go.
     fn closed(&self, id: u64, entry: &Entry<S>) {
-        let seq = entry.count_op();
-        self.emit(id, entry, seq, EventKind::Close, None, || None);
+        let told = Told {
+            seq: entry.count_op(),
+            kind: EventKind::Close,
+            action: None,
+            streamed: false,
+        };
+        self.emit(id, entry, told, || (None, None));
         for sink in &self.events {
             sink.closed(id);
         }

@@ -38,6 +38,11 @@ impl<S: Simulator> Entry<S> {
         self.kind
     }
 
+    /// Operations run so far.
+    pub fn ops(&self) -> u64 {
+        self.ops.load(Ordering::Relaxed)
+    }
+
     /// Counts one more operation and returns the count (call under the session's lock,
     /// so that counts follow the order the operations ran in).
     pub fn count_op(&self) -> u64 {

@@ -361,6 +361,7 @@ mod tests {
                 truncated: false,
                 info,
             }),
+            error: None,
         };
         let v = page_event(&e);
         // The newest frame is the last 2 × 3 bytes of the stack: 18..24.

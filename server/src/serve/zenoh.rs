@@ -90,6 +90,7 @@ pub fn zenoh_config(opts: &ZenohOptions) -> anyhow::Result<zenoh::Config> {
 /// Each session's events on `gats/<ns>/env/<id>/events`: a publisher per session,
 /// declared when it is created, whose matching listener keeps a flag of whether any
 /// subscriber matches it, so that an unwatched session's operation costs one map lookup.
+/// Events are published reliably with congestion control `Block`.
 pub struct ZenohEvents {
     session: zenoh::Session,
     keys: Keys,
@@ -117,9 +118,13 @@ impl ZenohEvents {
     }
 
     fn declare(&self, env_id: u64) -> zenoh::Result<SessionPublisher> {
+        // Block, not Zenoh's default Drop: under a full transmission queue an event waits
+        // instead of vanishing (a streamed step's outcome must arrive), so a subscriber's
+        // slow link slows the session it follows, as a slow query client would.
         let publisher = self
             .session
             .declare_publisher(self.keys.events(env_id))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()?;
         let matching = Arc::new(AtomicBool::new(
             publisher.matching_status().wait()?.matching(),
@@ -157,6 +162,10 @@ impl EventSink for ZenohEvents {
         }
     }
 
+    fn streams(&self) -> bool {
+        true
+    }
+
     fn opened(&self, env_id: u64) {
         match self.declare(env_id) {
             Ok(p) => {
@@ -171,6 +180,51 @@ impl EventSink for ZenohEvents {
     fn closed(&self, env_id: u64) {
         let mut map = self.publishers.lock().unwrap_or_else(|p| p.into_inner());
         map.remove(&env_id);
+    }
+}
+
+/// Streamed operations in flight, per worker, before more are dropped (their clients
+/// time out).
+const STREAM_QUEUE: usize = 1024;
+
+/// The streamed operations of `env/*/act`, handed to worker threads by session, so that
+/// one session's operations run in the order they were published while different
+/// sessions run in parallel.
+struct Streams {
+    workers: Vec<std::sync::mpsc::SyncSender<(u64, Vec<u8>)>>,
+    keys: Keys,
+}
+
+impl Streams {
+    fn start<S: Simulator>(service: &Arc<Service<S>>, workers: usize) -> std::io::Result<Self> {
+        let mut txs = Vec::new();
+        for i in 0..workers.max(1) {
+            let (tx, rx) = std::sync::mpsc::sync_channel::<(u64, Vec<u8>)>(STREAM_QUEUE);
+            let service = service.clone();
+            std::thread::Builder::new()
+                .name(format!("gats-stream-{i}"))
+                .spawn(move || {
+                    for (id, payload) in rx {
+                        service.stream_op(id, &payload);
+                    }
+                })?;
+            txs.push(tx);
+        }
+        Ok(Streams {
+            workers: txs,
+            keys: service.keys().clone(),
+        })
+    }
+
+    fn push(&self, sample: zenoh::sample::Sample) {
+        let Some(id) = self.keys.act_env(sample.key_expr().as_str()) else {
+            return;
+        };
+        let payload = sample.payload().to_bytes().into_owned();
+        let worker = &self.workers[(id % self.workers.len() as u64) as usize];
+        if worker.try_send((id, payload)).is_err() {
+            tracing::warn!(env_id = id, "stream queue full: a streamed op was dropped");
+        }
     }
 }
 
@@ -197,6 +251,16 @@ pub async fn serve<S: Simulator>(
         .declare_queryable(&key)
         .await
         .map_err(|e| anyhow::anyhow!("cannot declare {key}: {e}"))?;
+    let streams = Streams::start(
+        &service,
+        std::thread::available_parallelism().map_or(2, |n| n.get()),
+    )?;
+    let acts = service.keys().all_acts();
+    let stream_subscriber = session
+        .declare_subscriber(&acts)
+        .callback(move |sample| streams.push(sample))
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot subscribe to {acts}: {e}"))?;
     let zid = session.info().zid().await;
     let view = match viewer {
         Some(addr) => {
@@ -251,6 +315,10 @@ pub async fn serve<S: Simulator>(
         task.abort();
     }
     queryable.undeclare().await.map_err(anyhow::Error::msg)?;
+    stream_subscriber
+        .undeclare()
+        .await
+        .map_err(anyhow::Error::msg)?;
     session.close().await.map_err(anyhow::Error::msg)?;
     Ok(())
 }
