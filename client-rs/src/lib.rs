@@ -64,6 +64,17 @@ pub enum ClientError {
     /// Zenoh itself failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// An event stream skipped events (this subscriber fell behind or joined late, or
+    /// they were lost): the gap is an error, never silent.
+    #[error("{key}: event {seq} after {after}")]
+    EventsMissed {
+        /// The events key.
+        key: String,
+        /// The event received.
+        seq: u64,
+        /// The one before it.
+        after: u64,
+    },
 }
 
 impl ClientError {
@@ -269,6 +280,63 @@ impl Client {
     /// The server's planner on a frame stack or a session's current observation.
     pub async fn plan(&self, req: &PlanRequest) -> Result<PlanReply> {
         self.call(&self.keys.plan(), Some(req)).await
+    }
+
+    /// Subscribes to a session's event stream (PROTOCOL.md, "Event streams"): each of
+    /// its resets, steps and resyncs, whoever makes them, and its closing, in order. The
+    /// server publishes once it sees the subscription ([`Client::watched`]).
+    pub async fn events(&self, env_id: u64) -> Result<EventStream> {
+        let key = self.keys.events(env_id);
+        let subscriber = self.session.declare_subscriber(&key).await.map_err(zerr)?;
+        Ok(EventStream {
+            subscriber,
+            key,
+            last_seq: None,
+        })
+    }
+
+    /// Whether the server sees a subscriber on a session's events.
+    pub async fn watched(&self, env_id: u64) -> Result<bool> {
+        let r: WatchedReply = self
+            .call(&self.keys.watched(env_id), Some(&WatchedRequest {}))
+            .await?;
+        Ok(r.watched)
+    }
+}
+
+/// A session's events, in order; see [`Client::events`].
+pub struct EventStream {
+    subscriber:
+        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    key: String,
+    last_seq: Option<u64>,
+}
+
+impl EventStream {
+    /// The next event, waiting at most `timeout`. A skipped `seq` is
+    /// [`ClientError::EventsMissed`] (an event with `error`, a streamed operation that
+    /// failed, repeats the last count).
+    pub async fn next(&mut self, timeout: Duration) -> Result<EnvEvent> {
+        let sample = tokio::time::timeout(timeout, self.subscriber.recv_async())
+            .await
+            .map_err(|_| ClientError::Timeout {
+                key: self.key.clone(),
+                timeout,
+            })?
+            .map_err(zerr)?;
+        let event: EnvEvent = decode(&sample.payload().to_bytes())?;
+        let step = u64::from(event.error.is_none());
+        if let Some(after) = self.last_seq {
+            if event.seq != after + step {
+                return Err(ClientError::EventsMissed {
+                    key: self.key.clone(),
+                    seq: event.seq,
+                    after,
+                });
+            }
+        }
+        self.last_seq = Some(event.seq);
+        Ok(event)
     }
 }
 

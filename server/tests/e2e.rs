@@ -354,3 +354,38 @@ fn rust_client_dreams_pairs_and_plans_on_the_shipped_model() {
         other => panic!("expected invalid_argument, got {other:?}"),
     }
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_async_client_follows_a_sessions_events() {
+    let server = Server::start("rs-events");
+    let client = Client::connect(server.opts("rs-events")).await.unwrap();
+    let id = client.create(EnvKind::Real, None).await.unwrap().env_id;
+    let mut events = client.events(id).await.unwrap();
+    let start = std::time::Instant::now();
+    while !client.watched(id).await.unwrap() {
+        assert!(start.elapsed() < Duration::from_secs(10), "never watched");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let reset = client.reset(id, Some(3)).await.unwrap();
+    let steps = [
+        client.step(id, 2).await.unwrap(),
+        client.step(id, 3).await.unwrap(),
+    ];
+    client.close(id).await.unwrap();
+    let t = Duration::from_secs(5);
+    let first = events.next(t).await.unwrap();
+    assert_eq!((first.seq, first.env_id), (1, id));
+    assert_eq!(first.result.unwrap().obs, reset.obs);
+    for (a, reply) in [2, 3].into_iter().zip(steps) {
+        let e = events.next(t).await.unwrap();
+        assert_eq!(e.action, Some(a));
+        assert_eq!(e.result, Some(reply));
+    }
+    let last = events.next(t).await.unwrap();
+    assert_eq!((last.seq, last.result), (4, None));
+    let quiet = events.next(Duration::from_millis(200)).await;
+    assert!(
+        matches!(quiet, Err(ClientError::Timeout { .. })),
+        "{quiet:?}"
+    );
+}

@@ -279,8 +279,39 @@ fn eval_runs_on_an_exported_model() {
     let rows: Vec<&str> = csv.lines().skip(1).collect();
     assert_eq!(rows.len(), 2, "{csv}");
     assert!(
-        rows[0].starts_with("9001,1,q,0.25,") && rows[0].ends_with(",30"),
+        rows[0].starts_with("9001,1,q,model,0.25,") && rows[0].ends_with(",30"),
         "{csv}"
     );
     assert!(rows[1].starts_with("9002,"), "{csv}");
+    // The same plans in the true game, in a file of their own.
+    ok(&[
+        "play",
+        "--model",
+        out_s,
+        "--depth",
+        "1",
+        "--world",
+        "emulator",
+        "--episodes",
+        "1",
+        "--max-episode-steps",
+        "20",
+    ]);
+    let csv = std::fs::read_to_string(out.join("play_depth1_emulator.csv")).unwrap();
+    assert!(
+        csv.lines()
+            .nth(1)
+            .is_some_and(|r| r.starts_with("9001,1,q,emulator,0.25,") && r.ends_with(",20")),
+        "{csv}"
+    );
+    // plan-check: one row per state and planned action, a summary of as many states.
+    ok(&["plan-check", "--model", out_s, "--max-episode-steps", "12"]);
+    let rows = std::fs::read_to_string(out.join("plan_check.csv")).unwrap();
+    assert_eq!(rows.lines().count(), 1 + 12 * 3, "{rows}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("plan_check.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["states"], 12);
+    let agree = summary["agree_model_true"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&agree), "{summary}");
 }

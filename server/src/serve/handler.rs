@@ -248,11 +248,11 @@ impl<S: Simulator> Service<S> {
             Route::Create => reply(&self.create(parse(payload)?)?),
             Route::Reset(id) => {
                 let req: ResetRequest = parse(payload)?;
-                reply(&self.reset(id, req.seed)?)
+                reply(&self.reset(id, req.seed, false)?)
             }
             Route::Step(id) => {
                 let req: StepRequest = parse(payload)?;
-                reply(&self.step(id, req.action)?)
+                reply(&self.step(id, req.action, false)?)
             }
             Route::Render(id) => {
                 let _: RenderRequest = parse(payload)?;
@@ -267,13 +267,10 @@ impl<S: Simulator> Service<S> {
             Route::Batch => reply(&self.batch(parse(payload)?)?),
             Route::Resync(id) => {
                 let _: ResyncRequest = parse(payload)?;
-                let r = self.operate(
-                    id,
-                    EventKind::Resync,
-                    None,
-                    |s| s.resync(),
-                    |r| reset_as_step(r.clone()),
-                )?;
+                let f = |s: &mut dyn Session<S>| s.resync();
+                let r = self.operate(id, EventKind::Resync, None, false, f, |r| {
+                    reset_as_step(r.clone())
+                })?;
                 reply(&r)
             }
             Route::Plan => reply(&self.plan(parse(payload)?)?),
@@ -297,24 +294,23 @@ impl<S: Simulator> Service<S> {
             .ok_or_else(|| overloaded(name, gate.max()))
     }
 
-    /// Resets session `id`.
-    fn reset(&self, id: u64, seed: Option<u64>) -> Result<ResetReply, ErrorBody> {
-        self.operate(
-            id,
-            EventKind::Reset,
-            None,
-            |s| s.reset(seed),
-            |r| reset_as_step(r.clone()),
-        )
+    /// Resets session `id` (`streamed`: a [`StreamOp`]'s, whose event always goes out).
+    fn reset(&self, id: u64, seed: Option<u64>, streamed: bool) -> Result<ResetReply, ErrorBody> {
+        let f = |s: &mut dyn Session<S>| s.reset(seed);
+        self.operate(id, EventKind::Reset, None, streamed, f, |r| {
+            reset_as_step(r.clone())
+        })
     }
 
-    /// Steps session `id`.
-    fn step(&self, id: u64, action: i64) -> Result<StepReply, ErrorBody> {
+    /// Steps session `id` (`streamed` as for [`Service::reset`]).
+    fn step(&self, id: u64, action: i64, streamed: bool) -> Result<StepReply, ErrorBody> {
+        let f = |s: &mut dyn Session<S>| s.step(action);
         self.operate(
             id,
             EventKind::Step,
             Some(action),
-            |s| s.step(action),
+            streamed,
+            f,
             StepReply::clone,
         )
     }
@@ -322,24 +318,24 @@ impl<S: Simulator> Service<S> {
     /// Runs `f` on session `id` under its lock and, still holding it (so that events
     /// leave in the order the session ran them), counts the operation and gives the
     /// sinks watching the session an event of `kind` with the reply as `result` makes it
-    /// (built only when one watches).
+    /// (built only when one takes it).
     fn operate<T>(
         &self,
         id: u64,
         kind: EventKind,
         action: Option<i64>,
+        streamed: bool,
         f: impl FnOnce(&mut dyn Session<S>) -> Result<T, ErrorBody>,
         result: impl FnOnce(&T) -> StepReply,
     ) -> Result<T, ErrorBody> {
         let entry = self.sessions.get(id).ok_or_else(|| unknown_env(id))?;
         let mut session = entry.lock();
         let out = f(session.as_mut())?;
-        let seq = entry.count_op();
         let told = Told {
-            seq,
+            seq: entry.count_op(),
             kind,
             action,
-            streamed: false,
+            streamed,
         };
         self.emit(id, &entry, told, || (Some(result(&out)), None));
         Ok(out)
@@ -398,25 +394,14 @@ impl<S: Simulator> Service<S> {
         };
         let outcome = op.and_then(|op| {
             let _pass = self.admit(Lane::of(entry.uses_model()))?;
-            let mut session = entry.lock();
-            let r = match (op.reset, op.action) {
-                (true, _) => session.reset(op.seed).map(reset_as_step),
-                (false, Some(a)) => session.step(a),
+            match (op.reset, op.action) {
+                (true, _) => self.reset(id, op.seed, true).map(drop),
+                (false, Some(a)) => self.step(id, a, true).map(drop),
                 (false, None) => Err(err(
                     ErrorCode::BadRequest,
                     "a stream op needs an action or reset",
                 )),
-            }?;
-            // Counted and told under the session's lock, as every other operation.
-            let seq = entry.count_op();
-            let told = Told {
-                seq,
-                kind,
-                action,
-                streamed: true,
-            };
-            self.emit(id, &entry, told, || (Some(r), None));
-            Ok(())
+            }
         });
         if let Err(e) = outcome {
             let seq = entry.ops();
@@ -633,10 +618,10 @@ impl<S: Simulator> Service<S> {
 
     fn batch_op(&self, op: &BatchOp) -> BatchResult {
         let result = if op.reset {
-            self.reset(op.env_id, op.seed).map(reset_as_step)
+            self.reset(op.env_id, op.seed, false).map(reset_as_step)
         } else {
             match op.action {
-                Some(a) => self.step(op.env_id, a),
+                Some(a) => self.step(op.env_id, a, false),
                 None => Err(err(
                     ErrorCode::BadRequest,
                     format!("op for env {} has neither action nor reset", op.env_id),

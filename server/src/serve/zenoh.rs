@@ -223,7 +223,7 @@ impl Streams {
         let payload = sample.payload().to_bytes().into_owned();
         let worker = &self.workers[(id % self.workers.len() as u64) as usize];
         if worker.try_send((id, payload)).is_err() {
-            tracing::warn!(env_id = id, "stream queue full: a streamed op was dropped");
+            tracing::debug!(env_id = id, "stream queue full: a streamed op was dropped");
         }
     }
 }

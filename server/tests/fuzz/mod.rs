@@ -110,6 +110,9 @@ fn decode_all(bytes: &[u8]) {
     let _ = decode::<ErrorBody>(bytes);
     let _ = decode::<StepReply>(bytes);
     let _ = decode::<InfoReply>(bytes);
+    let _ = decode::<WatchedRequest>(bytes);
+    let _ = decode::<StreamOp>(bytes);
+    let _ = decode::<EnvEvent>(bytes);
 }
 
 impl Fuzzer {
@@ -141,7 +144,9 @@ impl Fuzzer {
             _ => self.rng.gen_range(0..4),
         };
         let k = &self.keys;
-        match self.rng.gen_range(0..12) {
+        match self.rng.gen_range(0..14) {
+            12 => k.watched(id),
+            13 => k.act(id),
             0 => k.info(),
             1 | 2 => k.create(),
             3 => k.reset(id),
@@ -183,6 +188,12 @@ impl Fuzzer {
         let svc = &self.svc;
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             decode_all(payload);
+            // A streamed op (published, not queried) goes where the server's stream
+            // workers send it.
+            if let Some(id) = self.keys.act_env(key) {
+                svc.stream_op(id, payload);
+                return Err(ErrorBody::new(ErrorCode::Unsupported, "published"));
+            }
             svc.handle(key, payload)
         }));
         counts.decoded += 1;
