@@ -111,14 +111,8 @@ def step_request(action: int) -> dict[str, Any]:
 def batch_op(
     env_id: int, action: int | None = None, reset: bool = False, seed: int | None = None
 ) -> dict[str, Any]:
-    op: dict[str, Any] = {"env_id": int(env_id)}
-    if action is not None:
-        op["action"] = int(action)
-    if reset:
-        op["reset"] = True
-    if seed is not None:
-        op["seed"] = int(seed)
-    return op
+    """A ``BatchOp``: a ``StreamOp``'s fields after the session's id."""
+    return {"env_id": int(env_id), **stream_op(action, reset, seed)}
 
 
 def stream_op(action: int | None = None, reset: bool = False, seed: int | None = None) -> dict[str, Any]:

@@ -189,6 +189,21 @@ enum Cmd {
     },
 }
 
+/// The nets of `model` and the real env's options for playing them.
+fn play_setup(
+    model: &Path,
+    repeat_action_probability: f64,
+    max_episode_steps: Option<u64>,
+) -> anyhow::Result<(Nets, gats_schemas::EnvOptions)> {
+    let (nets, _) = Nets::load(model)?;
+    let opts = gats_schemas::EnvOptions {
+        repeat_action_probability,
+        max_episode_steps,
+        ..gats_schemas::EnvOptions::default()
+    };
+    Ok((nets, opts))
+}
+
 /// A spinner counting steps, with `msg` beside it.
 fn spinner(msg: String) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new_spinner();
@@ -518,12 +533,7 @@ fn main() -> anyhow::Result<()> {
             repeat_action_probability,
             max_episode_steps,
         } => {
-            let (nets, _) = Nets::load(&model)?;
-            let opts = gats_schemas::EnvOptions {
-                repeat_action_probability,
-                max_episode_steps,
-                ..gats_schemas::EnvOptions::default()
-            };
+            let (nets, opts) = play_setup(&model, repeat_action_probability, max_episode_steps)?;
             let bar = spinner(format!(
                 "{episodes} episodes at depth {depth} in the {}",
                 world.name()
@@ -579,12 +589,7 @@ fn main() -> anyhow::Result<()> {
             max_episode_steps,
         } => {
             use gats_server::learn::plancheck;
-            let (nets, _) = Nets::load(&model)?;
-            let opts = gats_schemas::EnvOptions {
-                repeat_action_probability,
-                max_episode_steps,
-                ..gats_schemas::EnvOptions::default()
-            };
+            let (nets, opts) = play_setup(&model, repeat_action_probability, max_episode_steps)?;
             let bar = spinner(format!(
                 "{episodes} episodes, depth 1 in the model and the game"
             ));

@@ -226,8 +226,6 @@ pub fn plan_check(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nets::{seeded_init, NetConfig, NetVars};
-    use candle_core::Device;
 
     /// The true terms are the game's: where Q's greedy action is a planned one, the true
     /// leaf of that action is Q's best value at the state play reached next (sticky
@@ -235,18 +233,7 @@ mod tests {
     #[test]
     fn the_true_terms_are_the_states_play_reaches() {
         let rom = Rom::locate(None).expect("ROM: run scripts/setup");
-        let cfg = NetConfig {
-            ngf: 8,
-            gdm_residual: true,
-            gdm_delta_scale: 2.0,
-            gdm_noise_std: 0.1,
-            gdm_delta_shrink: 0.0,
-        };
-        let nets = Nets::new(&cfg, 6, &Device::Cpu, NetVars::default()).unwrap();
-        let mut rng = Pcg64::seed_from_u64(5);
-        for (_, v) in nets.vars().named() {
-            seeded_init(v, &mut rng).unwrap();
-        }
+        let nets = Nets::seeded_small(5);
         let opts = EnvOptions {
             repeat_action_probability: 0.0,
             max_episode_steps: Some(60),

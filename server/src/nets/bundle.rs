@@ -442,9 +442,32 @@ impl ValueFn<Vec<u8>> for LeafValues<'_> {
 }
 
 #[cfg(test)]
+impl Nets {
+    /// The config of [`Nets::seeded_small`].
+    pub(crate) const SMALL: NetConfig = NetConfig {
+        ngf: 8,
+        gdm_residual: true,
+        gdm_delta_scale: 2.0,
+        gdm_noise_std: 0.1,
+        gdm_delta_shrink: 0.0,
+    };
+
+    /// Small nets ([`Nets::SMALL`]) with weights drawn from `seed`, for tests.
+    pub(crate) fn seeded_small(seed: u64) -> Nets {
+        use rand::SeedableRng;
+        let nets =
+            Nets::new(&Self::SMALL, 6, &Device::Cpu, NetVars::default()).expect("small nets");
+        let mut rng = Pcg64::seed_from_u64(seed);
+        for (_, v) in nets.vars().named() {
+            crate::nets::seeded_init(v, &mut rng).expect("init");
+        }
+        nets
+    }
+}
+
+#[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nets::seeded_init;
     use rand::SeedableRng;
 
     /// The shared-encoder expansion is the plain one with each parent's noise plane
@@ -452,18 +475,7 @@ mod tests {
     /// round differently), reward predictions within 1e-4.
     #[test]
     fn children_share_their_parent_encoding_and_noise() {
-        let cfg = NetConfig {
-            ngf: 8,
-            gdm_residual: true,
-            gdm_delta_scale: 2.0,
-            gdm_noise_std: 0.1,
-            gdm_delta_shrink: 0.0,
-        };
-        let nets = Nets::new(&cfg, 6, &Device::Cpu, NetVars::default()).unwrap();
-        let mut rng = Pcg64::seed_from_u64(3);
-        for (_, v) in nets.vars().named() {
-            seeded_init(v, &mut rng).unwrap();
-        }
+        let nets = Nets::seeded_small(3);
         let parents: Vec<Vec<u8>> = (0..2)
             .map(|p| {
                 (0..FRAMES * PIX)

@@ -360,29 +360,17 @@ fn flat_figures(f: &serde_json::Value) -> std::collections::BTreeMap<String, f64
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nets::{seeded_init, NetConfig, NetVars, ServedConfig};
-    use candle_core::Device;
+    use crate::nets::ServedConfig;
     use rand::SeedableRng;
 
     fn small_model() -> NetSim {
-        let cfg = NetConfig {
-            ngf: 8,
-            gdm_residual: true,
-            gdm_delta_scale: 2.0,
-            gdm_noise_std: 0.1,
-            gdm_delta_shrink: 0.0,
-        };
-        let nets = Nets::new(&cfg, 6, &Device::Cpu, NetVars::default()).unwrap();
-        let mut rng = Pcg64::seed_from_u64(5);
-        for (_, v) in nets.vars().named() {
-            seeded_init(v, &mut rng).unwrap();
-        }
+        let nets = Nets::seeded_small(5);
         let meta = ServedMeta {
             format: crate::ckpt::FORMAT,
             gats_version: "test".into(),
             config: ServedConfig {
                 depth: 0,
-                nets: cfg,
+                nets: Nets::SMALL,
             },
             num_actions: 6,
             step: 0,
