@@ -143,3 +143,16 @@ def test_the_streamed_vector_env_matches_the_batched_one(emulator_server: Server
     finally:
         streamed.close()
         plain.close()
+
+
+def test_a_streamed_session_closed_under_its_client_is_unknown_env(emulator_server: Server) -> None:
+    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    env = gats_client.RealPongEnv(stream=True, **kw)
+    try:
+        env.reset(seed=4)
+        # Closed by query (as idle expiry would): the close event answers the next op.
+        env.conn.request(env.conn.keys.env(env.env_id, "close"), {})
+        with pytest.raises(gats_client.UnknownSession):
+            env.step(0)
+    finally:
+        env.close()

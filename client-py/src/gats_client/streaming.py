@@ -11,7 +11,7 @@ import zenoh
 
 from . import protocol
 from .connection import Connection
-from .errors import EventsMissed, RequestTimeout, from_body
+from .errors import EventsMissed, RequestTimeout, UnknownSession, from_body
 from .events import EventStream
 
 
@@ -49,6 +49,10 @@ class Streamer:
         while event["kind"] == "resync":  # a resync query's, not an outcome of ours
             event = self.events.next(timeout=self.conn.timeout)
         kind = "reset" if op.get("reset") else "step"
+        if event["kind"] == "close":
+            raise UnknownSession(
+                f"env {self.env_id} was closed (by its client, or for idling)", "unknown_env"
+            )
         if event.get("error") is not None:
             raise from_body(event["error"])
         if event["kind"] != kind or event.get("action") != op.get("action"):

@@ -200,7 +200,10 @@ mod tests {
             "a random 16×80 weight has σ well above 1 (got {raw})"
         );
         let x = Tensor::rand(-1f32, 1.0, (2, 5, 12, 12), &dev)?;
-        for _ in 0..30 {
+        // Power iteration converges as (σ₂/σ₁)^(2k): the weights are drawn afresh on every
+        // run (candle's CPU RNG cannot be seeded), and 30 steps left the estimate 7 % off on
+        // a draw with close top singular values; 300 leave it within 2 % unless σ₂/σ₁ > 0.993.
+        for _ in 0..300 {
             layer.forward_t(&x, true)?;
         }
         // The persisted estimate converges to the true σ, so the normalised weight has σ ≈ 1.
