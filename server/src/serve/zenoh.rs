@@ -1,5 +1,7 @@
 //! The Zenoh side: open a peer, declare one queryable over the namespace, answer every
-//! query on the blocking pool, expire idle sessions, stop cleanly on SIGINT/SIGTERM.
+//! query on the blocking pool, publish session events ([`ZenohEvents`]), run streamed
+//! ops (`env/*/act`) in order per session, serve the live viewer when asked, expire idle
+//! sessions, stop cleanly on SIGINT/SIGTERM.
 
 use super::events::{EventSink, Watchers};
 use super::handler::Service;
