@@ -28,7 +28,7 @@ def test_a_paired_sessions_events_are_its_replies_in_order(emulator_server: Serv
     env = gats_client.PairedPongEnv(repeat_action_probability=0.0, **kw)
     try:
         with env.events() as stream:
-            time.sleep(0.5)  # the server sees the subscription
+            stream.wait_seen()
             obs, _ = env.reset(seed=3)
             steps = []
             for a in [2, 2, 3, 0, 3]:
@@ -66,7 +66,7 @@ def test_a_subscriber_that_falls_behind_is_told_not_fed_a_gap(emulator_server: S
     assert isinstance(inner, gats_client.RealPongEnv)
     stream = EventStream(inner.conn, inner.env_id, capacity=4)
     try:
-        time.sleep(0.5)
+        stream.wait_seen()
         env.reset(seed=1)
         for _ in range(12):
             env.step(0)

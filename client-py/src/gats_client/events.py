@@ -26,10 +26,12 @@ class EventStream:
     repeats the last count): a jump past the next one raises :class:`EventsMissed` (the
     subscriber fell more than ``capacity`` events behind, or the network lost some), never
     a silent gap. The server starts publishing once it sees the subscription, a few
-    milliseconds after it is declared. After the ``close`` event the stream ends.
+    milliseconds after it is declared (:meth:`wait_seen` waits for that). After the
+    ``close`` event the stream ends.
     """
 
     def __init__(self, connection: Connection, env_id: int, capacity: int = 1024) -> None:
+        self.conn = connection
         self.env_id = int(env_id)
         self.key = connection.keys.env(self.env_id, "events")
         self._queue: queue.Queue[bytes] = queue.Queue(maxsize=capacity)
@@ -43,6 +45,17 @@ class EventStream:
             self._queue.put_nowait(sample.payload.to_bytes())
         except queue.Full:
             self._overflowed = True
+
+    def wait_seen(self, timeout: float | None = None) -> None:
+        """Waits until the server sees this subscription (it publishes from then on),
+        asking ``env/<id>/watched``; ``RequestTimeout`` after ``timeout`` seconds (default:
+        the connection's)."""
+        limit = self.conn.timeout if timeout is None else timeout
+        deadline = time.monotonic() + limit
+        while not self.conn.request(self.conn.keys.env(self.env_id, "watched"), {})["watched"]:
+            if time.monotonic() > deadline:
+                raise RequestTimeout(f"the server never saw the subscription to {self.key}")
+            time.sleep(0.005)
 
     def next(self, timeout: float | None = None) -> dict[str, Any]:
         """The next event, waiting up to ``timeout`` seconds (None: forever)."""

@@ -4,7 +4,6 @@ operation (``schemas/PROTOCOL.md``, "Streamed stepping")."""
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import zenoh
@@ -32,12 +31,11 @@ class Streamer:
         self.publisher = conn.session.declare_publisher(
             conn.keys.env(self.env_id, "act"), congestion_control=zenoh.CongestionControl.BLOCK
         )
-        deadline = time.monotonic() + conn.timeout
-        while not conn.request(conn.keys.env(self.env_id, "watched"), {})["watched"]:
-            if time.monotonic() > deadline:
-                self.close()
-                raise RequestTimeout(f"the server never saw the subscription to {self.events.key}")
-            time.sleep(0.005)
+        try:
+            self.events.wait_seen()
+        except RequestTimeout:
+            self.close()
+            raise
 
     def send(self, op: dict[str, Any]) -> None:
         """Publishes one operation (its outcome is :meth:`receive`'s)."""
