@@ -48,9 +48,7 @@ class Streamer:
             event = self.events.next(timeout=self.conn.timeout)
         kind = "reset" if op.get("reset") else "step"
         if event["kind"] == "close":
-            raise UnknownSession(
-                f"env {self.env_id} was closed (by its client, or for idling)", "unknown_env"
-            )
+            raise UnknownSession(f"env {self.env_id} was closed (by its client, or for idling)")
         if event.get("error") is not None:
             raise from_body(event["error"])
         if event["kind"] != kind or event.get("action") != op.get("action"):

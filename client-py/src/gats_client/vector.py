@@ -103,9 +103,7 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         if self._streams:
             # Every sub-env's op published, then every outcome taken: the server runs them
             # in parallel, as a batch.
-            sops = [
-                protocol.stream_op(op.get("action"), op.get("reset", False), op.get("seed")) for op in ops
-            ]
+            sops = [{k: v for k, v in op.items() if k != "env_id"} for op in ops]
             for streamer, sop in zip(self._streams, sops, strict=True):
                 streamer.send(sop)
             return [s.receive(sop) for s, sop in zip(self._streams, sops, strict=True)]

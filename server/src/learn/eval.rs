@@ -681,7 +681,7 @@ pub fn play(
     mut on_step: impl FnMut(),
 ) -> anyhow::Result<Vec<Episode>> {
     use crate::plan::oracle::{Emulator, OnObservations};
-    use crate::plan::{ActionClasses, AnyPlanner, Planner, PlannerKind, Restricted, World};
+    use crate::plan::{argmax, ActionClasses, AnyPlanner, Planner, PlannerKind, Restricted, World};
     let PlaySpec {
         depth,
         leaf,
@@ -731,12 +731,8 @@ pub fn play(
                     planner.plan(&Emulator::state_of(&mut env), &game, &mut rng)?
                 }
             };
-            // Depth 0 values every action; a deeper plan's action is a planned one.
-            let action = if depth == 0 {
-                plan.action
-            } else {
-                classes.actions()[plan.action]
-            };
+            // Per action, as gats-serve chooses: each takes its effect's value.
+            let action = argmax(&classes.widen(plan.values));
             let s = env.step(action as i64)?;
             ret += s.reward;
             steps += 1;

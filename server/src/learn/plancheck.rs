@@ -134,34 +134,48 @@ fn diff(a: &[f32], b: &[f32]) -> Vec<f32> {
 
 /// Summarises `rows` at discount `gamma`.
 pub fn summarise(rows: &[Row], gamma: f32) -> Summary {
+    /// A row's values, each computed once.
+    struct Values {
+        truth: Vec<f32>,
+        expected: Vec<f32>,
+        likely: Vec<f32>,
+        q: Vec<f32>,
+    }
+    let values: Vec<Values> = rows
+        .iter()
+        .map(|r| Values {
+            truth: r.true_values(gamma),
+            expected: r.model_values(RewardReading::Expected, gamma),
+            likely: r.model_values(RewardReading::MostLikely, gamma),
+            q: r.planned_q(),
+        })
+        .collect();
     let n = rows.len().max(1) as f64;
-    let mean = |f: &dyn Fn(&Row) -> f64| rows.iter().map(f).sum::<f64>() / n;
-    let share = |f: &dyn Fn(&Row) -> bool| rows.iter().filter(|r| f(r)).count() as f64 / n;
-    let expected = |r: &Row| r.model_values(RewardReading::Expected, gamma);
-    let likely = |r: &Row| r.model_values(RewardReading::MostLikely, gamma);
+    let mean = |f: &dyn Fn(&Row, &Values) -> f64| {
+        rows.iter().zip(&values).map(|(r, v)| f(r, v)).sum::<f64>() / n
+    };
+    let share = |f: &dyn Fn(&Values) -> bool| values.iter().filter(|v| f(v)).count() as f64 / n;
     Summary {
         states: rows.len(),
-        true_spread: mean(&|r| spread(&r.true_values(gamma))),
-        q_spread: mean(&|r| spread(&r.planned_q())),
-        reward_error_spread: mean(&|r| {
+        true_spread: mean(&|_, v| spread(&v.truth)),
+        q_spread: mean(&|_, v| spread(&v.q)),
+        reward_error_spread: mean(&|r, _| {
             let rewards: Vec<f32> = r.predicted.iter().map(|p| p.expected()).collect();
             spread(&diff(&rewards, &r.true_reward))
         }),
-        leaf_error_spread: mean(&|r| {
+        leaf_error_spread: mean(&|r, _| {
             let e: Vec<f32> = diff(&r.leaf, &r.true_leaf)
                 .into_iter()
                 .map(|x| x * gamma)
                 .collect();
             spread(&e)
         }),
-        value_error_spread: mean(&|r| spread(&diff(&expected(r), &r.true_values(gamma)))),
-        value_error_spread_most_likely: mean(&|r| spread(&diff(&likely(r), &r.true_values(gamma)))),
-        agree_model_true: share(&|r| argmax(&expected(r)) == argmax(&r.true_values(gamma))),
-        agree_model_true_most_likely: share(&|r| {
-            argmax(&likely(r)) == argmax(&r.true_values(gamma))
-        }),
-        agree_q_true: share(&|r| argmax(&r.planned_q()) == argmax(&r.true_values(gamma))),
-        agree_model_q: share(&|r| argmax(&expected(r)) == argmax(&r.planned_q())),
+        value_error_spread: mean(&|_, v| spread(&diff(&v.expected, &v.truth))),
+        value_error_spread_most_likely: mean(&|_, v| spread(&diff(&v.likely, &v.truth))),
+        agree_model_true: share(&|v| argmax(&v.expected) == argmax(&v.truth)),
+        agree_model_true_most_likely: share(&|v| argmax(&v.likely) == argmax(&v.truth)),
+        agree_q_true: share(&|v| argmax(&v.q) == argmax(&v.truth)),
+        agree_model_q: share(&|v| argmax(&v.expected) == argmax(&v.q)),
     }
 }
 

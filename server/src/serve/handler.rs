@@ -315,6 +315,26 @@ impl<S: Simulator> Service<S> {
         )
     }
 
+    /// A step of `action`, or with `reset` a reset with `seed` as a step's reply: what a
+    /// batch op and a stream op are.
+    fn step_or_reset(
+        &self,
+        id: u64,
+        action: Option<i64>,
+        reset: bool,
+        seed: Option<u64>,
+        streamed: bool,
+    ) -> Result<StepReply, ErrorBody> {
+        match (reset, action) {
+            (true, _) => self.reset(id, seed, streamed).map(reset_as_step),
+            (false, Some(a)) => self.step(id, a, streamed),
+            (false, None) => Err(err(
+                ErrorCode::BadRequest,
+                format!("op for env {id} has neither action nor reset"),
+            )),
+        }
+    }
+
     /// Runs `f` on session `id` under its lock and, still holding it (so that events
     /// leave in the order the session ran them), counts the operation and gives the
     /// sinks watching the session an event of `kind` with the reply as `result` makes it
@@ -394,14 +414,7 @@ impl<S: Simulator> Service<S> {
         };
         let outcome = op.and_then(|op| {
             let _pass = self.admit(Lane::of(entry.uses_model()))?;
-            match (op.reset, op.action) {
-                (true, _) => self.reset(id, op.seed, true).map(drop),
-                (false, Some(a)) => self.step(id, a, true).map(drop),
-                (false, None) => Err(err(
-                    ErrorCode::BadRequest,
-                    "a stream op needs an action or reset",
-                )),
-            }
+            self.step_or_reset(id, op.action, op.reset, op.seed, true)
         });
         if let Err(e) = outcome {
             let seq = entry.ops();
@@ -617,17 +630,7 @@ impl<S: Simulator> Service<S> {
     }
 
     fn batch_op(&self, op: &BatchOp) -> BatchResult {
-        let result = if op.reset {
-            self.reset(op.env_id, op.seed, false).map(reset_as_step)
-        } else {
-            match op.action {
-                Some(a) => self.step(op.env_id, a, false),
-                None => Err(err(
-                    ErrorCode::BadRequest,
-                    format!("op for env {} has neither action nor reset", op.env_id),
-                )),
-            }
-        };
+        let result = self.step_or_reset(op.env_id, op.action, op.reset, op.seed, false);
         match result {
             Ok(r) => BatchResult {
                 ok: Some(r),

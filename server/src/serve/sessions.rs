@@ -227,7 +227,7 @@ impl<S: Simulator> Sessions<S> {
                 env_id,
                 kind: e.kind,
                 client: e.client.clone(),
-                ops: e.ops.load(Ordering::Relaxed),
+                ops: e.ops(),
                 idle_s: e.idle_for(now).as_secs_f64(),
             })
             .collect();

@@ -114,9 +114,12 @@ impl ZenohEvents {
         }
     }
 
+    fn map(&self) -> std::sync::MutexGuard<'_, HashMap<u64, Arc<SessionPublisher>>> {
+        self.publishers.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
     fn get(&self, env_id: u64) -> Option<Arc<SessionPublisher>> {
-        let map = self.publishers.lock().unwrap_or_else(|p| p.into_inner());
-        map.get(&env_id).cloned()
+        self.map().get(&env_id).cloned()
     }
 
     fn declare(&self, env_id: u64) -> zenoh::Result<SessionPublisher> {
@@ -171,8 +174,7 @@ impl EventSink for ZenohEvents {
     fn opened(&self, env_id: u64) {
         match self.declare(env_id) {
             Ok(p) => {
-                let mut map = self.publishers.lock().unwrap_or_else(|p| p.into_inner());
-                map.insert(env_id, Arc::new(p));
+                self.map().insert(env_id, Arc::new(p));
             }
             // The session works without its stream; say so once.
             Err(e) => tracing::warn!(env_id, "no event stream for this session: {e}"),
@@ -180,8 +182,7 @@ impl EventSink for ZenohEvents {
     }
 
     fn closed(&self, env_id: u64) {
-        let mut map = self.publishers.lock().unwrap_or_else(|p| p.into_inner());
-        map.remove(&env_id);
+        self.map().remove(&env_id);
     }
 }
 
@@ -269,15 +270,15 @@ pub async fn serve<S: Simulator>(
             let listener = tokio::net::TcpListener::bind(addr)
                 .await
                 .map_err(|e| anyhow::anyhow!("cannot listen for the viewer on {addr}: {e}"))?;
-            let url = format!("http://{}/", listener.local_addr()?);
-            let task = tokio::spawn(super::viewer::run(listener, service.clone(), watchers));
-            Some((url, task))
+            println!("gats-serve viewer: http://{}/", listener.local_addr()?);
+            Some(tokio::spawn(super::viewer::run(
+                listener,
+                service.clone(),
+                watchers,
+            )))
         }
         None => None,
     };
-    if let Some((url, _)) = &view {
-        println!("gats-serve viewer: {url}");
-    }
     // Tests and scripts wait for this line on stdout.
     println!("gats-serve ready: key {key}, zenoh id {zid}");
 
@@ -313,7 +314,7 @@ pub async fn serve<S: Simulator>(
     }
     tracing::info!("shutting down");
     sweeper.abort();
-    if let Some((_, task)) = view {
+    if let Some(task) = view {
         task.abort();
     }
     queryable.undeclare().await.map_err(anyhow::Error::msg)?;
