@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import subprocess
@@ -27,10 +28,24 @@ def server_binary() -> Path:
     pytest.exit("gats-serve is not built: run `cargo build -p gats-server` (scripts/test does)", 2)
 
 
+_PORTS = itertools.count((os.getpid() * 7919) % 12_000)
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A loopback port free now, below the kernel's ephemeral range (32768 and up on Linux).
+
+    A port from `bind(0)` can be handed to some outgoing connection before the server binds
+    it; these never are. Each call in a process takes the next port of a range its pid picks.
+    """
+    for _ in range(12_000):
+        port = 20_000 + next(_PORTS) % 12_000
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free loopback port in 20000..32000")
 
 
 @dataclass
@@ -47,7 +62,18 @@ class Server:
 
 
 def start_server(*extra: str, namespace: str = "test", endpoint: str | None = None) -> Server:
-    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    """A `gats-serve` on `endpoint`, or on a free loopback port (tried on three in turn)."""
+    if endpoint is not None:
+        return _start_server(extra, namespace, endpoint)
+    for _ in range(2):
+        try:
+            return _start_server(extra, namespace, f"tcp/127.0.0.1:{free_port()}")
+        except RuntimeError:
+            pass  # most likely the port was taken before the server bound it
+    return _start_server(extra, namespace, f"tcp/127.0.0.1:{free_port()}")
+
+
+def _start_server(extra: tuple[str, ...], namespace: str, endpoint: str) -> Server:
     proc = subprocess.Popen(
         [str(server_binary()), "--listen", endpoint, "--namespace", namespace, *extra],
         stdout=subprocess.PIPE,

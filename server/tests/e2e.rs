@@ -15,15 +15,9 @@ struct Server {
 
 impl Server {
     fn start(namespace: &str) -> Server {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let endpoint = format!("tcp/127.0.0.1:{port}");
-        let child = support::spawn_ready(
+        let (child, endpoint) = support::spawn_listening(
             env!("CARGO_BIN_EXE_gats-serve"),
-            &["--listen", &endpoint, "--namespace", namespace],
+            &["--namespace", namespace],
         );
         Server { child, endpoint }
     }
@@ -220,16 +214,27 @@ async fn unreachable_server_and_unknown_namespace_are_errors() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The tests' ports never come from the kernel's ephemeral range, where an outgoing
+/// connection could take one between its choice and the server's bind (CI saw it), and no
+/// two calls give the same port.
+#[test]
+fn test_ports_are_below_the_ephemeral_range_and_distinct() {
+    let range = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .unwrap_or_else(|_| "32768 60999".into());
+    let low: u16 = range.split_whitespace().next().unwrap().parse().unwrap();
+    let ports: Vec<u16> = (0..50).map(|_| support::free_port()).collect();
+    assert!(ports.iter().all(|&p| p < low), "{ports:?} vs {low}");
+    let mut distinct = ports.clone();
+    distinct.sort_unstable();
+    distinct.dedup();
+    assert_eq!(distinct.len(), ports.len(), "{ports:?}");
+}
+
 /// A peer that answers gats keys with something other than a gats error body is named
 /// as such at once (it used to be reported as a timeout, after the full timeout).
 #[tokio::test(flavor = "multi_thread")]
 async fn a_foreign_error_reply_is_not_a_timeout() {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let endpoint = format!("tcp/127.0.0.1:{}", support::free_port());
     let config = gats_server::serve::zenoh_config(&gats_server::serve::ZenohOptions {
         config_file: None,
         listen: Some(vec![endpoint.clone()]),

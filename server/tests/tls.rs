@@ -54,11 +54,7 @@ impl Kit {
         ] {
             std::fs::write(dir.join(name), text).unwrap();
         }
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
+        let port = support::free_port();
         let kit = Kit { dir, port };
         let server = kit.configured("server-tls.json5", "0.0.0.0:7447", "127.0.0.1");
         std::fs::write(kit.dir.join("server.json5"), server).unwrap();

@@ -91,26 +91,67 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
     s[((s.len() - 1) as f64 * q).round() as usize]
 }
 
+/// A loopback port that is free now, chosen below the kernel's ephemeral range (32768 and
+/// up on Linux), so that no outgoing connection of this or another test is handed it
+/// before the server binds it: a port from `bind(0)` was, once, in CI. Each call in a
+/// process takes the next port of a range that the process id picks.
+pub fn free_port() -> u16 {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static NEXT: AtomicU32 = AtomicU32::new(0);
+    const LOW: u32 = 20_000;
+    const SPAN: u32 = 12_000;
+    let base = std::process::id().wrapping_mul(7_919) % SPAN;
+    for _ in 0..SPAN {
+        let port = (LOW + (base + NEXT.fetch_add(1, Ordering::Relaxed)) % SPAN) as u16;
+        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            return port;
+        }
+    }
+    panic!("no free loopback port in {LOW}..{}", LOW + SPAN)
+}
+
 /// Starts the `gats-serve` at `binary` with `args` in the repository root and waits for
 /// its ready line (its stderr is dropped).
 ///
 /// # Panics
 /// If it cannot be started or says anything else first.
 pub fn spawn_ready(binary: &str, args: &[&str]) -> Child {
+    try_spawn_ready(binary, args).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// [`spawn_ready`], or what went wrong: it exited (or said something else) first.
+pub fn try_spawn_ready(binary: &str, args: &[&str]) -> Result<Child, String> {
     let mut child = Command::new(binary)
         .args(args)
         .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
-        .expect("spawn gats-serve");
+        .map_err(|e| format!("cannot spawn gats-serve: {e}"))?;
     let mut lines = BufReader::new(child.stdout.take().expect("stdout")).lines();
-    let ready = lines
-        .next()
-        .expect("server printed nothing")
-        .expect("utf-8");
-    assert!(ready.starts_with("gats-serve ready"), "{ready}");
-    child
+    match lines.next() {
+        Some(Ok(ready)) if ready.starts_with("gats-serve ready") => Ok(child),
+        other => {
+            let _ = child.kill();
+            let _ = child.wait();
+            Err(format!("gats-serve did not start: {other:?}"))
+        }
+    }
+}
+
+/// Starts `binary` listening on a free loopback port with `args` after `--listen`, and
+/// returns it with its endpoint. Tried on three ports in turn: a port free when chosen may
+/// be taken (by another test) before the server binds it.
+pub fn spawn_listening(binary: &str, args: &[&str]) -> (Child, String) {
+    let mut last = String::new();
+    for _ in 0..3 {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        match try_spawn_ready(binary, &[&["--listen", &endpoint][..], args].concat()) {
+            Ok(child) => return (child, endpoint),
+            Err(e) => last = e,
+        }
+    }
+    panic!("{last}")
 }
 
 /// A `gats-serve` on a free loopback port, killed on drop.
@@ -123,23 +164,17 @@ pub struct Server {
 impl Server {
     /// Starts `binary` with `--model model` and room for `max_sessions` envs.
     pub fn start(binary: &str, model: &str, max_sessions: usize) -> Server {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|l| l.local_addr())
-            .expect("a free port")
-            .port();
-        let endpoint = format!("tcp/127.0.0.1:{port}");
         let sessions = max_sessions.to_string();
-        let args = [
-            "--listen",
-            &endpoint,
-            "--namespace",
-            "load",
-            "--model",
-            model,
-        ];
-        let child = spawn_ready(
+        let (child, endpoint) = spawn_listening(
             binary,
-            &[&args[..], &["--max-sessions", &sessions]].concat(),
+            &[
+                "--namespace",
+                "load",
+                "--model",
+                model,
+                "--max-sessions",
+                &sessions,
+            ],
         );
         Server { child, endpoint }
     }
