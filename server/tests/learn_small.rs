@@ -374,3 +374,65 @@ fn gdm_overfits_a_short_trajectory_to_a_low_8_step_error() {
     );
     assert!(r.psnr >= 30.0, "8-step PSNR {:.2} dB", r.psnr);
 }
+
+/// Squared error between Q′ on generated next states and Q on the real ones, over the
+/// transitions at `ts`, and the generated stacks (the same `seed` draws the same noise).
+fn q_prime_gap(agent: &Agent, replay: &Replay, ts: &[u64], seed: u64) -> (f64, Vec<u8>) {
+    let (mut s, mut real) = (Vec::new(), Vec::new());
+    for &t in ts {
+        assert!(replay.write_stack(t, &mut s) && replay.write_stack(t + 1, &mut real));
+    }
+    let acts: Vec<usize> = ts
+        .iter()
+        .map(|&t| replay.taken(t).unwrap().action as usize)
+        .collect();
+    let gen = agent
+        .generate_stacks(&s, &acts, &mut Pcg64::seed_from_u64(seed))
+        .unwrap();
+    let qp = agent.q_values(Leaf::QPrime, &gen).unwrap();
+    let q = agent.q_values(Leaf::Q, &real).unwrap();
+    let (mut sum, mut n) = (0.0, 0);
+    for (a, b) in qp.iter().flatten().zip(q.iter().flatten()) {
+        sum += ((a - b) as f64).powi(2);
+        n += 1;
+    }
+    (sum / n as f64, gen)
+}
+
+/// `--q-prime-target distill --q-prime-only true`: Q′ learns to value the GDM's frames as
+/// Q values the real ones (all actions), and the GDM, critic and RP are not touched.
+#[test]
+fn a_q_prime_only_stage_distils_q_onto_generated_frames() {
+    let replay = pong_replay(200, 3);
+    let cfg = config(&[
+        "--ngf",
+        "8",
+        "--batch-size",
+        "16",
+        "--model-lr",
+        "1e-3",
+        "--q-prime-target",
+        "distill",
+        "--q-prime-only",
+        "true",
+    ]);
+    let mut rng = Pcg64::seed_from_u64(5);
+    let agent = Agent::new(&cfg, 6, &candle_core::Device::Cpu, &mut rng).unwrap();
+    let mut opts = agent.optimisers(&cfg).unwrap();
+    let mut chains = Chains::default();
+    let ts: Vec<u64> = (4..190).step_by(6).collect();
+    let (before, gen_before) = q_prime_gap(&agent, &replay, &ts, 9);
+    for u in 0..150 {
+        let stats = agent
+            .model_update(&mut opts, &mut chains, &replay, &cfg, u, &mut rng)
+            .unwrap()
+            .expect("enough data");
+        assert!(stats.qp_loss.is_finite() && stats.l1.is_nan(), "{stats:?}");
+    }
+    let (after, gen_after) = q_prime_gap(&agent, &replay, &ts, 9);
+    assert!(
+        after < 0.1 * before,
+        "Q' vs Q squared error {after:.2e}, before {before:.2e}"
+    );
+    assert_eq!(gen_before, gen_after, "the GDM was trained");
+}

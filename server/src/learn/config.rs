@@ -24,6 +24,17 @@ pub enum DeviceKind {
     Cuda,
 }
 
+/// What Q′ is trained toward (`--q-prime-target`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum QPrimeTarget {
+    /// The Double-DQN target of the real transition taken from s′ (paper, Appendix C).
+    #[default]
+    Td,
+    /// Q(s′, ·) itself, every action (regression, Q frozen).
+    Distill,
+}
+
 fn one() -> f32 {
     1.0
 }
@@ -208,6 +219,17 @@ pub struct Config {
     #[arg(long, default_value_t = 1)]
     #[serde(default = "one_usize")]
     pub rp_updates: usize,
+    /// What Q′ learns on generated frames: `td` (the paper: the Double-DQN target of the
+    /// real transition after s′, one action per sample) or `distill` (all of Q(s′)'s
+    /// action values, Q frozen: what a leaf needs to value ŝ′ as Q values s′).
+    #[arg(long, value_enum, default_value_t = QPrimeTarget::Td)]
+    #[serde(default)]
+    pub q_prime_target: QPrimeTarget,
+    /// Model stage: train Q′ alone, the GDM, critic and RP left as they are (a Q′ refit to
+    /// a new Q on this GDM's frames).
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    #[serde(default)]
+    pub q_prime_only: bool,
 
     // Bookkeeping.
     /// Agent steps between metric rows.

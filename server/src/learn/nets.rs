@@ -2,7 +2,7 @@
 //! steps that train them. The served nets (Q, Q′, GDM, RP) are a [`Nets`] the agent
 //! holds (and derefs to); the target net and the critic are the trainer's alone.
 
-use super::config::Config;
+use super::config::{Config, QPrimeTarget};
 use super::optim::Optim;
 use super::replay::Replay;
 use crate::nets::bundle::{next_stacks, NetVars, Nets};
@@ -83,7 +83,7 @@ pub struct ModelStats {
     pub w: f32,
     /// RP reward-class accuracy on its minibatch.
     pub rp_acc: f32,
-    /// Q′ Huber loss.
+    /// Q′ loss: Huber TD, or the squared error to Q when distilled.
     pub qp_loss: f32,
     /// Mean L1 of the long self-fed chains' step (NaN without chains).
     pub chain_l1: f32,
@@ -406,6 +406,20 @@ impl Agent {
         updates: u64,
         rng: &mut Pcg64,
     ) -> Result<Option<ModelStats>> {
+        if cfg.q_prime_only {
+            let Some(qp_loss) = self.q_prime_update(&mut opts.q_prime, replay, cfg, rng)? else {
+                return Ok(None);
+            };
+            let nan = f32::NAN;
+            return Ok(Some(ModelStats {
+                l1: nan,
+                l2: nan,
+                w: nan,
+                rp_acc: nan,
+                qp_loss,
+                chain_l1: nan,
+            }));
+        }
         let l = cfg.rollout_len;
         let Some(ts) = replay.sample(rng, cfg.gan_batch, l, 0.0) else {
             return Ok(None);
@@ -600,8 +614,9 @@ impl Agent {
         ))
     }
 
-    /// Q′ update: on ŝ′ = (s frames 2..4, GDM(s, a)), toward the Double-DQN target of the
-    /// real transition taken from s′ (paper, Appendix C).
+    /// Q′ update on ŝ′ = (s frames 2..4, GDM(s, a)): toward the Double-DQN target of the
+    /// real transition taken from s′ (paper, Appendix C), or toward Q(s′, ·) itself
+    /// (`cfg.q_prime_target`).
     fn q_prime_update(
         &self,
         opt: &mut Optim,
@@ -618,8 +633,21 @@ impl Agent {
             .map(|&t| replay.taken(t).map_or(0, |x| x.action as usize))
             .collect();
         let gen = self.generate_stacks(&s, &acts, rng)?;
-        let next_ts: Vec<u64> = ts.iter().map(|t| t + 1).collect();
-        let loss = self.td_loss(&self.q_prime, &gen, replay, &next_ts, cfg)?;
+        let loss = match cfg.q_prime_target {
+            QPrimeTarget::Td => {
+                let next_ts: Vec<u64> = ts.iter().map(|t| t + 1).collect();
+                self.td_loss(&self.q_prime, &gen, replay, &next_ts, cfg)?
+            }
+            QPrimeTarget::Distill => {
+                let n = ts.len();
+                let real = unit_frames(&stacks(replay, &ts, 1), n, FRAMES, SIDE, &self.dev)?;
+                let target = self.q.forward(&real)?.detach();
+                let q = self
+                    .q_prime
+                    .forward(&unit_frames(&gen, n, FRAMES, SIDE, &self.dev)?)?;
+                (q - target)?.sqr()?.mean_all()?
+            }
+        };
         opt.backward_step(&loss)?;
         Ok(Some(loss.to_scalar::<f32>()?))
     }

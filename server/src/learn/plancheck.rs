@@ -1,7 +1,8 @@
 //! Why a depth-1 plan in the learned model chooses what it chooses: on states of real
 //! play, each first action's planned value split into its reward term and its leaf term,
 //! each beside the same term in the true game (the emulator restored to the state, the
-//! leaf valued by the same Q on the true next frame).
+//! leaf valued by Q on the true next frame: with Q′ leaves, how well GDM + Q′ stand in
+//! for the true game valued by the agent's Q).
 //!
 //! A plan helps only where the model's error *between actions* is smaller than the
 //! differences between the actions' true values; [`Summary`] gives both, term by term,
@@ -38,7 +39,7 @@ pub struct Row {
     pub true_reward: Vec<f32>,
     /// The true transition ends the episode.
     pub true_terminal: Vec<bool>,
-    /// max_a' Q(s', a') on the true next state.
+    /// max_a' Q(s', a') on the true next state (Q, whatever the model's leaves).
     pub true_leaf: Vec<f32>,
 }
 
@@ -181,7 +182,7 @@ pub fn summarise(rows: &[Row], gamma: f32) -> Summary {
 
 /// Plays `episodes` real episodes (seeds `seed, seed + 1, …`) greedily on Q and, at every
 /// state, expands each of the game's distinct actions once in the model (valued by
-/// `leaf`) and once in the emulator (valued by the same net). `on_step` is called after
+/// `leaf`) and once in the emulator (valued by Q). `on_step` is called after
 /// every state (for progress).
 pub fn plan_check(
     nets: &Nets,
@@ -210,7 +211,7 @@ pub fn plan_check(
                 .iter()
                 .flat_map(|t| t.next.snapshot.observation())
                 .collect();
-            let true_leaf = nets.q_values(leaf, &next)?;
+            let true_leaf = nets.q_values(Leaf::Q, &next)?;
             let dreamt = nets.expand_children(std::slice::from_ref(&obs), &actions, &mut rng)?;
             let gen: Vec<u8> = dreamt.iter().flat_map(|t| t.next.iter().copied()).collect();
             let gen_leaf = nets.q_values(leaf, &gen)?;

@@ -457,7 +457,7 @@ impl ModelStage {
                 ("GDM L1 (long chains' step)", t.series("chain_l1")),
                 ("critic Wasserstein estimate", t.series("gdm_w")),
                 ("RP accuracy (oversampled batches)", t.series("rp_acc")),
-                ("Q' TD loss", t.series("qp_loss")),
+                ("Q' loss", t.series("qp_loss")),
             ],
         )?;
         let mut rng = Pcg64::seed_from_u64(self.cfg.seed ^ self.updates);
