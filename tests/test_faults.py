@@ -25,9 +25,11 @@ def test_kill_and_restart_old_ids_refused_new_sessions_untouched() -> None:
     first.proc.send_signal(signal.SIGKILL)
     first.proc.wait(timeout=10)
     t = time.monotonic()
-    with pytest.raises((errors.ServerUnreachable, errors.RequestTimeout)):
+    # At once: ServerGone once the news that its liveliness token went has arrived (a
+    # step sent in between finds nobody to answer it: ServerUnreachable).
+    with pytest.raises((errors.ServerGone, errors.ServerUnreachable)):
         old.step(0)
-    assert time.monotonic() - t < 2.5, "a dead server is reported within the timeout"
+    assert time.monotonic() - t < 1.0, "a dead server is reported at once"
 
     second = start_server("--no-model", namespace="faults", endpoint=first.endpoint)
     try:
@@ -43,18 +45,11 @@ def test_kill_and_restart_old_ids_refused_new_sessions_untouched() -> None:
                 time.sleep(0.2)
         new.reset(seed=2)
         assert new.env_id != old.env_id
-        # The old client reconnects by itself; its session died with the old server.
-        deadline = time.monotonic() + 10
-        while True:
-            try:
-                old.step(0)
-                pytest.fail("the old client's id stepped a session of the new server")
-            except errors.UnknownSession:
-                break
-            except (errors.ServerUnreachable, errors.RequestTimeout):
-                assert time.monotonic() < deadline, "the old client never reached the new server"
-                time.sleep(0.2)
-        # Its close cannot reach the new client's session (ids are random, not 1, 2, …).
+        # The old session died with the old server (a new server has a new id): it stays
+        # gone, and its id never reaches the new server's sessions.
+        with pytest.raises(errors.ServerGone):
+            old.step(0)
+        # Nor does its close (ids are random, not 1, 2, …).
         old.close()
         new.step(0)
         new.close()

@@ -95,7 +95,8 @@ def test_defaults_are_the_schemas() -> None:
 
 def test_plan_request_encodes_to_the_golden_bytes() -> None:
     obs = protocol.to_array(protocol.decode(golden("plan_request"))["obs"])
-    body = protocol.plan_request(obs, depth=2, planner="uct", simulations=20, seed=4)
+    digest = "9e107d9d372bb6826bd81d3542a419d6"
+    body = protocol.plan_request(obs, depth=2, planner="uct", simulations=20, seed=4, model_digest=digest)
     assert protocol.encode(body) == golden("plan_request")
     reply = protocol.decode(golden("plan_reply"))
     assert reply["planner"] == "tree" and reply["values"][2] == 1.0

@@ -16,9 +16,11 @@
 
 use gats_schemas::*;
 use serde::{de::DeserializeOwned, Serialize};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 pub mod blocking;
+mod fleet;
 
 pub use gats_schemas;
 
@@ -64,6 +66,14 @@ pub enum ClientError {
     /// Zenoh itself failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The server that holds the session (or was asked) left: its liveliness token is
+    /// gone (it stopped, crashed or was cut off), so its sessions are lost. Other
+    /// servers' sessions are not affected; new sessions go to the servers still there.
+    #[error("server {server} is gone (its liveliness token was dropped)")]
+    ServerGone {
+        /// The server's id.
+        server: String,
+    },
     /// An event stream skipped events (this subscriber fell behind or joined late, or
     /// they were lost): the gap is an error, never silent.
     #[error("{key}: event {seq} after {after}")]
@@ -118,13 +128,16 @@ impl Default for ConnectOptions {
     }
 }
 
-/// An async client of one server namespace.
+/// An async client of one server namespace: of every `gats-serve` in it (a fleet behind
+/// Zenoh routers, or one server). Sessions are placed on the least loaded server and
+/// reached at their owner's keys; plans go in turn to the servers holding the model.
 #[derive(Clone)]
 pub struct Client {
     session: zenoh::Session,
     keys: Keys,
     timeout: Duration,
     server: InfoReply,
+    fleet: Arc<fleet::Fleet>,
 }
 
 fn zerr(e: impl std::fmt::Display) -> ClientError {
@@ -154,24 +167,128 @@ impl Client {
             ClientError::Unreachable(format!("{}: {e}; is gats-serve running?", opts.endpoint))
         })?;
         let keys = Keys::new(&opts.namespace);
+        let fleet = Arc::new(fleet::Fleet::new(keys.clone()));
+        let watching = fleet.clone();
+        let ns = keys.clone();
+        session
+            .liveliness()
+            .declare_subscriber(keys.all_alive())
+            .history(true)
+            .callback(move |sample| {
+                if let Some(id) = ns.alive_server(sample.key_expr().as_str()) {
+                    let alive = sample.kind() == zenoh::sample::SampleKind::Put;
+                    watching.token(id, alive);
+                }
+            })
+            .background()
+            .await
+            .map_err(zerr)?;
         let mut client = Client {
             session,
             keys,
             timeout: opts.timeout,
             server: placeholder_info(),
+            fleet,
         };
-        let info: InfoReply = client.call(&client.keys.info(), None::<&()>).await?;
-        if info.protocol_version != PROTOCOL_VERSION {
-            return Err(ClientError::VersionMismatch {
-                server: info.protocol_version,
-                client: PROTOCOL_VERSION,
-            });
-        }
-        client.server = info;
+        let infos = client.gather().await?;
+        client.server = infos[0].clone();
         Ok(client)
     }
 
-    /// The server's `info` as of connecting.
+    /// Every server's `info` (one query answered by all), checked and remembered; at
+    /// least one, all speaking this client's protocol.
+    async fn gather(&self) -> Result<Vec<InfoReply>> {
+        let key = self.keys.fleet_info();
+        let replies = self
+            .session
+            .get(&key)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .target(zenoh::query::QueryTarget::All)
+            .timeout(self.timeout)
+            .await
+            .map_err(zerr)?;
+        let mut infos = Vec::new();
+        let mut refused = None;
+        while let Ok(reply) = replies.recv_async().await {
+            match reply.result() {
+                Ok(sample) => infos.push(decode::<InfoReply>(&sample.payload().to_bytes())?),
+                Err(e) => {
+                    let bytes = e.payload().to_bytes();
+                    refused = Some(match decode::<ErrorBody>(&bytes) {
+                        Ok(body) => ClientError::Server(body),
+                        Err(_) => ClientError::NotGats {
+                            key: key.clone(),
+                            reply: String::from_utf8_lossy(&bytes).chars().take(200).collect(),
+                        },
+                    });
+                }
+            }
+        }
+        if let Some(old) = infos
+            .iter()
+            .find(|i| i.protocol_version != PROTOCOL_VERSION)
+        {
+            return Err(ClientError::VersionMismatch {
+                server: old.protocol_version,
+                client: PROTOCOL_VERSION,
+            });
+        }
+        if infos.is_empty() {
+            return Err(refused.unwrap_or_else(|| {
+                ClientError::Unreachable(format!(
+                    "nobody answered on {key}; is gats-serve running with this namespace?"
+                ))
+            }));
+        }
+        self.fleet.set_servers(infos.clone());
+        Ok(infos)
+    }
+
+    /// Every server of the namespace, as of now (one query).
+    pub async fn servers(&self) -> Result<Vec<InfoReply>> {
+        self.gather().await
+    }
+
+    /// Tells this client that session `env_id` (made by another client) lives on server
+    /// `server_id`, so that its requests reach it when several servers serve the namespace.
+    pub fn adopt(&self, env_id: u64, server_id: &str) {
+        self.fleet.set_owner(env_id, server_id);
+    }
+
+    /// The server that holds session `env_id`, as far as this client knows ("" for an
+    /// older server without an id, or an unknown session among several servers).
+    pub fn owner(&self, env_id: u64) -> String {
+        self.fleet.owner(env_id)
+    }
+
+    /// The keys of session `env_id`'s server.
+    fn env_keys(&self, env_id: u64) -> (String, Keys) {
+        let owner = self.fleet.owner(env_id);
+        let keys = self.fleet.keys_of(&owner);
+        (owner, keys)
+    }
+
+    /// [`Client::call`] to server `server` (""; the unscoped keys), failing with
+    /// [`ClientError::ServerGone`] as soon as that server leaves.
+    async fn call_on<Req: Serialize, Rep: DeserializeOwned>(
+        &self,
+        server: &str,
+        key: &str,
+        req: Option<&Req>,
+    ) -> Result<Rep> {
+        let gone = || ClientError::ServerGone {
+            server: server.to_string(),
+        };
+        if self.fleet.is_gone(server) {
+            return Err(gone());
+        }
+        tokio::select! {
+            r = self.call(key, req) => r,
+            _ = self.fleet.until_gone(server) => Err(gone()),
+        }
+    }
+
+    /// The `info` of the first server (by id) as of connecting.
     pub fn server_info(&self) -> &InfoReply {
         &self.server
     }
@@ -224,69 +341,194 @@ impl Client {
         }
     }
 
-    /// The server's current `info`.
+    /// The current `info` of the first server (by id); [`Client::servers`] has them all.
     pub async fn info(&self) -> Result<InfoReply> {
-        self.call(&self.keys.info(), None::<&()>).await
+        let id = self.server.server_id.clone();
+        self.call_on(&id, &self.fleet.keys_of(&id).info(), None::<&()>)
+            .await
     }
 
-    /// Opens a session. It counts against this client's share of the server
-    /// (`info.max_sessions_per_client`), the client being its Zenoh session's id.
+    /// Opens a session on the least loaded server that offers `kind`. It counts against
+    /// this client's share of that server (`info.max_sessions_per_client`), the client
+    /// being its Zenoh session's id.
     pub async fn create(&self, kind: EnvKind, options: Option<EnvOptions>) -> Result<CreateReply> {
-        let client = Some(self.session.zid().to_string());
+        self.create_on(kind, options, None).await
+    }
+
+    /// Opens a session on server `server` (an id of [`Client::servers`]), or where
+    /// [`Client::create`] would.
+    pub async fn create_on(
+        &self,
+        kind: EnvKind,
+        options: Option<EnvOptions>,
+        server: Option<&str>,
+    ) -> Result<CreateReply> {
+        let id = match server {
+            Some(id) => id.to_string(),
+            None => {
+                self.gather().await?;
+                self.fleet.place(kind).ok_or_else(|| {
+                    ClientError::Unreachable("every server of the namespace has left".into())
+                })?
+            }
+        };
         let req = CreateRequest {
             kind,
             options,
-            client,
+            client: Some(self.session.zid().to_string()),
         };
-        self.call(&self.keys.create(), Some(&req)).await
+        self.fleet.placing(&id, 1);
+        let created: Result<CreateReply> = self
+            .call_on(&id, &self.fleet.keys_of(&id).create(), Some(&req))
+            .await;
+        self.fleet.placing(&id, -1);
+        let created = created?;
+        self.fleet.set_owner(created.env_id, &created.server_id);
+        Ok(created)
     }
 
     /// Resets a session.
     pub async fn reset(&self, env_id: u64, seed: Option<u64>) -> Result<ResetReply> {
-        self.call(&self.keys.reset(env_id), Some(&ResetRequest { seed }))
+        let (owner, keys) = self.env_keys(env_id);
+        self.call_on(&owner, &keys.reset(env_id), Some(&ResetRequest { seed }))
             .await
     }
 
     /// Steps a session.
     pub async fn step(&self, env_id: u64, action: i64) -> Result<StepReply> {
-        self.call(&self.keys.step(env_id), Some(&StepRequest { action }))
+        let (owner, keys) = self.env_keys(env_id);
+        self.call_on(&owner, &keys.step(env_id), Some(&StepRequest { action }))
             .await
     }
 
-    /// Steps or resets many sessions in one query.
+    /// Steps or resets many sessions: one query per server holding some of them, the
+    /// servers' at once; the results in the order of `ops`.
     pub async fn batch(&self, ops: Vec<BatchOp>) -> Result<BatchReply> {
-        self.call(&self.keys.batch(), Some(&BatchRequest { ops }))
-            .await
+        let mut groups: Vec<(String, Vec<usize>, Vec<BatchOp>)> = Vec::new();
+        for (i, op) in ops.into_iter().enumerate() {
+            let owner = self.fleet.owner(op.env_id);
+            match groups.iter_mut().find(|g| g.0 == owner) {
+                Some(g) => {
+                    g.1.push(i);
+                    g.2.push(op);
+                }
+                None => groups.push((owner, vec![i], vec![op])),
+            }
+        }
+        if groups.len() <= 1 {
+            let (owner, _, ops) = groups.pop().unwrap_or_default();
+            let key = self.fleet.keys_of(&owner).batch();
+            return self
+                .call_on(&owner, &key, Some(&BatchRequest { ops }))
+                .await;
+        }
+        let mut tasks = tokio::task::JoinSet::new();
+        let n: usize = groups.iter().map(|g| g.1.len()).sum();
+        for (owner, at, ops) in groups {
+            let client = self.clone();
+            tasks.spawn(async move {
+                let key = client.fleet.keys_of(&owner).batch();
+                let r: Result<BatchReply> = client
+                    .call_on(&owner, &key, Some(&BatchRequest { ops }))
+                    .await;
+                (at, r)
+            });
+        }
+        let mut results: Vec<Option<BatchResult>> = vec![None; n];
+        while let Some(done) = tasks.join_next().await {
+            let (at, reply) = done.map_err(|e| ClientError::Zenoh(format!("batch task: {e}")))?;
+            let reply = reply?;
+            if reply.results.len() != at.len() {
+                return Err(ClientError::Zenoh(format!(
+                    "a server answered {} results to {} ops",
+                    reply.results.len(),
+                    at.len()
+                )));
+            }
+            for (i, r) in at.into_iter().zip(reply.results) {
+                results[i] = Some(r);
+            }
+        }
+        Ok(BatchReply {
+            results: results.into_iter().flatten().collect(),
+        })
     }
 
     /// The RGB screen of a session.
     pub async fn render(&self, env_id: u64) -> Result<RenderReply> {
-        self.call(&self.keys.render(env_id), Some(&RenderRequest {}))
+        let (owner, keys) = self.env_keys(env_id);
+        self.call_on(&owner, &keys.render(env_id), Some(&RenderRequest {}))
             .await
     }
 
     /// Closes a session.
     pub async fn close(&self, env_id: u64) -> Result<CloseReply> {
-        self.call(&self.keys.close(env_id), Some(&CloseRequest {}))
-            .await
+        let (owner, keys) = self.env_keys(env_id);
+        let closed = self
+            .call_on(&owner, &keys.close(env_id), Some(&CloseRequest {}))
+            .await;
+        self.fleet.forget(env_id);
+        closed
     }
 
     /// Restarts a paired session's dream from the real env's current frames.
     pub async fn resync(&self, env_id: u64) -> Result<ResetReply> {
-        self.call(&self.keys.resync(env_id), Some(&ResyncRequest {}))
+        let (owner, keys) = self.env_keys(env_id);
+        self.call_on(&owner, &keys.resync(env_id), Some(&ResyncRequest {}))
             .await
     }
 
-    /// The server's planner on a frame stack or a session's current observation.
+    /// The planner on a frame stack or a session's current observation. A session's plan
+    /// goes to its server; a frame stack's to the servers holding the model
+    /// (`req.model_digest`, else the one most servers hold) in turn, and to the next of
+    /// them if the one asked leaves meanwhile.
     pub async fn plan(&self, req: &PlanRequest) -> Result<PlanReply> {
-        self.call(&self.keys.plan(), Some(req)).await
+        if let Some(env_id) = req.env_id {
+            let (owner, keys) = self.env_keys(env_id);
+            return self.call_on(&owner, &keys.plan(), Some(req)).await;
+        }
+        if self.fleet.is_stale() {
+            self.gather().await?;
+        }
+        let Some(digest) = req
+            .model_digest
+            .clone()
+            .or_else(|| self.fleet.common_digest())
+        else {
+            // No server holds a model: let one say so.
+            let id = self.server.server_id.clone();
+            return self
+                .call_on(&id, &self.fleet.keys_of(&id).plan(), Some(req))
+                .await;
+        };
+        let servers = self.fleet.planners(&digest);
+        let req = PlanRequest {
+            model_digest: Some(digest.clone()),
+            ..req.clone()
+        };
+        let mut last = ClientError::Unreachable(format!("no live server holds model {digest}"));
+        for id in servers {
+            match self
+                .call_on(&id, &self.fleet.keys_of(&id).plan(), Some(&req))
+                .await
+            {
+                Err(e @ ClientError::ServerGone { .. }) => last = e,
+                r => return r,
+            }
+        }
+        Err(last)
     }
 
     /// Subscribes to a session's event stream (PROTOCOL.md, "Event streams"): each of
     /// its resets, steps and resyncs, whoever makes them, and its closing, in order. The
     /// server publishes once it sees the subscription ([`Client::watched`]).
     pub async fn events(&self, env_id: u64) -> Result<EventStream> {
-        let key = self.keys.events(env_id);
+        let (owner, keys) = self.env_keys(env_id);
+        let key = if owner.is_empty() {
+            self.keys.any_server_events(env_id)
+        } else {
+            keys.events(env_id)
+        };
         let subscriber = self.session.declare_subscriber(&key).await.map_err(zerr)?;
         Ok(EventStream {
             subscriber,
@@ -297,8 +539,9 @@ impl Client {
 
     /// Whether the server sees a subscriber on a session's events.
     pub async fn watched(&self, env_id: u64) -> Result<bool> {
+        let (owner, keys) = self.env_keys(env_id);
         let r: WatchedReply = self
-            .call(&self.keys.watched(env_id), Some(&WatchedRequest {}))
+            .call_on(&owner, &keys.watched(env_id), Some(&WatchedRequest {}))
             .await?;
         Ok(r.watched)
     }
@@ -352,18 +595,22 @@ pub fn plan_request(obs: Option<Observation>, env_id: Option<u64>, depth: u32) -
         simulations: 64,
         actions: gats_schemas::ActionSet::Distinct,
         seed: None,
+        model_digest: None,
     }
 }
 
 fn placeholder_info() -> InfoReply {
     InfoReply {
         server: String::new(),
+        server_id: String::new(),
         server_version: String::new(),
         protocol_version: 0,
         namespace: String::new(),
         env_kinds: vec![],
         sessions: 0,
         max_sessions: 0,
+        model_queue: 0,
+        plans_served: 0,
         max_sessions_per_client: 0,
         idle_timeout_s: 0.0,
         max_payload_bytes: 0,

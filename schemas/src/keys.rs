@@ -1,5 +1,9 @@
 //! Key expressions. Every key lives under `gats/<namespace>/`, so that many servers
-//! can share one Zenoh network.
+//! can share one Zenoh network. Several servers may serve one namespace: each answers
+//! the same routes under its own scope `gats/<ns>/srv/<server id>/` (where its sessions
+//! live, [`Keys::server`]), announces itself with a liveliness token on
+//! `gats/<ns>/alive/<server id>`, and answers the unscoped `gats/<ns>/info` beside the
+//! others (a client gathers every reply: the fleet).
 
 /// The first chunk of every gats key.
 pub const ROOT: &str = "gats";
@@ -26,9 +30,17 @@ pub fn validate_namespace(ns: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// The keys of one namespace.
+/// Checks that a server id is one plain key chunk, as a namespace is.
+pub fn validate_server_id(id: &str) -> Result<(), String> {
+    validate_namespace(id).map_err(|e| e.replacen("namespace", "server id", 1))
+}
+
+/// The keys of one namespace, or of one server in it ([`Keys::server`]).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Keys {
+    /// `gats/<ns>`.
+    base: String,
+    /// `gats/<ns>` or `gats/<ns>/srv/<server id>`: where the routes below live.
     prefix: String,
 }
 
@@ -60,13 +72,59 @@ pub enum Route {
 impl Keys {
     /// Keys for `namespace` (not validated here; see [`validate_namespace`]).
     pub fn new(namespace: &str) -> Self {
+        let base = format!("{ROOT}/{namespace}");
         Keys {
-            prefix: format!("{ROOT}/{namespace}"),
+            prefix: base.clone(),
+            base,
         }
     }
-    /// `gats/<ns>/**`: what a server declares its queryable on.
+    /// The same routes scoped to one server: `gats/<ns>/srv/<server id>/…` (not
+    /// validated here; see [`validate_server_id`]).
+    pub fn server(&self, server_id: &str) -> Keys {
+        Keys {
+            base: self.base.clone(),
+            prefix: format!("{}/srv/{server_id}", self.base),
+        }
+    }
+    /// `gats/<ns>/info`: every server of the namespace answers it.
+    pub fn fleet_info(&self) -> String {
+        format!("{}/info", self.base)
+    }
+    /// `gats/<ns>/alive/<server id>`: the server's liveliness token.
+    pub fn alive(&self, server_id: &str) -> String {
+        format!("{}/alive/{server_id}", self.base)
+    }
+    /// `gats/<ns>/alive/*`: every server's token.
+    pub fn all_alive(&self) -> String {
+        format!("{}/alive/*", self.base)
+    }
+    /// The server id of an `alive` key of this namespace.
+    pub fn alive_server<'k>(&self, key: &'k str) -> Option<&'k str> {
+        key.strip_prefix(&self.base)?
+            .strip_prefix("/alive/")
+            .filter(|s| !s.is_empty() && !s.contains('/'))
+    }
+    /// `gats/<ns>/srv/*/env/<id>/events`: a session's events whichever server holds it.
+    pub fn any_server_events(&self, env_id: u64) -> String {
+        format!("{}/srv/*/env/{env_id}/events", self.base)
+    }
+    /// `<prefix>/**`: every key of these routes.
     pub fn all(&self) -> String {
         format!("{}/**", self.prefix)
+    }
+    /// What a server declares its queryables on: its own scope's `**`, and of the
+    /// unscoped routes `info`, `env/**` and `plan` (never `gats/<ns>/**`, which would
+    /// take in the other servers' scopes too).
+    pub fn queryables(&self) -> Vec<String> {
+        let mut keys = vec![
+            format!("{}/info", self.base),
+            format!("{}/env/**", self.base),
+            format!("{}/plan", self.base),
+        ];
+        if self.prefix != self.base {
+            keys.push(self.all());
+        }
+        keys
     }
     /// `gats/<ns>/info`
     pub fn info(&self) -> String {
@@ -192,6 +250,39 @@ mod tests {
         assert_eq!(k.act_env("gats/lab/env/x/act"), None);
         assert_eq!(k.act_env("gats/other/env/1/act"), None);
         assert_eq!(k.act_env(&k.step(1)), None);
+    }
+
+    #[test]
+    fn a_servers_scope_routes_its_own_keys_only() {
+        let ns = Keys::new("lab");
+        let a = ns.server("a1");
+        assert_eq!(a.step(3), "gats/lab/srv/a1/env/3/step");
+        assert_eq!(a.route(&a.step(3)), Some(Route::Step(3)));
+        assert_eq!(a.route(&a.create()), Some(Route::Create));
+        assert_eq!(a.route(&a.info()), Some(Route::Info));
+        assert_eq!(a.route(&ns.server("b2").step(3)), None);
+        assert_eq!(a.route(&ns.step(3)), None);
+        assert_eq!(ns.route(&a.step(3)), None);
+        assert_eq!(a.act_env(&a.act(9)), Some(9));
+        assert_eq!(a.act_env(&ns.server("b2").act(9)), None);
+        assert_eq!(a.events(4), "gats/lab/srv/a1/env/4/events");
+        assert_eq!(a.fleet_info(), ns.info());
+        assert_eq!(ns.alive_server(&a.alive("a1")), Some("a1"));
+        assert_eq!(ns.alive_server("gats/lab/alive/"), None);
+        assert_eq!(ns.alive_server("gats/other/alive/a1"), None);
+        // The unscoped routes and the own scope; another server's scope is not taken in.
+        assert_eq!(
+            a.queryables(),
+            [
+                "gats/lab/info",
+                "gats/lab/env/**",
+                "gats/lab/plan",
+                "gats/lab/srv/a1/**"
+            ]
+        );
+        assert_eq!(ns.queryables().len(), 3);
+        assert!(validate_server_id("0f3a").is_ok());
+        assert!(validate_server_id("a/b").unwrap_err().contains("server id"));
     }
 
     #[test]

@@ -18,7 +18,7 @@ pub use keys::*;
 pub use messages::*;
 
 /// Version of the wire protocol. Bumped on any change that an old peer would misread.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Why a payload could not be turned into a message.
 #[derive(Debug, thiserror::Error)]

@@ -123,6 +123,8 @@ pub enum ErrorCode {
     /// The server is running as many requests of this lane (model or real env) as it
     /// admits, or a queued request passed its deadline; retry later. Nothing was done.
     Overloaded,
+    /// The plan names a model (`PlanRequest::model_digest`) this server does not hold.
+    ModelMismatch,
     /// The server failed; the session may be unusable.
     Internal,
 }
@@ -140,6 +142,7 @@ impl ErrorCode {
             ErrorCode::TooManySessions => "too_many_sessions",
             ErrorCode::Unsupported => "unsupported",
             ErrorCode::Overloaded => "overloaded",
+            ErrorCode::ModelMismatch => "model_mismatch",
             ErrorCode::Internal => "internal",
         }
     }
@@ -170,6 +173,10 @@ impl ErrorBody {
 pub struct InfoReply {
     /// Always `"gats-serve"`.
     pub server: String,
+    /// This server's id in the namespace: its keys' scope `gats/<ns>/srv/<id>/` and its
+    /// liveliness token `gats/<ns>/alive/<id>`.
+    #[serde(default)]
+    pub server_id: String,
     /// The server's crate version.
     pub server_version: String,
     /// [`crate::PROTOCOL_VERSION`] of the server.
@@ -182,6 +189,13 @@ pub struct InfoReply {
     pub sessions: u64,
     /// Most sessions the server holds at once.
     pub max_sessions: u64,
+    /// Model requests (dream and paired steps, plans) running or waiting now: with
+    /// `sessions`, the load a client places new sessions by.
+    #[serde(default)]
+    pub model_queue: u64,
+    /// Plans answered since the server started.
+    #[serde(default)]
+    pub plans_served: u64,
     /// Most sessions one client id holds at once (`CreateRequest::client`).
     #[serde(default)]
     pub max_sessions_per_client: u64,
@@ -203,6 +217,10 @@ pub struct ModelInfo {
     pub kind: String,
     /// Where it was loaded from.
     pub path: String,
+    /// What identifies the model's nets (hex): servers with the same digest plan alike,
+    /// and clients balance plans over them only.
+    #[serde(default)]
+    pub digest: String,
     /// gats version that trained it.
     pub gats_version: String,
     /// Agent steps it was trained for.
@@ -312,6 +330,9 @@ pub struct DiscreteSpace {
 pub struct CreateReply {
     /// Id of the new session, used in its keys.
     pub env_id: u64,
+    /// The server that holds it: its keys are under `gats/<ns>/srv/<server_id>/`.
+    #[serde(default)]
+    pub server_id: String,
     /// The observation space.
     pub observation_space: BoxSpace,
     /// The action space.
@@ -557,6 +578,10 @@ pub struct PlanRequest {
     /// Seeds the GAN noise of the rollouts; absent: 0 (plans are deterministic).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// Plan only with this model (`ModelInfo::digest`); a server holding another answers
+    /// `model_mismatch`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_digest: Option<String>,
 }
 
 fn default_depth() -> u32 {

@@ -67,6 +67,8 @@ impl Simulator for Extrapolate {
         ModelInfo {
             kind: "extrapolate".into(),
             path: "examples/own_model.rs".into(),
+            // No weights: the rule is the model.
+            digest: "extrapolate-v1".into(),
             gats_version: env!("CARGO_PKG_VERSION").into(),
             train_steps: 0,
             model_updates: 0,

@@ -247,6 +247,7 @@ fn gats_client_plan(env_id: Option<u64>) -> PlanRequest {
         simulations: 64,
         actions: ActionSet::All,
         seed: None,
+        model_digest: None,
     }
 }
 

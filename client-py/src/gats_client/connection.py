@@ -1,11 +1,24 @@
-"""One Zenoh session to a gats server, shared by every env that uses the same endpoint."""
+"""One Zenoh session to a gats namespace, shared by every env that uses the same endpoint.
+
+A namespace may be served by several ``gats-serve`` instances behind Zenoh routers (a
+fleet): ``Connection`` gathers every server's ``info``, places each new session on the
+least loaded one, sends a session's requests to the server that holds it (its keys
+``gats/<ns>/srv/<server id>/...``), balances plans over the servers holding the model,
+and follows the servers' liveliness tokens: a request to a server that leaves fails at
+once with ``ServerGone``.
+"""
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import itertools
 import json
 import os
 import threading
 import time
+from collections import Counter
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -15,6 +28,7 @@ from .errors import (
     GatsError,
     ProtocolVersionMismatch,
     RequestTimeout,
+    ServerGone,
     ServerUnreachable,
     from_body,
 )
@@ -60,6 +74,79 @@ def _open(endpoint: str, zenoh_config: str | None) -> zenoh.Session:
         return session
 
 
+@dataclass
+class _Pending:
+    """A request sent, its replies still to come."""
+
+    key: str
+    server: str
+    token: zenoh.CancellationToken
+    replies: Any
+    start: float
+
+
+class _Fleet:
+    """What one process knows of a namespace's servers, shared by its connections: their
+    last ``info``, the server of each session, the servers gone (their liveliness tokens
+    dropped) and the requests in flight to each (cancelled when it goes)."""
+
+    def __init__(self, session: zenoh.Session, keys: protocol.Keys) -> None:
+        self.keys = keys
+        self.lock = threading.Lock()
+        self.servers: list[dict[str, Any]] = []
+        self.owners: dict[int, str] = {}
+        self.gone: set[str] = set()
+        self.stale = False
+        self.pending: dict[str, set[zenoh.CancellationToken]] = {}
+        self.placing: Counter[str] = Counter()
+        self.turn = itertools.count()
+        self.subscriber = session.liveliness().declare_subscriber(
+            keys.all_alive(), self._on_token, history=True
+        )
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        server = self.keys.alive_server(str(sample.key_expr))
+        if server is None:
+            return
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.stale |= all(s.get("server_id") != server for s in self.servers)
+                return
+            self.gone.add(server)
+            self.servers = [s for s in self.servers if s.get("server_id") != server]
+            pending = list(self.pending.pop(server, ()))
+        for token in pending:
+            token.cancel()  # type: ignore[no-untyped-call]
+
+
+_fleets: dict[tuple[str, str | None, str], _Fleet] = {}
+
+
+def _fleet(session: zenoh.Session, key: tuple[str, str | None, str], keys: protocol.Keys) -> _Fleet:
+    with _lock:
+        fleet = _fleets.get(key)
+        if fleet is None:
+            fleet = _fleets[key] = _Fleet(session, keys)
+        return fleet
+
+
+def _undeclare_fleets() -> None:
+    """A Python callback still declared when the interpreter exits deadlocks Zenoh's
+    shutdown (the process never ends): the fleets' subscribers go first."""
+    with _lock:
+        fleets = list(_fleets.values())
+        _fleets.clear()
+    for fleet in fleets:
+        with contextlib.suppress(Exception):
+            fleet.subscriber.undeclare()  # type: ignore[no-untyped-call]
+
+
+# Before the interpreter waits for its threads (as concurrent.futures does): a plain
+# atexit hook runs after that wait, too late.
+_register = getattr(threading, "_register_atexit", atexit.register)
+_register(_undeclare_fleets)
+
+
 class Connection:
     """Typed request/reply over Zenoh queries to one server namespace."""
 
@@ -74,45 +161,195 @@ class Connection:
         self.namespace = namespace
         self.keys = protocol.Keys(namespace)
         self.timeout = float(timeout)
-        self.session = _open(self.endpoint, zenoh_config or os.environ.get("GATS_ZENOH_CONFIG"))
+        config = zenoh_config or os.environ.get("GATS_ZENOH_CONFIG")
+        self.session = _open(self.endpoint, config)
         # Who this process is to the server's per-client session quota: the Zenoh session's
         # id, shared by every env this process opens on the same endpoint.
         self.client_id = str(self.session.info.zid())
-        self.server_info: dict[str, Any] = self.request(self.keys.info(), None)
-        version = self.server_info.get("protocol_version")
-        if version != protocol.PROTOCOL_VERSION:
-            raise ProtocolVersionMismatch(
-                f"server at {self.endpoint} speaks protocol {version}, this client "
-                f"{protocol.PROTOCOL_VERSION}: upgrade the older side"
-            )
+        self._fleet = _fleet(self.session, (self.endpoint, config, namespace), self.keys)
+        self.server_info: dict[str, Any] = self.servers()[0]
 
-    def request_raw(self, key: str, payload: bytes | None) -> Any:
-        """Sends raw bytes, returns the decoded reply or raises the typed error."""
-        start = time.monotonic()
-        replies = self.session.get(key, payload=payload, timeout=self.timeout)
+    def servers(self) -> list[dict[str, Any]]:
+        """Every server's ``info`` (one query all of them answer), by server id."""
+        key = self.keys.fleet_info()
+        replies = self.session.get(
+            key,
+            timeout=self.timeout,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        infos: list[dict[str, Any]] = []
+        refused: GatsError | None = None
         for reply in replies:
             if reply.ok is not None:
-                return protocol.decode(reply.ok.payload.to_bytes())
-            err = reply.err
-            if err is None:
-                continue
-            raw = err.payload.to_bytes()
-            try:
-                body = protocol.decode(raw)
-            except Exception:
-                # Not a gats error body: Zenoh's own error reply, sent on timeout.
-                text = raw.decode("utf-8", "replace")
-                if "timeout" in text.lower() or time.monotonic() - start >= 0.9 * self.timeout:
-                    raise RequestTimeout(f"no reply on {key} within {self.timeout:.1f} s") from None
-                raise GatsError(f"zenoh error on {key}: {text}") from None
-            raise from_body(body)
-        waited = time.monotonic() - start
+                infos.append(protocol.decode(reply.ok.payload.to_bytes()))
+            elif reply.err is not None:
+                raw = reply.err.payload.to_bytes()
+                try:
+                    refused = from_body(protocol.decode(raw))
+                except Exception:
+                    text = raw.decode("utf-8", "replace")
+                    # Zenoh's own reply when the timeout ran out, else someone else's answer.
+                    refused = (
+                        RequestTimeout(f"no reply on {key} within {self.timeout:.1f} s")
+                        if "timeout" in text.lower()
+                        else GatsError(f"zenoh error on {key}: {text}")
+                    )
+        for info in infos:
+            version = info.get("protocol_version")
+            if version != protocol.PROTOCOL_VERSION:
+                raise ProtocolVersionMismatch(
+                    f"server at {self.endpoint} speaks protocol {version}, this client "
+                    f"{protocol.PROTOCOL_VERSION}: upgrade the older side"
+                )
+        if not infos:
+            raise refused or ServerUnreachable(
+                f"no gats server answered on {key} (namespace {self.namespace!r} at "
+                f"{self.endpoint}); is gats-serve running with that --namespace?"
+            )
+        infos.sort(key=lambda i: str(i.get("server_id", "")))
+        with self._fleet.lock:
+            self._fleet.servers = [i for i in infos if i.get("server_id", "") not in self._fleet.gone]
+            self._fleet.stale = False
+        return infos
+
+    def owner(self, env_id: int) -> str:
+        """The server holding session ``env_id``: the one it was created on (or that
+        ``adopt`` named), else the only server; ``""`` (the unscoped keys) if unknown."""
+        with self._fleet.lock:
+            owner = self._fleet.owners.get(int(env_id))
+            if owner is None and len(self._fleet.servers) == 1:
+                owner = str(self._fleet.servers[0].get("server_id", ""))
+        return owner or ""
+
+    def adopt(self, env_id: int, server_id: str) -> None:
+        """Session ``env_id`` (made elsewhere) lives on server ``server_id``."""
+        with self._fleet.lock:
+            self._fleet.owners[int(env_id)] = server_id
+
+    def servers_known(self) -> list[dict[str, Any]]:
+        """The live servers as of the last ``servers()`` (no query)."""
+        with self._fleet.lock:
+            return list(self._fleet.servers)
+
+    def check_alive(self, server: str) -> None:
+        """Raises ``ServerGone`` if ``server`` has left."""
+        if server:
+            with self._fleet.lock:
+                gone = server in self._fleet.gone
+            if gone:
+                raise ServerGone(f"server {server} is gone (its liveliness token was dropped)")
+
+    def env_key(self, env_id: int, op: str) -> str:
+        """The key of ``op`` on session ``env_id`` at its server."""
+        return self.keys.server(self.owner(env_id)).env(env_id, op)
+
+    def env_request(self, env_id: int, op: str, body: dict[str, Any] | None) -> Any:
+        """A request to session ``env_id`` at its server."""
+        owner = self.owner(env_id)
+        reply = self.request(self.keys.server(owner).env(env_id, op), body, server=owner)
+        if op == "close":
+            with self._fleet.lock:
+                self._fleet.owners.pop(int(env_id), None)
+        return reply
+
+    def request_raw(self, key: str, payload: bytes | None, server: str = "") -> Any:
+        """Sends raw bytes, returns the decoded reply or raises the typed error; a request
+        to ``server`` raises ``ServerGone`` as soon as that server leaves."""
+        return self._receive(self._send(key, payload, server))
+
+    def _send(self, key: str, payload: bytes | None, server: str) -> _Pending:
+        token = zenoh.CancellationToken()
+        if server:
+            self.check_alive(server)
+            with self._fleet.lock:
+                self._fleet.pending.setdefault(server, set()).add(token)
+        replies = self.session.get(key, payload=payload, timeout=self.timeout, cancellation_token=token)
+        return _Pending(key, server, token, replies, time.monotonic())
+
+    def _receive(self, p: _Pending) -> Any:
+        try:
+            for reply in p.replies:
+                if reply.ok is not None:
+                    return protocol.decode(reply.ok.payload.to_bytes())
+                err = reply.err
+                if err is None:
+                    continue
+                raw = err.payload.to_bytes()
+                try:
+                    body = protocol.decode(raw)
+                except Exception:
+                    if p.token.is_cancelled:
+                        break
+                    # Not a gats error body: Zenoh's own error reply, sent on timeout.
+                    text = raw.decode("utf-8", "replace")
+                    if "timeout" in text.lower() or time.monotonic() - p.start >= 0.9 * self.timeout:
+                        raise RequestTimeout(f"no reply on {p.key} within {self.timeout:.1f} s") from None
+                    raise GatsError(f"zenoh error on {p.key}: {text}") from None
+                raise from_body(body)
+        finally:
+            if p.server:
+                with self._fleet.lock:
+                    self._fleet.pending.get(p.server, set()).discard(p.token)
+        if p.token.is_cancelled:
+            raise ServerGone(f"server {p.server} is gone (its liveliness token was dropped)")
+        waited = time.monotonic() - p.start
         if waited >= 0.9 * self.timeout:
-            raise RequestTimeout(f"no reply on {key} within {self.timeout:.1f} s")
+            raise RequestTimeout(f"no reply on {p.key} within {self.timeout:.1f} s")
         raise ServerUnreachable(
-            f"no gats server answered on {key} (namespace {self.namespace!r} at {self.endpoint}); "
+            f"no gats server answered on {p.key} (namespace {self.namespace!r} at {self.endpoint}); "
             "is gats-serve running with that --namespace?"
         )
+
+    def batch(self, ops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Steps or resets many sessions (``protocol.batch_op``s): one query to each server
+        holding some of them, all sent before any reply is awaited; the results in the
+        order of ``ops``."""
+        groups: dict[str, list[int]] = {}
+        for i, op in enumerate(ops):
+            groups.setdefault(self.owner(op["env_id"]), []).append(i)
+        pending = [
+            (
+                at,
+                self._send(
+                    self.keys.server(server).batch(), protocol.encode({"ops": [ops[i] for i in at]}), server
+                ),
+            )
+            for server, at in groups.items()
+        ]
+        results: list[dict[str, Any]] = [{}] * len(ops)
+        failed: GatsError | None = None
+        for at, p in pending:  # every reply taken (or failed) before any error is raised
+            try:
+                got = self._receive(p)["results"]
+            except GatsError as e:
+                failed = failed or e
+                continue
+            if len(got) != len(at):
+                failed = failed or GatsError(f"a server answered {len(got)} results to {len(at)} ops")
+                continue
+            for i, r in zip(at, got, strict=True):
+                results[i] = r
+        if failed is not None:
+            raise failed
+        return results
+
+    def _place(self, kind: str) -> str:
+        """The live server offering ``kind`` with the least load (sessions, queued model
+        work for model kinds, this connection's creates in flight), ties to the smaller id."""
+        self.servers()
+        with self._fleet.lock:
+            servers = self._fleet.servers
+            offering = [s for s in servers if kind in s.get("env_kinds", [])] or servers
+            if not offering:
+                raise ServerUnreachable("every server of the namespace has left")
+
+            def load(s: dict[str, Any]) -> tuple[int, int]:
+                busy = int(s.get("model_queue", 0)) if kind != "real" else 0
+                sid = str(s.get("server_id", ""))
+                return (int(s["sessions"]) + busy + self._fleet.placing[sid], int(s["sessions"]))
+
+            return str(min(offering, key=load).get("server_id", ""))
 
     def plan(
         self,
@@ -134,17 +371,59 @@ class Connection:
         import numpy as np
 
         stack = None if obs is None else np.asarray(obs, dtype=np.uint8)
-        body = protocol.plan_request(stack, env_id, depth, gamma, planner, simulations, seed, actions)
-        reply: dict[str, Any] = self.request(self.keys.plan(), body)
-        return reply
+        if env_id is not None:
+            body = protocol.plan_request(stack, env_id, depth, gamma, planner, simulations, seed, actions)
+            owner = self.owner(env_id)
+            reply: dict[str, Any] = self.request(self.keys.server(owner).plan(), body, server=owner)
+            return reply
+        if self._fleet.stale:
+            self.servers()
+        with self._fleet.lock:
+            digests = Counter(
+                str(s["model"].get("digest", "")) for s in self._fleet.servers if s.get("model") is not None
+            )
+        if not digests:  # no server holds a model: let one say so
+            body = protocol.plan_request(stack, None, depth, gamma, planner, simulations, seed, actions)
+            server = str(self.server_info.get("server_id", ""))
+            return dict(self.request(self.keys.server(server).plan(), body, server=server))
+        digest = min(digests, key=lambda d: (-digests[d], d))
+        body = protocol.plan_request(stack, None, depth, gamma, planner, simulations, seed, actions, digest)
+        with self._fleet.lock:
+            ids = [
+                str(s["server_id"])
+                for s in self._fleet.servers
+                if s.get("model") is not None and s["model"].get("digest") == digest
+            ]
+        start = next(self._fleet.turn) % max(1, len(ids))
+        gone: ServerGone | None = None
+        for server in ids[start:] + ids[:start]:
+            try:
+                return dict(self.request(self.keys.server(server).plan(), body, server=server))
+            except ServerGone as e:  # a stateless plan goes to the next server
+                gone = e
+        raise gone or ServerUnreachable(f"no live server holds model {digest}")
 
-    def create(self, kind: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
-        """Opens a session of ``kind``; the reply of ``env/create``."""
-        created: dict[str, Any] = self.request(
-            self.keys.create(), protocol.create_request(kind, options, self.client_id)
-        )
+    def create(
+        self, kind: str, options: dict[str, Any] | None = None, server: str | None = None
+    ) -> dict[str, Any]:
+        """Opens a session of ``kind`` on ``server`` (an id of ``servers()``), else on the
+        least loaded server offering it; the reply of ``env/create``."""
+        target = self._place(kind) if server is None else server
+        with self._fleet.lock:
+            self._fleet.placing[target] += 1
+        try:
+            created: dict[str, Any] = self.request(
+                self.keys.server(target).create(),
+                protocol.create_request(kind, options, self.client_id),
+                server=target,
+            )
+        finally:
+            with self._fleet.lock:
+                self._fleet.placing[target] -= 1
+        with self._fleet.lock:
+            self._fleet.owners[int(created["env_id"])] = str(created.get("server_id", ""))
         return created
 
-    def request(self, key: str, body: dict[str, Any] | None) -> Any:
+    def request(self, key: str, body: dict[str, Any] | None, server: str = "") -> Any:
         """Encodes ``body`` (None: empty payload), sends it, returns the decoded reply."""
-        return self.request_raw(key, None if body is None else protocol.encode(body))
+        return self.request_raw(key, None if body is None else protocol.encode(body), server)

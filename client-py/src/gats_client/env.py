@@ -89,7 +89,7 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
         if self._stream is not None:
             r = self._stream.run(protocol.stream_op(reset=True, seed=seed))
         else:
-            r = self.conn.request(self.conn.keys.env(self.env_id, "reset"), protocol.reset_request(seed))
+            r = self.conn.env_request(self.env_id, "reset", protocol.reset_request(seed))
         return protocol.to_array(r["obs"]), dict(r["info"])
 
     def step(self, action: Any) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -99,7 +99,7 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
         if self._stream is not None:
             r = self._stream.run(protocol.stream_op(action=int(a)))
         else:
-            r = self.conn.request(self.conn.keys.env(self.env_id, "step"), protocol.step_request(int(a)))
+            r = self.conn.env_request(self.env_id, "step", protocol.step_request(int(a)))
         return (
             protocol.to_array(r["obs"]),
             float(r["reward"]),
@@ -120,7 +120,7 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
     def render(self) -> Obs | None:
         if self.render_mode != "rgb_array":
             return None
-        r = self.conn.request(self.conn.keys.env(self.env_id, "render"), {})
+        r = self.conn.env_request(self.env_id, "render", {})
         return protocol.to_array(r["frame"])
 
     def close(self) -> None:
@@ -130,7 +130,7 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
         if self._stream is not None:
             self._stream.close()
         try:
-            self.conn.request(self.conn.keys.env(self.env_id, "close"), {})
+            self.conn.env_request(self.env_id, "close", {})
         except GatsError as e:  # closing must not raise: the session may have expired
             log.debug("close of env %s: %s", self.env_id, e)
 
@@ -186,5 +186,5 @@ class PairedPongEnv(RealPongEnv):
 
     def resync(self) -> Obs:
         """The dream restarts from the real env's current frames; returns them."""
-        r = self.conn.request(self.conn.keys.env(self.env_id, "resync"), {})
+        r = self.conn.env_request(self.env_id, "resync", {})
         return protocol.to_array(r["obs"])

@@ -92,6 +92,20 @@ class Overloaded(GatsError):
     code = "overloaded"
 
 
+class ModelMismatch(GatsError):
+    """The plan named a model digest the server does not hold."""
+
+    code = "model_mismatch"
+
+
+class ServerGone(GatsError):
+    """The server holding the session (or asked) left: its liveliness token is gone (it
+    stopped, crashed or was cut off), so its sessions are lost. Other servers' sessions
+    are not affected; new envs go to the servers still there."""
+
+    code = "server_gone"
+
+
 class ServerError(GatsError):
     """The server failed internally."""
 
@@ -110,6 +124,7 @@ _BY_CODE: dict[str, type[GatsError]] = {
         TooManySessions,
         Unsupported,
         Overloaded,
+        ModelMismatch,
         ServerError,
     )
 }

@@ -33,7 +33,13 @@ class EventStream:
     def __init__(self, connection: Connection, env_id: int, capacity: int = 1024) -> None:
         self.conn = connection
         self.env_id = int(env_id)
-        self.key = connection.keys.env(self.env_id, "events")
+        # At its server's key; a session whose server is not known (made by another
+        # process, among several servers) is followed wherever it lives.
+        self.server = connection.owner(self.env_id)
+        if self.server or len(connection.servers_known()) <= 1:
+            self.key = connection.env_key(self.env_id, "events")
+        else:
+            self.key = connection.keys.any_server_env(self.env_id, "events")
         self._queue: queue.Queue[bytes] = queue.Queue(maxsize=capacity)
         self._overflowed = False
         self._last_seq: int | None = None
@@ -52,7 +58,7 @@ class EventStream:
         the connection's)."""
         limit = self.conn.timeout if timeout is None else timeout
         deadline = time.monotonic() + limit
-        while not self.conn.request(self.conn.keys.env(self.env_id, "watched"), {})["watched"]:
+        while not self.conn.env_request(self.env_id, "watched", {})["watched"]:
             if time.monotonic() > deadline:
                 raise RequestTimeout(f"the server never saw the subscription to {self.key}")
             time.sleep(0.005)
@@ -62,11 +68,17 @@ class EventStream:
         if self._closed:
             raise StopIteration
         start = time.monotonic()
-        try:
-            raw = self._queue.get(timeout=timeout)
-        except queue.Empty:
-            waited = time.monotonic() - start
-            raise RequestTimeout(f"no event on {self.key} within {waited:.1f} s") from None
+        while True:
+            # In slices, so that a server that leaves ends the wait at once.
+            left = None if timeout is None else timeout - (time.monotonic() - start)
+            try:
+                raw = self._queue.get(timeout=0.1 if left is None else max(0.0, min(left, 0.1)))
+                break
+            except queue.Empty:
+                self.conn.check_alive(self.server)
+                if left is not None and left <= 0.1:
+                    waited = time.monotonic() - start
+                    raise RequestTimeout(f"no event on {self.key} within {waited:.1f} s") from None
         event: dict[str, Any] = protocol.decode(raw)
         seq = int(event["seq"])
         # A failed streamed op ran nothing: its event repeats the count.

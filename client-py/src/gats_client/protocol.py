@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import numpy.typing as npt
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_NAMESPACE = "default"
 
@@ -32,10 +32,38 @@ ENV_OPTION_DEFAULTS: dict[str, Any] = {
 
 
 class Keys:
-    """Key expressions of one namespace."""
+    """Key expressions of one namespace, or of one server in it (``server``): a server's
+    sessions live under ``gats/<ns>/srv/<server id>/``; ``""`` is an older server's
+    unscoped keys."""
 
-    def __init__(self, namespace: str = DEFAULT_NAMESPACE) -> None:
-        self.prefix = f"gats/{namespace}"
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE, server: str = "") -> None:
+        self.base = f"gats/{namespace}"
+        self.prefix = f"{self.base}/srv/{server}" if server else self.base
+
+    def server(self, server_id: str) -> Keys:
+        """The same routes on server ``server_id``."""
+        keys = Keys.__new__(Keys)
+        keys.base = self.base
+        keys.prefix = f"{self.base}/srv/{server_id}" if server_id else self.base
+        return keys
+
+    def fleet_info(self) -> str:
+        """``gats/<ns>/info``: every server of the namespace answers."""
+        return f"{self.base}/info"
+
+    def all_alive(self) -> str:
+        """Every server's liveliness token."""
+        return f"{self.base}/alive/*"
+
+    def alive_server(self, key: str) -> str | None:
+        """The server id of a liveliness token's key."""
+        head = f"{self.base}/alive/"
+        rest = key[len(head) :] if key.startswith(head) else ""
+        return rest if rest and "/" not in rest else None
+
+    def any_server_env(self, env_id: int, op: str) -> str:
+        """A session's key whichever server holds it (to subscribe to)."""
+        return f"{self.base}/srv/*/env/{env_id}/{op}"
 
     def info(self) -> str:
         return f"{self.prefix}/info"
@@ -144,6 +172,7 @@ def plan_request(
     simulations: int = 64,
     seed: int | None = None,
     actions: str = "distinct",
+    model_digest: str | None = None,
 ) -> dict[str, Any]:
     body: dict[str, Any] = {}
     if obs is not None:
@@ -159,6 +188,8 @@ def plan_request(
     )
     if seed is not None:
         body["seed"] = int(seed)
+    if model_digest is not None:
+        body["model_digest"] = str(model_digest)
     return body
 
 

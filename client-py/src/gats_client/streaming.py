@@ -29,7 +29,7 @@ class Streamer:
         self.events = EventStream(conn, self.env_id, capacity)
         # Block, not Zenoh's default Drop: an op waits for room rather than vanish.
         self.publisher = conn.session.declare_publisher(
-            conn.keys.env(self.env_id, "act"), congestion_control=zenoh.CongestionControl.BLOCK
+            conn.env_key(self.env_id, "act"), congestion_control=zenoh.CongestionControl.BLOCK
         )
         try:
             self.events.wait_seen()

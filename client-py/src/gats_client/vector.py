@@ -107,9 +107,8 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
             for streamer, sop in zip(self._streams, sops, strict=True):
                 streamer.send(sop)
             return [s.receive(sop) for s, sop in zip(self._streams, sops, strict=True)]
-        reply = self.conn.request(self.conn.keys.batch(), {"ops": ops})
         out = []
-        for r in reply["results"]:
+        for r in self.conn.batch(ops):
             if r.get("error") is not None:
                 raise from_body(r["error"])
             out.append(r["ok"])
@@ -166,7 +165,7 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         self._streams = []
         for e in self.env_ids:
             with contextlib.suppress(GatsError):  # closing never raises; sessions may have expired
-                self.conn.request(self.conn.keys.env(e, "close"), {})
+                self.conn.env_request(e, "close", {})
         self.env_ids = []
 
 

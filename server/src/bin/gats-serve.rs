@@ -17,10 +17,11 @@ use std::time::Duration;
 #[command(version, about)]
 struct Args {
     /// Zenoh endpoints to listen on (repeatable) [default: tcp/127.0.0.1:7447 unless
-    /// --zenoh-config sets them].
+    /// --zenoh-config sets them, none with --connect].
     #[arg(long)]
     listen: Vec<String>,
-    /// Zenoh endpoints to connect to (routers or peers; repeatable).
+    /// Zenoh endpoints to connect to (routers or peers; repeatable): a fleet of servers
+    /// joins one router, and clients connect to the router.
     #[arg(long)]
     connect: Vec<String>,
     /// Serve the live viewer (a web page of the sessions, real | dream | difference and

@@ -296,6 +296,31 @@ impl Nets {
         Ok(())
     }
 
+    /// What identifies these nets: the MD5 (hex) of every variable's name, shape and f32
+    /// values, net by net and name by name. Two servers with equal digests plan alike.
+    pub fn digest(&self) -> String {
+        let mut ctx = md5::Context::new();
+        for (net, vars) in self.vars.named() {
+            let data = vars.data().lock().unwrap_or_else(|p| p.into_inner());
+            let mut names: Vec<&String> = data.keys().collect();
+            names.sort();
+            for name in names {
+                let t = data[name].as_tensor();
+                ctx.consume(format!("{net}/{name}{:?}", t.dims()));
+                if let Ok(v) = t
+                    .to_dtype(DType::F32)
+                    .and_then(|t| t.flatten_all())
+                    .and_then(|t| t.to_vec1::<f32>())
+                {
+                    for x in v {
+                        ctx.consume(x.to_le_bytes());
+                    }
+                }
+            }
+        }
+        format!("{:x}", ctx.compute())
+    }
+
     /// The variables, by net.
     pub fn vars(&self) -> &NetVars {
         &self.vars

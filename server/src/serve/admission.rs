@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 /// A counting gate: at most `max` holders at once.
 pub struct Gate {
     held: Mutex<usize>,
+    waiting: std::sync::atomic::AtomicUsize,
     freed: Condvar,
     max: usize,
 }
@@ -21,6 +22,7 @@ impl Gate {
     pub fn new(max: usize) -> Self {
         Gate {
             held: Mutex::new(0),
+            waiting: Default::default(),
             freed: Condvar::new(),
             max: max.max(1),
         }
@@ -29,17 +31,23 @@ impl Gate {
     /// A place, waiting up to `wait` for one to free; `None` if none did.
     pub fn enter(&self, wait: Duration) -> Option<Pass<'_>> {
         let deadline = Instant::now() + wait;
+        use std::sync::atomic::Ordering::Relaxed;
         let mut held = self.held.lock().unwrap_or_else(|p| p.into_inner());
-        while *held >= self.max {
-            let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                return None;
+        if *held >= self.max {
+            self.waiting.fetch_add(1, Relaxed);
+            while *held >= self.max {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    self.waiting.fetch_sub(1, Relaxed);
+                    return None;
+                }
+                held = self
+                    .freed
+                    .wait_timeout(held, left)
+                    .unwrap_or_else(|p| p.into_inner())
+                    .0;
             }
-            held = self
-                .freed
-                .wait_timeout(held, left)
-                .unwrap_or_else(|p| p.into_inner())
-                .0;
+            self.waiting.fetch_sub(1, Relaxed);
         }
         *held += 1;
         Some(Pass(self))
@@ -48,6 +56,11 @@ impl Gate {
     /// Places held now.
     pub fn held(&self) -> usize {
         *self.held.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Places held now and requests waiting for one.
+    pub fn load(&self) -> usize {
+        self.held() + self.waiting.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Places in all.
@@ -76,13 +89,20 @@ mod tests {
         let t = Instant::now();
         assert!(gate.enter(Duration::from_millis(50)).is_none());
         assert!(t.elapsed() >= Duration::from_millis(50));
+        assert_eq!(gate.load(), 2, "a refused request no longer waits");
         std::thread::scope(|s| {
             s.spawn(|| {
-                std::thread::sleep(Duration::from_millis(30));
+                // The waiter below counts in the load until it is let in.
+                let t = Instant::now();
+                while gate.load() < 3 && t.elapsed() < Duration::from_secs(5) {
+                    std::thread::yield_now();
+                }
+                assert_eq!(gate.load(), 3);
                 drop(a);
             });
             assert!(gate.enter(Duration::from_secs(5)).is_some());
         });
         assert_eq!(gate.held(), 1);
+        assert_eq!(gate.load(), 1);
     }
 }

@@ -57,7 +57,12 @@ impl Default for Limits {
 /// Serves the protocol of one namespace, dream and paired sessions and plans in the
 /// simulator `S` when it has one.
 pub struct Service<S: Simulator> {
+    /// The namespace's unscoped keys.
+    ns_keys: Keys,
+    /// This server's scope (the unscoped keys until [`Service::with_server_id`]).
     keys: Keys,
+    server_id: String,
+    plans_served: std::sync::atomic::AtomicU64,
     namespace: String,
     rom: Rom,
     limits: Limits,
@@ -119,6 +124,11 @@ fn reset_as_step(r: ResetReply) -> StepReply {
     }
 }
 
+/// The first 12 hex digits of a digest, for messages.
+fn short_digest(d: &str) -> &str {
+    d.get(..12).unwrap_or(d)
+}
+
 /// Longest client id a create may name.
 pub const MAX_CLIENT_ID_BYTES: usize = 64;
 
@@ -153,7 +163,10 @@ impl<S: Simulator> Service<S> {
             .map(|n| n.get())
             .unwrap_or(1);
         Service {
+            ns_keys: Keys::new(namespace),
             keys: Keys::new(namespace),
+            server_id: String::new(),
+            plans_served: Default::default(),
             namespace: namespace.to_string(),
             rom,
             sessions: Sessions::new(limits.max_sessions, limits.max_sessions_per_client),
@@ -197,9 +210,27 @@ impl<S: Simulator> Service<S> {
         Ok(self)
     }
 
-    /// The keys served.
+    /// Serves as server `id` of the namespace: its sessions' keys under
+    /// `gats/<ns>/srv/<id>/` (the unscoped keys still answered too).
+    pub fn with_server_id(mut self, id: &str) -> Self {
+        self.keys = self.ns_keys.server(id);
+        self.server_id = id.to_string();
+        self
+    }
+
+    /// This server's keys: its scope once it has a server id, else the namespace's.
     pub fn keys(&self) -> &Keys {
         &self.keys
+    }
+
+    /// The namespace's unscoped keys.
+    pub fn namespace_keys(&self) -> &Keys {
+        &self.ns_keys
+    }
+
+    /// This server's id ("" until [`Service::with_server_id`]).
+    pub fn server_id(&self) -> &str {
+        &self.server_id
     }
 
     /// The session table.
@@ -232,6 +263,7 @@ impl<S: Simulator> Service<S> {
         let route = self
             .keys
             .route(key)
+            .or_else(|| self.ns_keys.route(key))
             .ok_or_else(|| err(ErrorCode::Unsupported, format!("no such key: {key}")))?;
         // A place in the request's lane (batches take theirs once they know their ops).
         let lane = match route {
@@ -273,7 +305,12 @@ impl<S: Simulator> Service<S> {
                 })?;
                 reply(&r)
             }
-            Route::Plan => reply(&self.plan(parse(payload)?)?),
+            Route::Plan => {
+                let r = self.plan(parse(payload)?)?;
+                self.plans_served
+                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                reply(&r)
+            }
             Route::Watched(id) => {
                 let _: WatchedRequest = parse(payload)?;
                 self.sessions.get(id).ok_or_else(|| unknown_env(id))?;
@@ -470,6 +507,7 @@ impl<S: Simulator> Service<S> {
     pub fn info(&self) -> InfoReply {
         InfoReply {
             server: "gats-serve".into(),
+            server_id: self.server_id.clone(),
             server_version: env!("CARGO_PKG_VERSION").into(),
             protocol_version: PROTOCOL_VERSION,
             namespace: self.namespace.clone(),
@@ -480,6 +518,8 @@ impl<S: Simulator> Service<S> {
             },
             sessions: self.sessions.len() as u64,
             max_sessions: self.sessions.max() as u64,
+            model_queue: self.model_lane.load() as u64,
+            plans_served: self.plans_served.load(std::sync::atomic::Ordering::Relaxed),
             max_sessions_per_client: self.sessions.max_per_client() as u64,
             idle_timeout_s: self.limits.idle_timeout.as_secs_f64(),
             max_payload_bytes: self.limits.max_payload_bytes as u64,
@@ -525,6 +565,7 @@ impl<S: Simulator> Service<S> {
         }
         Ok(CreateReply {
             env_id,
+            server_id: self.server_id.clone(),
             observation_space,
             action_space,
             action_meanings,
@@ -544,6 +585,17 @@ impl<S: Simulator> Service<S> {
     /// The planner's choice for one state (a frame stack, or a session's current one).
     fn plan(&self, req: PlanRequest) -> Result<PlanReply, ErrorBody> {
         let sim = self.simulator_or_err()?;
+        if let (Some(want), Some(info)) = (&req.model_digest, &self.model_info) {
+            if *want != info.digest {
+                return Err(err(
+                    ErrorCode::ModelMismatch,
+                    format!(
+                        "this server holds model {}, not {want}",
+                        short_digest(&info.digest)
+                    ),
+                ));
+            }
+        }
         let max = self.model_info.as_ref().map_or(0, |m| m.max_plan_depth);
         if req.depth > max {
             return Err(err(

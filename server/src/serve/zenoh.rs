@@ -1,4 +1,5 @@
-//! The Zenoh side: open a peer, declare one queryable over the namespace, answer every
+//! The Zenoh side: open a peer, declare the queryables of this server's scope and of the
+//! namespace's unscoped routes, announce the server with a liveliness token, answer every
 //! query on the blocking pool, publish session events ([`ZenohEvents`]), run streamed
 //! ops (`env/*/act`) in order per session, serve the live viewer when asked, expire idle
 //! sessions, stop cleanly on SIGINT/SIGTERM.
@@ -19,7 +20,8 @@ use zenoh::Wait;
 pub struct ZenohOptions {
     /// A JSON5 Zenoh config file to start from.
     pub config_file: Option<std::path::PathBuf>,
-    /// Endpoints to listen on; `None` keeps the file's, or `tcp/127.0.0.1:7447`.
+    /// Endpoints to listen on; `None` keeps the file's, or `tcp/127.0.0.1:7447` (none when
+    /// it connects somewhere).
     pub listen: Option<Vec<String>>,
     /// Endpoints to connect to (routers or other peers).
     pub connect: Vec<String>,
@@ -69,6 +71,9 @@ pub fn zenoh_config(opts: &ZenohOptions) -> anyhow::Result<zenoh::Config> {
     let listen = match (&opts.listen, &opts.config_file) {
         (Some(l), _) => Some(l.clone()),
         (None, Some(_)) if file_listens(&config) => None,
+        // A server that joins a router is reached through it (and two on one host would
+        // fight over the default port).
+        (None, _) if !opts.connect.is_empty() => Some(vec![]),
         (None, _) => Some(vec![DEFAULT_ENDPOINT.to_string()]),
     };
     if let Some(l) = listen {
@@ -242,6 +247,9 @@ pub async fn serve<S: Simulator>(
     let session = zenoh::open(config)
         .await
         .map_err(|e| anyhow::anyhow!("cannot open zenoh session: {e}"))?;
+    // The Zenoh id is the server's id in the namespace: unique, and a key chunk.
+    let zid = session.info().zid().await.to_string();
+    let service = service.with_server_id(&zid);
     let events = ZenohEvents::new(session.clone(), service.keys().clone());
     let mut service = service.with_events(Arc::new(events));
     let watchers = Arc::new(Watchers::default());
@@ -249,11 +257,14 @@ pub async fn serve<S: Simulator>(
         service = service.with_events(watchers.clone());
     }
     let service = Arc::new(service);
-    let key = service.keys().all();
-    let queryable = session
-        .declare_queryable(&key)
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot declare {key}: {e}"))?;
+    let mut queryables = Vec::new();
+    for key in service.keys().queryables() {
+        let q = session
+            .declare_queryable(&key)
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot declare {key}: {e}"))?;
+        queryables.push(q);
+    }
     let streams = Streams::start(
         &service,
         std::thread::available_parallelism().map_or(2, |n| n.get()),
@@ -264,7 +275,6 @@ pub async fn serve<S: Simulator>(
         .callback(move |sample| streams.push(sample))
         .await
         .map_err(|e| anyhow::anyhow!("cannot subscribe to {acts}: {e}"))?;
-    let zid = session.info().zid().await;
     let view = match viewer {
         Some(addr) => {
             let listener = tokio::net::TcpListener::bind(addr)
@@ -279,8 +289,20 @@ pub async fn serve<S: Simulator>(
         }
         None => None,
     };
+    // Announced once it answers: clients place sessions on the servers whose tokens live,
+    // and a token gone (the server stopped, crashed or was cut off) fails its sessions'
+    // requests at once.
+    let alive = service.namespace_keys().alive(&zid);
+    let token = session
+        .liveliness()
+        .declare_token(&alive)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot declare {alive}: {e}"))?;
     // Tests and scripts wait for this line on stdout.
-    println!("gats-serve ready: key {key}, zenoh id {zid}");
+    println!(
+        "gats-serve ready: key {}, server id {zid}",
+        service.keys().all()
+    );
 
     let idle = service.limits().idle_timeout;
     let sweeper = {
@@ -301,23 +323,28 @@ pub async fn serve<S: Simulator>(
         })
     };
 
-    tokio::pin!(shutdown);
-    loop {
-        tokio::select! {
-            _ = &mut shutdown => break,
-            query = queryable.recv_async() => {
-                let Ok(query) = query else { break };
-                let service = service.clone();
-                tokio::spawn(async move { answer(service, query).await });
-            }
-        }
-    }
+    let answering: Vec<_> = queryables
+        .into_iter()
+        .map(|queryable| {
+            let service = service.clone();
+            tokio::spawn(async move {
+                while let Ok(query) = queryable.recv_async().await {
+                    let service = service.clone();
+                    tokio::spawn(async move { answer(service, query).await });
+                }
+            })
+        })
+        .collect();
+    shutdown.await;
     tracing::info!("shutting down");
+    token.undeclare().await.map_err(anyhow::Error::msg)?;
     sweeper.abort();
     if let Some(task) = view {
         task.abort();
     }
-    queryable.undeclare().await.map_err(anyhow::Error::msg)?;
+    for task in answering {
+        task.abort();
+    }
     stream_subscriber
         .undeclare()
         .await

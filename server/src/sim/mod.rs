@@ -54,6 +54,8 @@ fn untrained(kind: &str) -> ModelInfo {
     ModelInfo {
         kind: kind.into(),
         path: kind.into(),
+        // Every untrained model of a kind plans alike.
+        digest: kind.into(),
         gats_version: env!("CARGO_PKG_VERSION").into(),
         train_steps: 0,
         model_updates: 0,

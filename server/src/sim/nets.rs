@@ -89,12 +89,14 @@ pub struct NetSim {
     batches: Arc<AtomicU64>,
     meta: ServedMeta,
     path: PathBuf,
+    digest: String,
 }
 
 impl NetSim {
     /// Starts the worker thread that owns `nets` (trained as `meta` says, loaded from
     /// `path`).
     pub fn spawn(nets: Nets, meta: ServedMeta, path: &Path) -> std::io::Result<Self> {
+        let digest = nets.digest();
         let (tx, rx) = mpsc::channel();
         let num_actions = nets.num_actions;
         let batches = Arc::new(AtomicU64::new(0));
@@ -109,6 +111,7 @@ impl NetSim {
             batches,
             meta,
             path: path.to_path_buf(),
+            digest,
         })
     }
 
@@ -306,6 +309,7 @@ impl Simulator for NetSim {
                 .path
                 .file_name()
                 .map_or_else(|| "model".into(), |n| n.to_string_lossy().into_owned()),
+            digest: self.digest.clone(),
             gats_version: m.gats_version.clone(),
             train_steps: m.step,
             model_updates: m.model_updates,

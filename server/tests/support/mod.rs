@@ -388,6 +388,7 @@ async fn planner(endpoint: String, load: Load, barrier: Arc<Barrier>) -> Report 
         simulations: 64,
         actions: Default::default(),
         seed: None,
+        model_digest: None,
     };
     while Instant::now() < until {
         let start = Instant::now();

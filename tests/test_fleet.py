@@ -1,0 +1,99 @@
+"""Scale-out from Python: Zenoh's router (in this process, router mode of the zenoh
+package) with two gats-serve joined to it; the client knows only the router."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+import gats_client
+from conftest import Server, free_port, start_server, stop_server
+from gats_client import errors
+
+NS = "pyfleet"
+
+
+@pytest.fixture()
+def fleet() -> Iterator[tuple[str, list[Server]]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = {
+        "mode": "router",
+        "listen": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
+    servers: list[Server] = []
+    try:
+        for _ in range(2):
+            servers.append(
+                start_server("--model", "copy", "--connect", endpoint, namespace=NS, endpoint=None)
+            )
+        yield endpoint, servers
+    finally:
+        for s in servers:
+            if s.alive():
+                stop_server(s)
+        router.close()
+
+
+def wait_for_servers(conn: gats_client.Connection, n: int) -> list[dict[str, object]]:
+    deadline = time.monotonic() + 10
+    while True:
+        infos = conn.servers()
+        if len(infos) >= n or time.monotonic() > deadline:
+            return infos
+        time.sleep(0.05)
+
+
+def test_a_vector_env_spreads_plans_balance_and_a_lost_server_fails_fast(
+    fleet: tuple[str, list[Server]],
+) -> None:
+    endpoint, servers = fleet
+    conn = gats_client.Connection(endpoint, NS, timeout=10.0)
+    infos = wait_for_servers(conn, 2)
+    ids = sorted(str(i["server_id"]) for i in infos)
+    assert len(ids) == 2, infos
+
+    venv = gats_client.DreamPongVectorEnv(4, endpoint=endpoint, namespace=NS)
+    owners = [venv.conn.owner(e) for e in venv.env_ids]
+    assert sorted(owners) == sorted(ids * 2), owners
+    obs, _ = venv.reset(seed=1)
+    assert obs.shape == (4, 4, 84, 84)
+    venv.step(np.array([0, 2, 3, 0]))
+
+    stack = np.zeros((4, 84, 84), dtype=np.uint8)
+    for _ in range(6):
+        conn.plan(stack, depth=1)
+    served = {str(i["server_id"]): int(i["plans_served"]) for i in conn.servers()}
+    assert served == dict.fromkeys(ids, 3), served
+
+    # The server spawned first is killed: the vector env's step (which needs both) fails
+    # fast and typed; a single env on the other server keeps stepping; new envs go there.
+    servers[0].proc.send_signal(signal.SIGKILL)
+    servers[0].proc.wait(timeout=10)
+    deadline = time.monotonic() + 5
+    while True:
+        try:
+            venv.step(np.array([0, 0, 0, 0]))
+        except errors.ServerGone as e:
+            gone = next(i for i in ids if i in str(e))
+            break
+        assert time.monotonic() < deadline, "the vector env never saw its server go"
+    survivor = next(i for i in ids if i != gone)
+    env = gats_client.RealPongEnv(endpoint=endpoint, namespace=NS)
+    assert env.conn.owner(env.env_id) == survivor
+    env.reset(seed=3)
+    env.step(2)
+    t = time.monotonic()
+    with pytest.raises(errors.ServerGone):
+        venv.step(np.array([0, 0, 0, 0]))
+    assert time.monotonic() - t < 0.5, "a gone server's requests fail at once"
+    conn.plan(stack, depth=1)  # plans go on, on the survivor
+    env.close()
+    venv.close()
