@@ -63,6 +63,9 @@ def test_a_vector_env_spreads_plans_balance_and_a_lost_server_fails_fast(
     venv = gats_client.DreamPongVectorEnv(4, endpoint=endpoint, namespace=NS)
     owners = [venv.conn.owner(e) for e in venv.env_ids]
     assert sorted(owners) == sorted(ids * 2), owners
+    named = gats_client.RealPongEnv(endpoint=endpoint, namespace=NS, server=ids[1])
+    assert named.conn.owner(named.env_id) == ids[1]
+    named.close()
     obs, _ = venv.reset(seed=1)
     assert obs.shape == (4, 4, 84, 84)
     venv.step(np.array([0, 2, 3, 0]))
@@ -88,6 +91,8 @@ def test_a_vector_env_spreads_plans_balance_and_a_lost_server_fails_fast(
     survivor = next(i for i in ids if i != gone)
     env = gats_client.RealPongEnv(endpoint=endpoint, namespace=NS)
     assert env.conn.owner(env.env_id) == survivor
+    with pytest.raises(errors.ServerGone):
+        gats_client.RealPongEnv(endpoint=endpoint, namespace=NS, server=gone)
     env.reset(seed=3)
     env.step(2)
     t = time.monotonic()

@@ -216,11 +216,12 @@ mod tests {
         assert_eq!(f.place(EnvKind::Real).as_deref(), Some("a"));
         // Dreams do: a's queued model work counts.
         assert_eq!(f.place(EnvKind::Dream).as_deref(), Some("b"));
-        // This client's creates in flight count as load too.
-        f.placing("b", 1);
-        f.placing("b", 1);
+        // This client's creates in flight count as load too (b: 3 + 4 > a: 2 + 4).
+        for _ in 0..4 {
+            f.placing("b", 1);
+        }
         assert_eq!(f.place(EnvKind::Dream).as_deref(), Some("a"));
-        f.placing("b", -2);
+        f.placing("b", -4);
         f.token("b", false);
         assert_eq!(f.place(EnvKind::Dream).as_deref(), Some("a"));
         assert!(f.is_gone("b") && !f.is_gone("a") && !f.is_gone(""));

@@ -1,9 +1,10 @@
 //! Scale-out: a Zenoh router (Zenoh's own, run in this test's process from the zenoh
 //! crate) with two `gats-serve` processes joined to it and clients connected to the
 //! router only. Sessions spread over both servers and each server holds exactly the
-//! sessions placed on it; a burst of plans lands on both; a killed server's sessions fail
-//! fast with the typed `ServerGone` while the other's keep stepping and new creates land
-//! on the server still there.
+//! sessions placed on it; a burst of plans lands on both; a server cut off (stopped, its
+//! links open) has its sessions fail with the typed `ServerGone` once its lease runs out,
+//! while the other's keep stepping and new creates land on the server still there (the
+//! Python test, `tests/test_fleet.py`, kills one instead).
 
 mod support;
 
@@ -168,13 +169,18 @@ async fn a_fleet_behind_a_router_places_balances_and_survives_a_lost_server() {
         Err(ClientError::Unreachable(_))
     ));
 
-    // One server is killed: its sessions fail fast with the typed error, the other's keep
+    // One server is cut off (SIGSTOP: its links stay open, nothing more comes from it):
+    // after its lease its sessions fail fast with the typed error, the other's keep
     // stepping, and new sessions go to the one still there.
-    fleet.0[0].kill().unwrap();
-    fleet.0[0].wait().unwrap();
+    let pid = fleet.0[0].id().to_string();
+    let stopped = std::process::Command::new("kill")
+        .args(["-STOP", &pid])
+        .status()
+        .unwrap();
+    assert!(stopped.success());
     let t = Instant::now();
     let mut gone_id = None;
-    while gone_id.is_none() && t.elapsed() < Duration::from_secs(5) {
+    while gone_id.is_none() && t.elapsed() < Duration::from_secs(10) {
         for (&env_id, owner) in &owner_of {
             if let Err(ClientError::ServerGone { server }) = c.step(env_id, 0).await {
                 assert_eq!(&server, owner);
@@ -183,10 +189,11 @@ async fn a_fleet_behind_a_router_places_balances_and_survives_a_lost_server() {
             }
         }
     }
-    let gone_id = gone_id.expect("a killed server's sessions fail with ServerGone");
+    let gone_id = gone_id.expect("a cut-off server's sessions fail with ServerGone");
     let noticed = t.elapsed();
+    eprintln!("a cut-off server noticed after {noticed:?}");
     assert!(
-        noticed < Duration::from_secs(3),
+        noticed < Duration::from_millis(gats_server::serve::SERVER_LEASE_MS + 2000),
         "noticed after {noticed:?}"
     );
     let survivor = planned.keys().find(|i| **i != gone_id).unwrap().clone();

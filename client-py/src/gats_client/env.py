@@ -36,7 +36,9 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
     Keywords: ``endpoint`` (else ``$GATS_ENDPOINT``, else ``tcp/127.0.0.1:7447``),
     ``namespace``, ``timeout`` (seconds), ``zenoh_config`` (a JSON5 file), ``stream``
     (True: resets and steps are published and answered on the session's event stream
-    instead of one query each; see ``gats_client.streaming``), ``render_mode``
+    instead of one query each; see ``gats_client.streaming``), ``server`` (the id of the
+    server to open the session on, among several: ``Connection.servers()``; by default the
+    least loaded), ``render_mode``
     (``"rgb_array"`` or None), and the env options of ``protocol.ENV_OPTION_DEFAULTS``
     (``repeat_action_probability``, ``frameskip``, ``noop_max``, ``full_action_space``,
     ``max_episode_steps``, ``max_num_frames_per_episode``, ``screen_size``, ``stack_size``).
@@ -54,13 +56,14 @@ class RealPongEnv(gym.Env[Obs, np.int64]):
         timeout: float = DEFAULT_TIMEOUT,
         zenoh_config: str | None = None,
         stream: bool = False,
+        server: str | None = None,
         **options: Any,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
         self.render_mode = render_mode
         self.conn = Connection(endpoint, namespace, timeout, zenoh_config)
-        created = self.conn.create(self.kind, protocol.env_options(**options))
+        created = self.conn.create(self.kind, protocol.env_options(**options), server=server)
         self.env_id: int = int(created["env_id"])
         self.options: dict[str, Any] = created["options"]
         self.action_meanings: list[str] = list(created["action_meanings"])

@@ -49,7 +49,9 @@ def stack_infos(infos: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt.NDArray[Any]]):
-    """``num_envs`` real Pong sessions; keywords as :class:`gats_client.RealPongEnv`."""
+    """``num_envs`` real Pong sessions; keywords as :class:`gats_client.RealPongEnv`. Among
+    several servers the sub-envs are spread (each placed on the least loaded), unless
+    ``server`` names one for all; a step is one batch per server, all at once."""
 
     metadata: dict[str, Any] = {  # noqa: RUF012
         "render_modes": [],
@@ -67,6 +69,7 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         zenoh_config: str | None = None,
         render_mode: str | None = None,
         stream: bool = False,
+        server: str | None = None,
         **options: Any,
     ) -> None:
         if num_envs < 1:
@@ -81,7 +84,7 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         created: dict[str, Any] = {}
         try:
             for _ in range(num_envs):
-                created = self.conn.create(self.kind, opts)
+                created = self.conn.create(self.kind, opts, server=server)
                 self.env_ids.append(int(created["env_id"]))
         except GatsError:
             self.close()

@@ -11,4 +11,6 @@ pub mod viewer;
 pub mod zenoh;
 
 pub use handler::{Limits, Service, CREATE_LANE};
-pub use zenoh::{serve, shutdown_signal, zenoh_config, ZenohOptions, DEFAULT_ENDPOINT};
+pub use zenoh::{
+    serve, shutdown_signal, zenoh_config, ZenohOptions, DEFAULT_ENDPOINT, SERVER_LEASE_MS,
+};

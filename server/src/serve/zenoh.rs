@@ -40,6 +40,10 @@ pub fn max_message_bytes(max_payload_bytes: usize) -> usize {
 
 pub use gats_schemas::DEFAULT_ENDPOINT;
 
+/// The Zenoh lease a server announces unless its config file sets one (ms): how long after
+/// its last message a server that was cut off counts as gone.
+pub const SERVER_LEASE_MS: u64 = 2000;
+
 /// Builds the Zenoh config: the file (if any), then our flags; multicast scouting off
 /// unless the file turns it on.
 pub fn zenoh_config(opts: &ZenohOptions) -> anyhow::Result<zenoh::Config> {
@@ -79,6 +83,14 @@ pub fn zenoh_config(opts: &ZenohOptions) -> anyhow::Result<zenoh::Config> {
     if let Some(l) = listen {
         config
             .insert_json5("listen/endpoints", &serde_json::to_string(&l)?)
+            .map_err(anyhow::Error::msg)?;
+    }
+    // Zenoh's lease is 10 s: a server cut off (not stopped: its links stay open) would
+    // hold its liveliness token, and its clients' requests, that long. Peers drop a node
+    // whose lease passes without a message (keep-alives go every quarter of it).
+    if !file_text.contains("lease") {
+        config
+            .insert_json5("transport/link/tx/lease", &SERVER_LEASE_MS.to_string())
             .map_err(anyhow::Error::msg)?;
     }
     if let Some(max) = opts.max_message_bytes {
@@ -445,6 +457,10 @@ mod tests {
         };
         let c = zenoh_config(&bare_opts).unwrap();
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
+        assert_eq!(
+            c.get_json("transport/link/tx/lease").unwrap(),
+            SERVER_LEASE_MS.to_string()
+        );
         assert_eq!(endpoints(&own), "[\"tcp/127.0.0.1:7999\"]");
         std::fs::remove_dir_all(&dir).unwrap();
     }
