@@ -79,7 +79,16 @@ def test_a_frozen_server_times_out_cleanly_and_recovers() -> None:
             assert time.monotonic() - t < 3 * 0.5 + 1.5
         finally:
             os.kill(s.proc.pid, signal.SIGCONT)
-        env.step(0)
+        # Frozen past its 2 s lease the server counts as gone; back, it is the same server
+        # with the same sessions, and they step again once its token is seen again.
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                env.step(0)
+                break
+            except (errors.ServerGone, errors.ServerUnreachable, errors.RequestTimeout):
+                assert time.monotonic() < deadline, "the thawed server's session never came back"
+                time.sleep(0.1)
         env.close()
     finally:
         stop_server(s)

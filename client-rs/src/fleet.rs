@@ -69,6 +69,8 @@ impl Fleet {
     /// A liveliness token appeared (`alive`) or went away.
     pub(crate) fn token(&self, id: &str, alive: bool) {
         if alive {
+            // New, or back (frozen or cut off past its lease, its sessions alive).
+            self.gone.send_if_modified(|g| g.remove(id));
             if !lock(&self.servers).iter().any(|s| s.server_id == id) {
                 self.stale.store(true, Ordering::Relaxed);
             }
@@ -230,6 +232,9 @@ mod tests {
         assert_eq!(f.servers().len(), 1);
         f.token("c", true);
         assert!(f.is_stale());
+        // A server back after its token went (frozen past its lease) is reachable again.
+        f.token("b", true);
+        assert!(!f.is_gone("b"));
         // A kind nobody offers goes somewhere, for that server's typed error.
         assert_eq!(f.place(EnvKind::Paired).as_deref(), Some("a"));
     }

@@ -67,7 +67,8 @@ pub enum ClientError {
     #[error("zenoh: {0}")]
     Zenoh(String),
     /// The server that holds the session (or was asked) left: its liveliness token is
-    /// gone (it stopped, crashed or was cut off), so its sessions are lost. Other
+    /// gone (it stopped, crashed, or was cut off or frozen past its lease). A stopped
+    /// server's sessions are lost; one whose token comes back is reachable again. Other
     /// servers' sessions are not affected; new sessions go to the servers still there.
     #[error("server {server} is gone (its liveliness token was dropped)")]
     ServerGone {

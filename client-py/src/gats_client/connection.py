@@ -110,6 +110,8 @@ class _Fleet:
             return
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
+                # New, or back (frozen or cut off past its lease, its sessions alive).
+                self.gone.discard(server)
                 self.stale |= all(s.get("server_id") != server for s in self.servers)
                 return
             self.gone.add(server)

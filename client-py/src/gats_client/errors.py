@@ -100,8 +100,9 @@ class ModelMismatch(GatsError):
 
 class ServerGone(GatsError):
     """The server holding the session (or asked) left: its liveliness token is gone (it
-    stopped, crashed or was cut off), so its sessions are lost. Other servers' sessions
-    are not affected; new envs go to the servers still there."""
+    stopped, crashed, or was cut off or frozen past its lease). A stopped server's
+    sessions are lost; one whose token comes back is reachable again. Other servers'
+    sessions are not affected; new envs go to the servers still there."""
 
     code = "server_gone"
 
