@@ -4,7 +4,8 @@
 - ``router1``: the client connected to a Zenoh router, one server joined to it;
 - ``router2``: the same router, two servers (the fleet).
 
-For each: dream step latency at batch 1 (p50, p99: what the router hop adds), dream
+For each: real and dream step latency at batch 1 (p50, p99; the real step, ~0.5 ms of
+work, shows what the router hop adds), dream
 frames/s of a 32-env vector env (its sub-envs spread over the servers), and depth-2
 plans/s from 4 planner threads (balanced over the servers holding the model). On 2
 cores two servers share the same cores: expect less than 2x.
@@ -78,6 +79,16 @@ def measure(endpoint: str, servers: int, steps: int, plan_seconds: float) -> dic
         lat.append((time.perf_counter() - t) * 1e3)
         if term or trunc:
             single.reset()
+    real = gats_client.RealPongEnv(endpoint=endpoint, namespace="bench")
+    real.reset(seed=0)
+    real_lat = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        _, _, term, trunc, _ = real.step(int(rng.integers(6)))
+        real_lat.append((time.perf_counter() - t) * 1e3)
+        if term or trunc:
+            real.reset()
+    real.close()
     vec = gats_client.DreamPongVectorEnv(32, endpoint=endpoint, namespace="bench")
     spread = len({vec.conn.owner(e) for e in vec.env_ids})
     vec.reset(seed=1)
@@ -105,6 +116,8 @@ def measure(endpoint: str, servers: int, steps: int, plan_seconds: float) -> dic
     vec.close()
     single.close()
     return {
+        "real_p50_ms": pct(real_lat, 0.5),
+        "real_p99_ms": pct(real_lat, 0.99),
         "dream_p50_ms": pct(lat, 0.5),
         "dream_p99_ms": pct(lat, 0.99),
         "vector32_frames_per_s": fps,

@@ -17,6 +17,8 @@ pub(crate) struct Fleet {
     owners: Mutex<HashMap<u64, String>>,
     placing: Mutex<HashMap<String, u64>>,
     gone: watch::Sender<HashSet<String>>,
+    /// The servers whose liveliness tokens are live now.
+    alive: Mutex<HashSet<String>>,
     /// A server we have no `info` of announced itself: gather again before choosing.
     stale: AtomicBool,
     next_plan: AtomicUsize,
@@ -34,6 +36,7 @@ impl Fleet {
             owners: Mutex::new(HashMap::new()),
             placing: Mutex::new(HashMap::new()),
             gone: watch::channel(HashSet::new()).0,
+            alive: Mutex::new(HashSet::new()),
             stale: AtomicBool::new(false),
             next_plan: AtomicUsize::new(0),
         }
@@ -69,17 +72,28 @@ impl Fleet {
     /// A liveliness token appeared (`alive`) or went away.
     pub(crate) fn token(&self, id: &str, alive: bool) {
         if alive {
+            lock(&self.alive).insert(id.to_string());
             // New, or back (frozen or cut off past its lease, its sessions alive).
             self.gone.send_if_modified(|g| g.remove(id));
             if !lock(&self.servers).iter().any(|s| s.server_id == id) {
                 self.stale.store(true, Ordering::Relaxed);
             }
         } else {
+            lock(&self.alive).remove(id);
             lock(&self.servers).retain(|s| s.server_id != id);
             self.gone.send_modify(|g| {
                 g.insert(id.to_string());
             });
         }
+    }
+
+    /// Every server with a live token is among `answered` (and some token is live): a
+    /// gathering of `info`s need not wait for more. (Right after a server leaves, a
+    /// router may still route a query to it for a while, and that query then only ends
+    /// at its timeout.)
+    pub(crate) fn all_answered(&self, answered: &HashSet<String>) -> bool {
+        let alive = lock(&self.alive);
+        !alive.is_empty() && alive.is_subset(answered)
     }
 
     pub(crate) fn is_gone(&self, id: &str) -> bool {
@@ -232,6 +246,12 @@ mod tests {
         assert_eq!(f.servers().len(), 1);
         f.token("c", true);
         assert!(f.is_stale());
+        let answered: HashSet<String> = ["a".to_string()].into();
+        assert!(!f.all_answered(&answered), "no token of a seen yet");
+        f.token("a", true);
+        assert!(!f.all_answered(&answered), "c has not answered");
+        f.token("c", false);
+        assert!(f.all_answered(&answered));
         // A server back after its token went (frozen past its lease) is reachable again.
         f.token("b", true);
         assert!(!f.is_gone("b"));

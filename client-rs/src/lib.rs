@@ -184,6 +184,21 @@ impl Client {
             .background()
             .await
             .map_err(zerr)?;
+        // The tokens live now, before the first gathering (the subscriber's history
+        // arrives in its own time).
+        let tokens = session
+            .liveliness()
+            .get(keys.all_alive())
+            .timeout(opts.timeout)
+            .await
+            .map_err(zerr)?;
+        while let Ok(reply) = tokens.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                if let Some(id) = keys.alive_server(sample.key_expr().as_str()) {
+                    fleet.token(id, true);
+                }
+            }
+        }
         let mut client = Client {
             session,
             keys,
@@ -208,11 +223,19 @@ impl Client {
             .timeout(self.timeout)
             .await
             .map_err(zerr)?;
-        let mut infos = Vec::new();
+        let mut infos: Vec<InfoReply> = Vec::new();
+        let mut answered = std::collections::HashSet::new();
         let mut refused = None;
         while let Ok(reply) = replies.recv_async().await {
             match reply.result() {
-                Ok(sample) => infos.push(decode::<InfoReply>(&sample.payload().to_bytes())?),
+                Ok(sample) => {
+                    let info: InfoReply = decode(&sample.payload().to_bytes())?;
+                    answered.insert(info.server_id.clone());
+                    infos.push(info);
+                    if self.fleet.all_answered(&answered) {
+                        break;
+                    }
+                }
                 Err(e) => {
                     let bytes = e.payload().to_bytes();
                     refused = Some(match decode::<ErrorBody>(&bytes) {

@@ -100,9 +100,25 @@ class _Fleet:
         self.pending: dict[str, set[zenoh.CancellationToken]] = {}
         self.placing: Counter[str] = Counter()
         self.turn = itertools.count()
+        self.alive: set[str] = set()
         self.subscriber = session.liveliness().declare_subscriber(
             keys.all_alive(), self._on_token, history=True
         )
+        # The tokens live now, before the first gathering (the subscriber's history
+        # arrives in its own time).
+        for reply in session.liveliness().get(keys.all_alive(), timeout=10.0):
+            server = keys.alive_server(str(reply.ok.key_expr)) if reply.ok is not None else None
+            if server is not None:
+                with self.lock:
+                    self.alive.add(server)
+
+    def all_answered(self, answered: set[str]) -> bool:
+        """Every server with a live token is among ``answered`` (and some token is live):
+        a gathering of ``info``s need not wait for more. (Right after a server leaves, a
+        router may still route a query to it for a while, and that query then only ends
+        at its timeout.)"""
+        with self.lock:
+            return bool(self.alive) and self.alive <= answered
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         server = self.keys.alive_server(str(sample.key_expr))
@@ -111,10 +127,12 @@ class _Fleet:
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 # New, or back (frozen or cut off past its lease, its sessions alive).
+                self.alive.add(server)
                 self.gone.discard(server)
                 self.stale |= all(s.get("server_id") != server for s in self.servers)
                 return
             self.gone.add(server)
+            self.alive.discard(server)
             self.servers = [s for s in self.servers if s.get("server_id") != server]
             pending = list(self.pending.pop(server, ()))
         for token in pending:
@@ -182,9 +200,14 @@ class Connection:
         )
         infos: list[dict[str, Any]] = []
         refused: GatsError | None = None
+        answered: set[str] = set()
         for reply in replies:
             if reply.ok is not None:
-                infos.append(protocol.decode(reply.ok.payload.to_bytes()))
+                info = protocol.decode(reply.ok.payload.to_bytes())
+                infos.append(info)
+                answered.add(str(info.get("server_id", "")))
+                if self._fleet.all_answered(answered):
+                    break
             elif reply.err is not None:
                 raw = reply.err.payload.to_bytes()
                 try:
