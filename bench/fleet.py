@@ -64,31 +64,28 @@ def pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q * len(s)))]
 
 
+def step_latencies(env: gats_client.RealPongEnv, steps: int, rng: np.random.Generator) -> list[float]:
+    """Milliseconds of each of ``steps`` random steps of ``env`` (closed afterwards)."""
+    env.reset(seed=0)
+    lat = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        _, _, term, trunc, _ = env.step(int(rng.integers(6)))
+        lat.append((time.perf_counter() - t) * 1e3)
+        if term or trunc:
+            env.reset()
+    env.close()
+    return lat
+
+
 def measure(endpoint: str, servers: int, steps: int, plan_seconds: float) -> dict[str, float]:
     conn = gats_client.Connection(endpoint, "bench", timeout=30.0)
     deadline = time.monotonic() + 10
     while len(conn.servers()) < servers and time.monotonic() < deadline:
         time.sleep(0.05)
-    single = gats_client.DreamPongEnv(endpoint=endpoint, namespace="bench")
-    single.reset(seed=0)
     rng = np.random.default_rng(0)
-    lat = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        _, _, term, trunc, _ = single.step(int(rng.integers(6)))
-        lat.append((time.perf_counter() - t) * 1e3)
-        if term or trunc:
-            single.reset()
-    real = gats_client.RealPongEnv(endpoint=endpoint, namespace="bench")
-    real.reset(seed=0)
-    real_lat = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        _, _, term, trunc, _ = real.step(int(rng.integers(6)))
-        real_lat.append((time.perf_counter() - t) * 1e3)
-        if term or trunc:
-            real.reset()
-    real.close()
+    lat = step_latencies(gats_client.DreamPongEnv(endpoint=endpoint, namespace="bench"), steps, rng)
+    real_lat = step_latencies(gats_client.RealPongEnv(endpoint=endpoint, namespace="bench"), steps, rng)
     vec = gats_client.DreamPongVectorEnv(32, endpoint=endpoint, namespace="bench")
     spread = len({vec.conn.owner(e) for e in vec.env_ids})
     vec.reset(seed=1)
@@ -114,7 +111,6 @@ def measure(endpoint: str, servers: int, steps: int, plan_seconds: float) -> dic
         th.join()
     plans = sum(done) / (time.perf_counter() - t)
     vec.close()
-    single.close()
     return {
         "real_p50_ms": pct(real_lat, 0.5),
         "real_p99_ms": pct(real_lat, 0.99),
