@@ -25,9 +25,9 @@ def test_kill_and_restart_old_ids_refused_new_sessions_untouched() -> None:
     first.proc.send_signal(signal.SIGKILL)
     first.proc.wait(timeout=10)
     t = time.monotonic()
-    # At once: ServerGone once the news that its liveliness token went has arrived (a
-    # step sent in between finds nobody to answer it: ServerUnreachable).
-    with pytest.raises((errors.ServerGone, errors.ServerUnreachable)):
+    # At once: its liveliness token went with it (or, before that news arrives, nobody
+    # answers at its keys).
+    with pytest.raises(errors.ServerGone):
         old.step(0)
     assert time.monotonic() - t < 1.0, "a dead server is reported at once"
 

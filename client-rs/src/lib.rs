@@ -307,7 +307,12 @@ impl Client {
             return Err(gone());
         }
         tokio::select! {
-            r = self.call(key, req) => r,
+            r = self.call(key, req) => match r {
+                // Nobody answered at the server's own scope: it has left, and the news of
+                // its token has not arrived yet.
+                Err(ClientError::Unreachable(_)) if !server.is_empty() => Err(gone()),
+                r => r,
+            },
             _ = self.fleet.until_gone(server) => Err(gone()),
         }
     }

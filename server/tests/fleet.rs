@@ -99,7 +99,7 @@ fn stack(seed: u8) -> Observation {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_fleet_behind_a_router_places_balances_and_survives_a_lost_server() {
     let (_router, endpoint) = router().await;
-    let mut fleet = Fleet(vec![server(&endpoint), server(&endpoint)]);
+    let fleet = Fleet(vec![server(&endpoint), server(&endpoint)]);
     let c = client(&endpoint).await;
     let before = servers(&c, 2).await;
     assert_eq!(before.len(), 2, "both servers answer info: {before:?}");

@@ -289,7 +289,15 @@ class Connection:
             self.check_alive(server)
             with self._fleet.lock:
                 self._fleet.pending.setdefault(server, set()).add(token)
-        replies = self.session.get(key, payload=payload, timeout=self.timeout, cancellation_token=token)
+        try:
+            replies = self.session.get(key, payload=payload, timeout=self.timeout, cancellation_token=token)
+        except zenoh.ZError as e:
+            if server:
+                with self._fleet.lock:
+                    self._fleet.pending.get(server, set()).discard(token)
+            if token.is_cancelled:  # the server went while the query was being sent
+                raise ServerGone(f"server {server} is gone (its liveliness token was dropped)") from None
+            raise GatsError(f"zenoh error on {key}: {e}") from e
         return _Pending(key, server, token, replies, time.monotonic())
 
     def _receive(self, p: _Pending) -> Any:
@@ -318,6 +326,10 @@ class Connection:
                     self._fleet.pending.get(p.server, set()).discard(p.token)
         if p.token.is_cancelled:
             raise ServerGone(f"server {p.server} is gone (its liveliness token was dropped)")
+        if p.server and time.monotonic() - p.start < 0.9 * self.timeout:
+            # Nobody answered at the server's own scope: it has left, and the news of its
+            # token has not arrived yet.
+            raise ServerGone(f"server {p.server} is gone (nobody answers at its keys)")
         waited = time.monotonic() - p.start
         if waited >= 0.9 * self.timeout:
             raise RequestTimeout(f"no reply on {p.key} within {self.timeout:.1f} s")
