@@ -26,19 +26,35 @@ impl Client {
         &self.inner
     }
 
-    /// The server's `info` as of connecting.
+    /// The first server's `info` as of connecting.
     pub fn server_info(&self) -> &InfoReply {
         self.inner.server_info()
     }
 
-    /// The server's current `info`.
+    /// The first server's current `info`.
     pub fn info(&self) -> Result<InfoReply> {
         self.rt.block_on(self.inner.info())
     }
 
-    /// Opens a session.
+    /// Every server of the namespace, as of now.
+    pub fn servers(&self) -> Result<Vec<InfoReply>> {
+        self.rt.block_on(self.inner.servers())
+    }
+
+    /// Opens a session on the least loaded server that offers `kind`.
     pub fn create(&self, kind: EnvKind, options: Option<EnvOptions>) -> Result<CreateReply> {
         self.rt.block_on(self.inner.create(kind, options))
+    }
+
+    /// Opens a session on server `server`, or where [`Client::create`] would.
+    pub fn create_on(
+        &self,
+        kind: EnvKind,
+        options: Option<EnvOptions>,
+        server: Option<&str>,
+    ) -> Result<CreateReply> {
+        self.rt
+            .block_on(self.inner.create_on(kind, options, server))
     }
 
     /// Resets a session.

@@ -48,6 +48,16 @@ fn blocking_client_plays_a_full_episode() {
         vec![EnvKind::Real, EnvKind::Dream, EnvKind::Paired],
         "the shipped model is served by default"
     );
+    // One server: the fleet is it, and a create may name it.
+    let servers = client.servers().unwrap();
+    assert_eq!(servers.len(), 1);
+    assert_eq!(servers[0].server_id, client.server_info().server_id);
+    assert!(!servers[0].server_id.is_empty());
+    let named = client
+        .create_on(EnvKind::Real, None, Some(&servers[0].server_id))
+        .unwrap();
+    assert_eq!(named.server_id, servers[0].server_id);
+    client.close(named.env_id).unwrap();
     let mut env = client.make_real(None).unwrap();
     assert_eq!(env.observation_shape(), [4, 84, 84]);
     assert_eq!(env.num_actions(), 6);
