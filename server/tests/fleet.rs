@@ -173,8 +173,9 @@ async fn a_fleet_behind_a_router_places_balances_and_survives_a_lost_server() {
     // after its lease its sessions fail fast with the typed error, the other's keep
     // stepping, and new sessions go to the one still there.
     let pid = fleet.0[0].id().to_string();
-    let stopped = std::process::Command::new("kill")
-        .args(["-STOP", &pid])
+    // The shell's own `kill`: no procps needed.
+    let stopped = std::process::Command::new("sh")
+        .args(["-c", &format!("kill -STOP {pid}")])
         .status()
         .unwrap();
     assert!(stopped.success());
