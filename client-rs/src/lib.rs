@@ -141,6 +141,14 @@ pub struct Client {
     fleet: Arc<fleet::Fleet>,
 }
 
+/// A non-gats error reply on `key` (its first 200 characters, lossy).
+fn not_gats(key: &str, reply: &[u8]) -> ClientError {
+    ClientError::NotGats {
+        key: key.to_string(),
+        reply: String::from_utf8_lossy(reply).chars().take(200).collect(),
+    }
+}
+
 fn zerr(e: impl std::fmt::Display) -> ClientError {
     ClientError::Zenoh(e.to_string())
 }
@@ -240,10 +248,7 @@ impl Client {
                     let bytes = e.payload().to_bytes();
                     refused = Some(match decode::<ErrorBody>(&bytes) {
                         Ok(body) => ClientError::Server(body),
-                        Err(_) => ClientError::NotGats {
-                            key: key.clone(),
-                            reply: String::from_utf8_lossy(&bytes).chars().take(200).collect(),
-                        },
+                        Err(_) => not_gats(&key, &bytes),
                     });
                 }
             }
@@ -290,6 +295,17 @@ impl Client {
         let owner = self.fleet.owner(env_id);
         let keys = self.fleet.keys_of(&owner);
         (owner, keys)
+    }
+
+    /// `req` to session `env_id` at its server, on the key `key` picks from its keys.
+    async fn env_call<Req: Serialize, Rep: DeserializeOwned>(
+        &self,
+        env_id: u64,
+        key: impl FnOnce(&Keys) -> String,
+        req: &Req,
+    ) -> Result<Rep> {
+        let (owner, keys) = self.env_keys(env_id);
+        self.call_on(&owner, &key(&keys), Some(req)).await
     }
 
     /// [`Client::call`] to server `server` (""; the unscoped keys), failing with
@@ -350,10 +366,7 @@ impl Client {
                                 timeout: self.timeout,
                             })
                         }
-                        Err(_) => Err(ClientError::NotGats {
-                            key: key.to_string(),
-                            reply: String::from_utf8_lossy(&bytes).chars().take(200).collect(),
-                        }),
+                        Err(_) => Err(not_gats(key, &bytes)),
                     }
                 }
             };
@@ -418,15 +431,13 @@ impl Client {
 
     /// Resets a session.
     pub async fn reset(&self, env_id: u64, seed: Option<u64>) -> Result<ResetReply> {
-        let (owner, keys) = self.env_keys(env_id);
-        self.call_on(&owner, &keys.reset(env_id), Some(&ResetRequest { seed }))
+        self.env_call(env_id, |k| k.reset(env_id), &ResetRequest { seed })
             .await
     }
 
     /// Steps a session.
     pub async fn step(&self, env_id: u64, action: i64) -> Result<StepReply> {
-        let (owner, keys) = self.env_keys(env_id);
-        self.call_on(&owner, &keys.step(env_id), Some(&StepRequest { action }))
+        self.env_call(env_id, |k| k.step(env_id), &StepRequest { action })
             .await
     }
 
@@ -485,16 +496,14 @@ impl Client {
 
     /// The RGB screen of a session.
     pub async fn render(&self, env_id: u64) -> Result<RenderReply> {
-        let (owner, keys) = self.env_keys(env_id);
-        self.call_on(&owner, &keys.render(env_id), Some(&RenderRequest {}))
+        self.env_call(env_id, |k| k.render(env_id), &RenderRequest {})
             .await
     }
 
     /// Closes a session.
     pub async fn close(&self, env_id: u64) -> Result<CloseReply> {
-        let (owner, keys) = self.env_keys(env_id);
         let closed = self
-            .call_on(&owner, &keys.close(env_id), Some(&CloseRequest {}))
+            .env_call(env_id, |k| k.close(env_id), &CloseRequest {})
             .await;
         self.fleet.forget(env_id);
         closed
@@ -502,8 +511,7 @@ impl Client {
 
     /// Restarts a paired session's dream from the real env's current frames.
     pub async fn resync(&self, env_id: u64) -> Result<ResetReply> {
-        let (owner, keys) = self.env_keys(env_id);
-        self.call_on(&owner, &keys.resync(env_id), Some(&ResyncRequest {}))
+        self.env_call(env_id, |k| k.resync(env_id), &ResyncRequest {})
             .await
     }
 
@@ -513,8 +521,7 @@ impl Client {
     /// them if the one asked leaves meanwhile.
     pub async fn plan(&self, req: &PlanRequest) -> Result<PlanReply> {
         if let Some(env_id) = req.env_id {
-            let (owner, keys) = self.env_keys(env_id);
-            return self.call_on(&owner, &keys.plan(), Some(req)).await;
+            return self.env_call(env_id, Keys::plan, req).await;
         }
         if self.fleet.is_stale() {
             self.gather().await?;
@@ -568,9 +575,8 @@ impl Client {
 
     /// Whether the server sees a subscriber on a session's events.
     pub async fn watched(&self, env_id: u64) -> Result<bool> {
-        let (owner, keys) = self.env_keys(env_id);
         let r: WatchedReply = self
-            .call_on(&owner, &keys.watched(env_id), Some(&WatchedRequest {}))
+            .env_call(env_id, |k| k.watched(env_id), &WatchedRequest {})
             .await?;
         Ok(r.watched)
     }

@@ -167,6 +167,19 @@ _register = getattr(threading, "_register_atexit", atexit.register)
 _register(_undeclare_fleets)
 
 
+def _gone(server: str, why: str = "its liveliness token was dropped") -> ServerGone:
+    return ServerGone(f"server {server} is gone ({why})")
+
+
+def _foreign_error(key: str, raw: bytes, timed_out: bool, timeout: float) -> GatsError:
+    """A non-gats error reply: Zenoh's own when the timeout ran out (its text says so, or
+    ``timed_out``), else someone else's answer."""
+    text = raw.decode("utf-8", "replace")
+    if "timeout" in text.lower() or timed_out:
+        return RequestTimeout(f"no reply on {key} within {timeout:.1f} s")
+    return GatsError(f"zenoh error on {key}: {text}")
+
+
 class Connection:
     """Typed request/reply over Zenoh queries to one server namespace."""
 
@@ -213,13 +226,7 @@ class Connection:
                 try:
                     refused = from_body(protocol.decode(raw))
                 except Exception:
-                    text = raw.decode("utf-8", "replace")
-                    # Zenoh's own reply when the timeout ran out, else someone else's answer.
-                    refused = (
-                        RequestTimeout(f"no reply on {key} within {self.timeout:.1f} s")
-                        if "timeout" in text.lower()
-                        else GatsError(f"zenoh error on {key}: {text}")
-                    )
+                    refused = _foreign_error(key, raw, False, self.timeout)
         for info in infos:
             version = info.get("protocol_version")
             if version != protocol.PROTOCOL_VERSION:
@@ -263,7 +270,7 @@ class Connection:
             with self._fleet.lock:
                 gone = server in self._fleet.gone
             if gone:
-                raise ServerGone(f"server {server} is gone (its liveliness token was dropped)")
+                raise _gone(server)
 
     def env_key(self, env_id: int, op: str) -> str:
         """The key of ``op`` on session ``env_id`` at its server."""
@@ -292,13 +299,17 @@ class Connection:
         try:
             replies = self.session.get(key, payload=payload, timeout=self.timeout, cancellation_token=token)
         except zenoh.ZError as e:
-            if server:
-                with self._fleet.lock:
-                    self._fleet.pending.get(server, set()).discard(token)
+            self._unregister(server, token)
             if token.is_cancelled:  # the server went while the query was being sent
-                raise ServerGone(f"server {server} is gone (its liveliness token was dropped)") from None
+                raise _gone(server) from None
             raise GatsError(f"zenoh error on {key}: {e}") from e
         return _Pending(key, server, token, replies, time.monotonic())
+
+    def _unregister(self, server: str, token: zenoh.CancellationToken) -> None:
+        """``token``'s request to ``server`` is no longer in flight."""
+        if server:
+            with self._fleet.lock:
+                self._fleet.pending.get(server, set()).discard(token)
 
     def _receive(self, p: _Pending) -> Any:
         try:
@@ -314,22 +325,17 @@ class Connection:
                 except Exception:
                     if p.token.is_cancelled:
                         break
-                    # Not a gats error body: Zenoh's own error reply, sent on timeout.
-                    text = raw.decode("utf-8", "replace")
-                    if "timeout" in text.lower() or time.monotonic() - p.start >= 0.9 * self.timeout:
-                        raise RequestTimeout(f"no reply on {p.key} within {self.timeout:.1f} s") from None
-                    raise GatsError(f"zenoh error on {p.key}: {text}") from None
+                    timed_out = time.monotonic() - p.start >= 0.9 * self.timeout
+                    raise _foreign_error(p.key, raw, timed_out, self.timeout) from None
                 raise from_body(body)
         finally:
-            if p.server:
-                with self._fleet.lock:
-                    self._fleet.pending.get(p.server, set()).discard(p.token)
+            self._unregister(p.server, p.token)
         if p.token.is_cancelled:
-            raise ServerGone(f"server {p.server} is gone (its liveliness token was dropped)")
+            raise _gone(p.server)
         if p.server and time.monotonic() - p.start < 0.9 * self.timeout:
             # Nobody answered at the server's own scope: it has left, and the news of its
             # token has not arrived yet.
-            raise ServerGone(f"server {p.server} is gone (nobody answers at its keys)")
+            raise _gone(p.server, "nobody answers at its keys")
         waited = time.monotonic() - p.start
         if waited >= 0.9 * self.timeout:
             raise RequestTimeout(f"no reply on {p.key} within {self.timeout:.1f} s")
@@ -408,11 +414,15 @@ class Connection:
         import numpy as np
 
         stack = None if obs is None else np.asarray(obs, dtype=np.uint8)
+
+        def ask(server: str, digest: str | None = None) -> dict[str, Any]:
+            body = protocol.plan_request(
+                stack, env_id, depth, gamma, planner, simulations, seed, actions, digest
+            )
+            return dict(self.request(self.keys.server(server).plan(), body, server=server))
+
         if env_id is not None:
-            body = protocol.plan_request(stack, env_id, depth, gamma, planner, simulations, seed, actions)
-            owner = self.owner(env_id)
-            reply: dict[str, Any] = self.request(self.keys.server(owner).plan(), body, server=owner)
-            return reply
+            return ask(self.owner(env_id))
         if self._fleet.stale:
             self.servers()
         with self._fleet.lock:
@@ -420,11 +430,8 @@ class Connection:
                 str(s["model"].get("digest", "")) for s in self._fleet.servers if s.get("model") is not None
             )
         if not digests:  # no server holds a model: let one say so
-            body = protocol.plan_request(stack, None, depth, gamma, planner, simulations, seed, actions)
-            server = str(self.server_info.get("server_id", ""))
-            return dict(self.request(self.keys.server(server).plan(), body, server=server))
+            return ask(str(self.server_info.get("server_id", "")))
         digest = min(digests, key=lambda d: (-digests[d], d))
-        body = protocol.plan_request(stack, None, depth, gamma, planner, simulations, seed, actions, digest)
         with self._fleet.lock:
             ids = [
                 str(s["server_id"])
@@ -435,7 +442,7 @@ class Connection:
         gone: ServerGone | None = None
         for server in ids[start:] + ids[:start]:
             try:
-                return dict(self.request(self.keys.server(server).plan(), body, server=server))
+                return ask(server, digest)
             except ServerGone as e:  # a stateless plan goes to the next server
                 gone = e
         raise gone or ServerUnreachable(f"no live server holds model {digest}")

@@ -37,15 +37,13 @@ class Keys:
     unscoped keys."""
 
     def __init__(self, namespace: str = DEFAULT_NAMESPACE, server: str = "") -> None:
+        self.namespace = namespace
         self.base = f"gats/{namespace}"
         self.prefix = f"{self.base}/srv/{server}" if server else self.base
 
     def server(self, server_id: str) -> Keys:
         """The same routes on server ``server_id``."""
-        keys = Keys.__new__(Keys)
-        keys.base = self.base
-        keys.prefix = f"{self.base}/srv/{server_id}" if server_id else self.base
-        return keys
+        return Keys(self.namespace, server_id)
 
     def fleet_info(self) -> str:
         """``gats/<ns>/info``: every server of the namespace answers."""
