@@ -13,6 +13,7 @@
 //! to compare the two.
 
 mod act;
+pub mod amx;
 mod conv;
 pub mod geom;
 mod linear;
@@ -51,4 +52,43 @@ pub fn enabled() -> bool {
 /// Turns the fast kernels on or off for the whole process.
 pub fn set_enabled(on: bool) {
     ENABLED.store(if on { 1 } else { 2 }, Ordering::Relaxed);
+}
+
+/// The arithmetic of the kernels' matrix products.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    /// f32 operands and accumulation (the default; what training uses).
+    F32,
+    /// Operands rounded to bf16, products accumulated in f32, on AMX tiles
+    /// ([`amx`]): for inference. Products too narrow to pay for packing stay f32.
+    Bf16,
+}
+
+/// 0: not yet read from the environment, 1: f32, 2: bf16.
+static PRECISION: AtomicU8 = AtomicU8::new(0);
+
+/// The precision of every matrix product of the process from now on. `Bf16` needs AMX
+/// ([`amx::available`]); without it this returns `false` and the products stay f32.
+/// Gradients computed under `Bf16` are bf16's too: set it for inference only.
+pub fn set_precision(p: Precision) -> bool {
+    let ok = p == Precision::F32 || amx::available();
+    PRECISION.store(1 + u8::from(ok && p == Precision::Bf16), Ordering::Relaxed);
+    ok
+}
+
+/// The precision in effect: [`set_precision`]'s, else `GATS_PRECISION` (`bf16` or `f32`,
+/// the default).
+pub fn precision() -> Precision {
+    match PRECISION.load(Ordering::Relaxed) {
+        1 => Precision::F32,
+        2 => Precision::Bf16,
+        _ => {
+            let want = match std::env::var("GATS_PRECISION").as_deref() {
+                Ok("bf16") => Precision::Bf16,
+                _ => Precision::F32,
+            };
+            set_precision(want);
+            precision()
+        }
+    }
 }

@@ -35,6 +35,28 @@ impl<'a> MatRef<'a> {
         }
     }
 
+    /// Rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Columns.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// Element (i, j); panics outside the matrix.
+    #[inline]
+    pub fn at(&self, i: usize, j: usize) -> f32 {
+        debug_assert!(i < self.rows && j < self.cols);
+        self.data[i * self.rs + j * self.cs]
+    }
+
+    /// The backing slice and the row and column strides.
+    pub(crate) fn raw(&self) -> (&'a [f32], usize, usize) {
+        (self.data, self.rs, self.cs)
+    }
+
     /// The transpose, without moving data.
     pub fn t(self) -> Self {
         MatRef {
@@ -47,9 +69,14 @@ impl<'a> MatRef<'a> {
     }
 }
 
-/// `dst (m × n, row-major) = [dst +] a (m × k) · b (k × n)`.
+/// `dst (m × n, row-major) = [dst +] a (m × k) · b (k × n)`: in f32, or with bf16 operands
+/// on AMX tiles when the process asked for [`crate::Precision::Bf16`] and the product is
+/// wide enough ([`crate::amx::worth`]).
 pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, par: Parallelism) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
+    if crate::precision() == crate::Precision::Bf16 && crate::amx::worth(m, k, n) {
+        return crate::amx::matmul(dst, a, b, accumulate, par);
+    }
     assert_eq!(b.rows, k, "inner dimensions differ");
     assert_eq!(dst.len(), m * n, "destination has the wrong size");
     if m == 0 || n == 0 {
