@@ -3,12 +3,16 @@
 - dream step latency at batch 1 (``gats/DreamPong-v0``), p50 and p99 (goal <= 5 ms);
 - dream frames/s with the vector env (one batched request, one batched model call per
   step) at 8, 16 and 32 envs (goal >= 1000 frames/s);
+- dream frames/s of 32 independent batch-1 clients stepping at once, one thread each
+  (the server's model worker batches what is in flight), beside the 32-env vector env
+  (goal: >= 80 % of it);
 - plan latency of the full tree at depth 1, 2, 3, client round trip and server time
   (goal: depth 2 <= 20 ms).
 
     .venv/bin/python bench/dream.py --endpoint tcp/127.0.0.1:7447 [--rounds 3] [--steps 200]
 
-Needs a running release server with a model (``bench/run`` starts one). Prints
+Needs a running release server with a model (``bench/run`` starts one) that lets one
+client hold 89 sessions (``--max-sessions 128 --max-sessions-per-client 128``). Prints
 ``ROW <name> <value> <goal> <value/goal>`` lines (ms rows: below 1 meets the goal;
 frames/s rows: above 1 does).
 """
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import threading
 import time
 
 import gymnasium as gym
@@ -40,8 +45,10 @@ def main() -> None:
     kw = {"endpoint": args.endpoint} if args.endpoint else {}
     single = gats_client.DreamPongEnv(**kw)
     vecs = {n: gym.make_vec("gats/DreamPong-v0", num_envs=n, **kw) for n in (8, 16, 32)}
+    clients = [gats_client.DreamPongEnv(**kw) for _ in range(32)]
     lat: list[float] = []
     fps: dict[int, list[float]] = {n: [] for n in vecs}
+    clients_fps: list[float] = []
     plan_rt: dict[int, list[float]] = {d: [] for d in (1, 2, 3)}
     plan_srv: dict[int, list[float]] = {d: [] for d in (1, 2, 3)}
     rng = np.random.default_rng(0)
@@ -61,6 +68,7 @@ def main() -> None:
             for _ in range(steps):
                 v.step(v.action_space.sample())
             fps[n].append(n * steps / (time.perf_counter() - t))
+        clients_fps.append(step_together(clients, max(5, args.steps // 32), r))
         for d in plan_rt:
             for _ in range(args.plan_reps):
                 t = time.perf_counter()
@@ -73,6 +81,8 @@ def main() -> None:
     for n, xs in fps.items():
         m = statistics.median(xs)
         print(f"ROW dream_vector{n}_frames_per_s {m:.0f} 1000 {m / 1000:.2f}")
+    together, vec32 = statistics.median(clients_fps), statistics.median(fps[32])
+    print(f"ROW dream_clients32_frames_per_s {together:.0f} {0.8 * vec32:.0f} {together / (0.8 * vec32):.2f}")
     for d in plan_rt:
         goal = 20.0 if d == 2 else float("nan")
         rt, srv = statistics.median(plan_rt[d]), statistics.median(plan_srv[d])
@@ -81,6 +91,32 @@ def main() -> None:
     single.close()
     for v in vecs.values():
         v.close()
+    for c in clients:
+        c.close()
+
+
+def step_together(clients: list[gats_client.DreamPongEnv], steps: int, seed: int) -> float:
+    """Frames/s of every client stepping `steps` times at once, each on its own thread."""
+    for i, c in enumerate(clients):
+        c.reset(seed=seed * 100 + i)
+    start = threading.Barrier(len(clients) + 1)
+
+    def run(c: gats_client.DreamPongEnv, i: int) -> None:
+        rng = np.random.default_rng(i)
+        start.wait()
+        for _ in range(steps):
+            _, _, term, trunc, _ = c.step(int(rng.integers(6)))
+            if term or trunc:
+                c.reset()
+
+    threads = [threading.Thread(target=run, args=(c, i)) for i, c in enumerate(clients)]
+    for th in threads:
+        th.start()
+    start.wait()
+    t = time.perf_counter()
+    for th in threads:
+        th.join()
+    return len(clients) * steps / (time.perf_counter() - t)
 
 
 if __name__ == "__main__":

@@ -119,3 +119,4 @@ def test_paired_info_flattens_to_the_wire_names() -> None:
 def test_info_reply_names_the_model_kind() -> None:
     info = protocol.decode(golden("info_reply_model"))
     assert info["model"]["kind"] == "emulator" and info["env_kinds"] == ["real", "dream", "paired"]
+    assert info["model"]["precision"] == ""  # no nets: no arithmetic to name

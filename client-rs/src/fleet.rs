@@ -219,6 +219,7 @@ mod tests {
                 train_depth: 0,
                 ngf: 0,
                 max_plan_depth: 2,
+                precision: "f32".into(),
                 fidelity: None,
             }),
         }

@@ -235,6 +235,11 @@ pub struct ModelInfo {
     pub ngf: u32,
     /// Deepest `plan` the server accepts.
     pub max_plan_depth: u32,
+    /// The arithmetic of the nets' matrix products: `"f32"`, or `"bf16"` (operands rounded
+    /// to bf16, f32 accumulation, on AMX tiles: `gats-serve --precision`); `""` for kinds
+    /// without nets. Servers before it were all f32.
+    #[serde(default = "f32_name")]
+    pub precision: String,
     /// Fidelity figures of `gats-train eval` (PSNR per step, RP mistakes, Q gap), if run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fidelity: Option<std::collections::BTreeMap<String, f64>>,
@@ -242,6 +247,10 @@ pub struct ModelInfo {
 
 fn nets_kind() -> String {
     "nets".into()
+}
+
+fn f32_name() -> String {
+    "f32".into()
 }
 
 /// Options of a real Atari env. Names and defaults are those of ale-py's

@@ -335,6 +335,7 @@ fn golden_vectors_match() {
                     train_depth: 0,
                     ngf: 0,
                     max_plan_depth: 3,
+                    precision: String::new(),
                     fidelity: None,
                 }),
             },

@@ -76,6 +76,8 @@ impl Simulator for Extrapolate {
             train_depth: 0,
             ngf: 0,
             max_plan_depth: 0,
+            // No nets, no arithmetic to name.
+            precision: String::new(),
             fidelity: None,
         }
     }

@@ -6,6 +6,7 @@
 
 use clap::Parser;
 use gats_server::env::Rom;
+use gats_server::nets::Precision;
 use gats_server::plan::oracle::Emulator;
 use gats_server::serve::{self, Limits, Service, ZenohOptions};
 use gats_server::sim::{CopySim, EmulatorSim, NetSim, Simulator};
@@ -79,6 +80,11 @@ struct Args {
     /// Deepest plan query accepted.
     #[arg(long, default_value_t = serve::handler::DEFAULT_MAX_PLAN_DEPTH)]
     max_plan_depth: u32,
+    /// The nets' arithmetic: bf16 runs their matrix products on AMX tiles with f32
+    /// accumulation (server/README.md has its speed and fidelity beside f32's; `info`
+    /// reports it as `model.precision`); auto is bf16 where the CPU has AMX.
+    #[arg(long, value_enum, default_value_t = Precision::Auto)]
+    precision: Precision,
 }
 
 /// The shipped model: `models/pong` under the working directory, else in the source tree.
@@ -110,6 +116,7 @@ async fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
+    args.precision.apply()?;
     gats_schemas::validate_namespace(&args.namespace).map_err(anyhow::Error::msg)?;
     let idle_timeout = Duration::try_from_secs_f64(args.idle_timeout)
         .ok()
@@ -180,11 +187,12 @@ async fn main() -> anyhow::Result<()> {
             let sim =
                 NetSim::load(&path).map_err(|e| anyhow::anyhow!("cannot load the model: {e}"))?;
             tracing::info!(
-                "model {} loaded in {:.1} s: trained {} steps, ngf {}",
+                "model {} loaded in {:.1} s: trained {} steps, ngf {}, {} arithmetic",
                 path.display(),
                 t.elapsed().as_secs_f64(),
                 sim.meta().step,
-                sim.meta().config.nets.ngf
+                sim.meta().config.nets.ngf,
+                Precision::current().name()
             );
             run(service.with_model(sim, depth)?, config, args.viewer).await
         }

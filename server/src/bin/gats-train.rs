@@ -14,7 +14,7 @@ use gats_server::env::Rom;
 use gats_server::learn::train::{env_options, Trainer};
 use gats_server::learn::RunCheckpoint;
 use gats_server::learn::{eval, plot, stages, Config};
-use gats_server::nets::{Leaf, Nets};
+use gats_server::nets::{Leaf, Nets, Precision};
 use gats_server::sim::NetSim;
 use rand::SeedableRng;
 use std::path::{Path, PathBuf};
@@ -29,6 +29,10 @@ struct Args {
     /// The Pong ROM [default: $GATS_ROM, else roms/pong.bin].
     #[arg(long, global = true)]
     rom: Option<PathBuf>,
+    /// The nets' arithmetic in eval, play and plan-check (bf16: AMX tiles, f32
+    /// accumulation); training is always f32.
+    #[arg(long, global = true, value_enum, default_value_t = Precision::F32)]
+    precision: Precision,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -420,6 +424,15 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
+    let infers = matches!(
+        args.cmd,
+        Cmd::Eval(_) | Cmd::Play { .. } | Cmd::PlanCheck { .. }
+    );
+    anyhow::ensure!(
+        infers || args.precision == Precision::F32,
+        "--precision applies to eval, play and plan-check; training is f32"
+    );
+    args.precision.apply()?;
     let rom = Rom::locate(args.rom.as_deref())?;
     match args.cmd {
         Cmd::Train {

@@ -24,6 +24,55 @@ use rand::Rng;
 
 pub use bundle::{Leaf, NetConfig, NetVars, Nets, ServedConfig, ServedMeta};
 
+/// The arithmetic of the nets' matrix products when they only infer (`--precision` of
+/// `gats-serve` and of `gats-train eval`, `play`, `plan-check`); training is always f32.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Precision {
+    /// f32 throughout.
+    #[default]
+    F32,
+    /// Operands rounded to bf16, products accumulated in f32, on the CPU's AMX tiles
+    /// (Intel Sapphire Rapids and later; `gats_kernels::amx`).
+    Bf16,
+    /// bf16 where the CPU has AMX tiles, else f32.
+    Auto,
+}
+
+impl Precision {
+    /// Sets it for every net of the process; bf16 without AMX is an error.
+    pub fn apply(self) -> anyhow::Result<()> {
+        let p = match self {
+            Precision::F32 => gats_kernels::Precision::F32,
+            Precision::Bf16 => gats_kernels::Precision::Bf16,
+            Precision::Auto if gats_kernels::amx::available() => gats_kernels::Precision::Bf16,
+            Precision::Auto => gats_kernels::Precision::F32,
+        };
+        anyhow::ensure!(
+            gats_kernels::set_precision(p),
+            "--precision bf16 needs AMX-BF16 tiles (Intel Sapphire Rapids or later, Linux), \
+             which this CPU or OS does not offer"
+        );
+        Ok(())
+    }
+
+    /// The precision in effect in this process (never `Auto`).
+    pub fn current() -> Precision {
+        match gats_kernels::precision() {
+            gats_kernels::Precision::F32 => Precision::F32,
+            gats_kernels::Precision::Bf16 => Precision::Bf16,
+        }
+    }
+
+    /// `"f32"`, `"bf16"` or `"auto"`, as `--precision` spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+            Precision::Auto => "auto",
+        }
+    }
+}
+
 /// Frames per state, fixed by the nets' shapes.
 pub const FRAMES: usize = 4;
 /// Frame side.

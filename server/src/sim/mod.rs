@@ -63,6 +63,7 @@ fn untrained(kind: &str) -> ModelInfo {
         train_depth: 0,
         ngf: 0,
         max_plan_depth: 0,
+        precision: String::new(),
         fidelity: None,
     }
 }

@@ -317,6 +317,7 @@ impl Simulator for NetSim {
             train_depth: m.config.depth as u32,
             ngf: m.config.nets.ngf as u32,
             max_plan_depth: 0,
+            precision: crate::nets::Precision::current().name().into(),
             fidelity: m.fidelity.as_ref().map(flat_figures),
         }
     }

@@ -1,0 +1,111 @@
+//! The shipped model's own speed in process, the work `bench/dream.py` times through the
+//! server: a dream step at batch 1, dream frames/s at batch 8, 16 and 32 (GDM + RP on
+//! real Pong states, noise drawn as the server draws it), and the full-tree plan over
+//! Pong's distinct actions at depth 1, 2 and 3 with Q′ leaves (the server's default).
+//!
+//! ```text
+//! cargo bench -p gats-server --bench model_speed -- [--reps 9] [--precision f32|bf16] [--model DIR]
+//! ```
+//! Prints `ROW <name> <value>` with the same names as `bench/dream.py`'s rows, so that
+//! `bench/run` can print each served figure beside this one as a ratio.
+
+mod common;
+use clap::ValueEnum;
+use common::arg;
+use gats_schemas::EnvOptions;
+use gats_server::env::{AtariEnv, Rom};
+use gats_server::nets::{draw_noise, Leaf, Nets, Precision, FRAMES, PIX, SIDE};
+use gats_server::plan::{ActionClasses, FullTree, Planner, Restricted, World};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use std::time::Instant;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Median milliseconds of `f` over `reps` calls after one warm-up call.
+fn time_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    median(
+        (0..reps)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+}
+
+fn main() -> anyhow::Result<()> {
+    gats_server::keep_freed_memory();
+    let reps = arg("--reps", 9usize).max(1);
+    let precision: String = arg("--precision", "f32".to_string());
+    let precision =
+        Precision::from_str(&precision, true).map_err(|e| anyhow::anyhow!("--precision: {e}"))?;
+    precision.apply()?;
+    let default_model = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/pong").to_string();
+    let model: String = arg("--model", default_model);
+    let (nets, _) = Nets::load(std::path::Path::new(&model))?;
+
+    // 32 states of real play, as a vector env's would be.
+    let rom = Rom::locate(None)?;
+    let mut env = AtariEnv::new(&rom, EnvOptions::default())?;
+    env.reset(Some(5));
+    let mut states = Vec::new();
+    for t in 0..60 + 32 * 3 {
+        env.step([0, 2, 3][(t / 7) % 3])?;
+        if t >= 60 && t % 3 == 0 {
+            states.extend_from_slice(&env.observation());
+        }
+    }
+    let root = states[..FRAMES * PIX].to_vec();
+    println!(
+        "# in-process model speed ({precision:?}), {} threads, median of {reps}",
+        rayon::current_num_threads()
+    );
+
+    let mut rng = Pcg64::seed_from_u64(0);
+    let mut dream = |n: usize| {
+        let actions: Vec<usize> = (0..n).map(|i| i % nets.num_actions).collect();
+        let noise = draw_noise(&mut rng, n, SIDE);
+        let out = nets.dream(&states[..n * FRAMES * PIX], &actions, noise);
+        drop(out.expect("dream"));
+    };
+    println!(
+        "ROW dream_step_p50_ms {:.2}",
+        time_ms(reps * 3, || dream(1))
+    );
+    for n in [8, 16, 32] {
+        let ms = time_ms(reps, || dream(n));
+        println!(
+            "ROW dream_vector{n}_frames_per_s {:.0}",
+            n as f64 / ms * 1e3
+        );
+    }
+
+    let classes = ActionClasses::by_effect(&env.action_meanings());
+    let model = Restricted {
+        model: &nets,
+        actions: classes.actions(),
+    };
+    let values = nets.leaves(Leaf::QPrime);
+    let world = World {
+        model: &model,
+        value: &values,
+        gamma: 0.99,
+    };
+    for depth in 1..=3 {
+        let ms = time_ms(reps, || {
+            let plan = FullTree { depth }.plan(&root, &world, &mut rng);
+            drop(plan.expect("plan"));
+        });
+        println!("ROW plan_depth{depth}_ms {ms:.1}");
+    }
+    Ok(())
+}

@@ -1,0 +1,126 @@
+//! bf16 inference (`--precision bf16`: the nets' products on AMX tiles) against f32 on the
+//! shipped model and real Pong states. A test binary of its own: the precision is the
+//! whole process's, and no other test may run under it.
+
+use gats_schemas::EnvOptions;
+use gats_server::env::{AtariEnv, Objects, Rom};
+use gats_server::nets::{draw_noise, Leaf, Nets, Precision};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+
+const PIX: usize = 84 * 84;
+
+/// `n` states of random play (runs of one action) and an action for each.
+fn states(n: usize, seed: u64) -> (Vec<u8>, Vec<usize>) {
+    let rom = Rom::locate(None).expect("ROM: run scripts/setup");
+    let mut env = AtariEnv::new(&rom, EnvOptions::default()).expect("env");
+    env.reset(Some(seed));
+    let mut rng = Pcg64::seed_from_u64(seed);
+    let (mut obs, mut actions) = (Vec::new(), Vec::new());
+    let mut action = 0;
+    for t in 0..n * 5 {
+        if t % 4 == 0 {
+            action = rng.gen_range(0..6);
+        }
+        let s = env.step(action).expect("step");
+        if s.terminated || s.truncated {
+            env.reset(None);
+        } else if t % 5 == 4 && t > 60 {
+            obs.extend_from_slice(&env.observation());
+            actions.push(rng.gen_range(0..6));
+        }
+    }
+    (obs, actions)
+}
+
+#[test]
+fn bf16_inference_stays_close_to_f32_on_the_shipped_model() {
+    if !gats_kernels::amx::available() {
+        eprintln!("this CPU has no AMX-BF16 tiles: skipped");
+        assert!(
+            Precision::Bf16.apply().is_err(),
+            "bf16 must be refused without AMX"
+        );
+        return;
+    }
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/pong");
+    let (nets, _) = Nets::load(&model).expect("the shipped model");
+    let (obs, actions) = states(96, 7);
+    let n = actions.len();
+    assert!(n >= 64, "{n} states");
+    let noise = draw_noise(&mut Pcg64::seed_from_u64(1), n, 84);
+    let run = |p: Precision| {
+        p.apply().expect("precision");
+        let (frames, rewards) = nets.dream(&obs, &actions, noise.clone()).expect("dream");
+        let q = nets.q_values(Leaf::Q, &obs).expect("q");
+        (frames, rewards, q)
+    };
+    let (f32_frames, f32_rewards, f32_q) = run(Precision::F32);
+    let (bf_frames, bf_rewards, bf_q) = run(Precision::Bf16);
+    Precision::F32.apply().expect("f32");
+    assert_ne!(f32_frames, bf_frames, "bf16 ran the same arithmetic as f32");
+
+    // Frames: a few pixel levels at most, on a small share of the pixels; the objects
+    // where they were.
+    let diffs: Vec<u8> = f32_frames
+        .iter()
+        .zip(&bf_frames)
+        .map(|(a, b)| a.abs_diff(*b))
+        .collect();
+    let changed = diffs.iter().filter(|&&d| d > 2).count() as f64 / diffs.len() as f64;
+    let worst = diffs.iter().copied().max().unwrap_or(0);
+    eprintln!("pixels off by > 2 levels: {changed:.5}, worst {worst}");
+    assert!(
+        changed < 1e-3,
+        "{changed} of the pixels moved by more than 2 levels"
+    );
+    let mut ball = Vec::new();
+    for (a, b) in f32_frames.chunks(PIX).zip(bf_frames.chunks(PIX)) {
+        let e = Objects::detect(b).errors(&Objects::detect(a));
+        assert!(e.ball_agree, "bf16 made or lost a ball");
+        ball.extend(e.ball_px);
+        if let Some(p) = e.player_px {
+            assert!(p < 0.25, "player paddle moved by {p} px");
+        }
+    }
+    // A one-level change of a faint pixel at the detector's threshold moves a centroid a
+    // little; the typical ball does not move at all.
+    ball.sort_by(f32::total_cmp);
+    let (median, worst_ball) = (ball[ball.len() / 2], ball[ball.len() - 1]);
+    eprintln!(
+        "ball centroid moved: median {median} px, at most {worst_ball} px, over {} balls",
+        ball.len()
+    );
+    assert!(median < 0.05, "ball centroid moved by {median} px (median)");
+    assert!(worst_ball < 0.5, "ball centroid moved by {worst_ball} px");
+
+    // Rewards: the same expected reward to a hundredth, the same episode ends.
+    for (a, b) in f32_rewards.iter().zip(&bf_rewards) {
+        assert!((a.expected() - b.expected()).abs() < 0.01, "{a:?} vs {b:?}");
+        assert_eq!(a.terminal(), b.terminal());
+    }
+
+    // Q: within 1 % of the values' range, the same greedy action nearly everywhere.
+    let range = f32_q.iter().flatten().fold(0f32, |m, v| m.max(v.abs()));
+    let err = f32_q
+        .iter()
+        .flatten()
+        .zip(bf_q.iter().flatten())
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    let argmax = |v: &Vec<f32>| (0..v.len()).max_by(|&i, &j| v[i].total_cmp(&v[j]));
+    let same = f32_q
+        .iter()
+        .zip(&bf_q)
+        .filter(|(a, b)| argmax(a) == argmax(b))
+        .count();
+    eprintln!("Q: largest error {err} (values up to {range}); greedy agrees {same}/{n}");
+    assert!(
+        err < 0.01 * range,
+        "Q off by {err} against values up to {range}"
+    );
+    assert!(
+        same * 10 >= n * 9,
+        "greedy action differs in {} of {n}",
+        n - same
+    );
+}
