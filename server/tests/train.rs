@@ -315,3 +315,28 @@ fn eval_runs_on_an_exported_model() {
     let agree = summary["agree_model_true"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&agree), "{summary}");
 }
+
+/// `--precision` is for the commands that only infer: a training stage under bf16 would
+/// train on bf16 gradients, so it is refused before anything runs.
+#[test]
+fn training_refuses_a_precision_other_than_f32() {
+    let out = tmp("precision-refused");
+    for (precision, args) in [
+        ("bf16", vec!["train", "--steps", "10", "--out"]),
+        ("auto", vec!["model", "--data", "nowhere", "--out"]),
+    ] {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_gats-train"))
+            .args(["--precision", precision])
+            .args(&args)
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success(),
+            "gats-train {args:?} ran under {precision}"
+        );
+        assert!(err.contains("training is f32"), "{err}");
+        assert!(!out.exists(), "{precision}: it wrote {}", out.display());
+    }
+}
