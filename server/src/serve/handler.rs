@@ -724,6 +724,9 @@ impl<S: Simulator> Service<S> {
             .filter(|op| self.sessions.get(op.env_id).is_some_and(|s| s.uses_model()))
             .count();
         let _pass = self.admit(Lane::of(model_ops > 0))?;
+        if let (Some(sim), true) = (&self.sim, model_ops > 1) {
+            sim.expect(model_ops);
+        }
         let workers = model_ops
             .min(MAX_BATCH_THREADS)
             .max(self.threads)

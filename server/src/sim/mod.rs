@@ -38,6 +38,10 @@ pub trait Simulator: WorldModel<State: Send + 'static> + Send + Sync + 'static {
     fn frames(&self, state: &Self::State) -> Vec<u8>;
     /// The values of plan leaves, per action.
     fn leaf_values(&self, states: &[Self::State]) -> BlockResult<Vec<Vec<f32>>>;
+    /// A batch request is about to step this many model sessions at once, each on its
+    /// own thread: a simulator that batches model calls may wait for all of them before
+    /// it runs one (default: nothing).
+    fn expect(&self, _steps: usize) {}
 }
 
 /// A simulator's [`Simulator::leaf_values`] as the planner's [`ValueFn`].

@@ -10,7 +10,7 @@ use crate::plan::blocks::{BlockError, BlockResult, RewardPrediction, Transition,
 use gats_schemas::ModelInfo;
 use rand_pcg::Pcg64;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -79,6 +79,39 @@ struct Job {
 /// Most states put into one batched call.
 const MAX_BATCH: usize = 256;
 
+/// How long the worker waits for another job before it runs what it has.
+const LINGER: Duration = Duration::from_micros(100);
+
+/// How long it waits by default for the next of the steps a batch request announced.
+pub const DEFAULT_ANNOUNCED_WAIT: Duration = Duration::from_millis(5);
+
+/// What the worker knows of announced steps: how many are still to come, and how long
+/// to wait for each.
+struct Announced {
+    steps: Arc<AtomicUsize>,
+    wait_us: Arc<AtomicU64>,
+}
+
+impl Announced {
+    /// Counts a dream job's steps off the announced ones.
+    fn take(&self, job: &Job) {
+        if let Work::Dream(d, _) = &job.work {
+            let k = d.actions.len();
+            let _ = self
+                .steps
+                .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |e| {
+                    Some(e.saturating_sub(k))
+                });
+        }
+    }
+
+    /// How long to wait for the next job, if steps are still announced.
+    fn wait(&self) -> Option<Duration> {
+        (self.steps.load(Ordering::Relaxed) > 0)
+            .then(|| Duration::from_micros(self.wait_us.load(Ordering::Relaxed)))
+    }
+}
+
 /// The served nets: a handle on their worker thread, shared by every request thread.
 pub struct NetSim {
     // The sender is behind a lock: `mpsc::Sender` is `Sync` only since Rust 1.72, and
@@ -87,6 +120,10 @@ pub struct NetSim {
     job_timeout: Duration,
     num_actions: usize,
     batches: Arc<AtomicU64>,
+    /// Dream steps announced by batch requests ([`Simulator::expect`]) and not yet taken.
+    expected: Arc<AtomicUsize>,
+    /// How long the worker waits for the next announced step, in microseconds.
+    announced_wait_us: Arc<AtomicU64>,
     meta: ServedMeta,
     path: PathBuf,
     digest: String,
@@ -100,15 +137,23 @@ impl NetSim {
         let (tx, rx) = mpsc::channel();
         let num_actions = nets.num_actions;
         let batches = Arc::new(AtomicU64::new(0));
+        let expected = Arc::new(AtomicUsize::new(0));
+        let announced_wait_us = Arc::new(AtomicU64::new(DEFAULT_ANNOUNCED_WAIT.as_micros() as u64));
+        let announced = Announced {
+            steps: expected.clone(),
+            wait_us: announced_wait_us.clone(),
+        };
         let counter = batches.clone();
         std::thread::Builder::new()
             .name("gats-model".into())
-            .spawn(move || worker(&nets, &rx, &counter))?;
+            .spawn(move || worker(&nets, &rx, &counter, &announced))?;
         Ok(NetSim {
             tx: Mutex::new(tx),
             job_timeout: DEFAULT_JOB_TIMEOUT,
             num_actions,
             batches,
+            expected,
+            announced_wait_us,
             meta,
             path: path.to_path_buf(),
             digest,
@@ -125,6 +170,15 @@ impl NetSim {
     /// [`JobError::Expired`]): under overload, work whose client has given up is not done.
     pub fn with_job_timeout(mut self, timeout: Duration) -> Self {
         self.job_timeout = timeout;
+        self
+    }
+
+    /// How long the worker waits for each next step a batch request announced before it
+    /// runs what it has ([`DEFAULT_ANNOUNCED_WAIT`]); a step that never comes costs this
+    /// once.
+    pub fn with_announced_wait(self, wait: Duration) -> Self {
+        self.announced_wait_us
+            .store(wait.as_micros() as u64, Ordering::Relaxed);
         self
     }
 
@@ -173,20 +227,32 @@ fn job_states(j: &Job) -> usize {
 
 /// Takes every job in flight (up to [`MAX_BATCH`] states), runs the dream jobs as one
 /// GDM+RP call and the value jobs as one call per net, and answers each.
-fn worker(nets: &Nets, rx: &Receiver<Job>, batches: &AtomicU64) {
+fn worker(nets: &Nets, rx: &Receiver<Job>, batches: &AtomicU64, announced: &Announced) {
     while let Ok(first) = rx.recv() {
         let mut n = job_states(&first);
+        announced.take(&first);
         let mut jobs = vec![first];
-        // Drain what is queued; when others are arriving, give stragglers a moment.
+        // Drain what is queued; when others are arriving, give stragglers a moment, and
+        // wait longer for steps a batch request announced: its threads reach the queue
+        // over a millisecond or more on a loaded machine, and a 32-env vector step used to
+        // run as model calls of 31 and 1, or 28 and 4.
         let mut linger = Duration::ZERO;
         while n < MAX_BATCH {
-            match rx.recv_timeout(linger) {
+            let awaited = announced.wait();
+            match rx.recv_timeout(awaited.unwrap_or(linger)) {
                 Ok(j) => {
                     n += job_states(&j);
+                    announced.take(&j);
                     jobs.push(j);
-                    linger = Duration::from_micros(100);
+                    linger = LINGER;
                 }
-                Err(RecvTimeoutError::Timeout) => break,
+                Err(RecvTimeoutError::Timeout) => {
+                    // Announced steps that never came (an op refused before the model).
+                    if awaited.is_some() {
+                        announced.steps.store(0, Ordering::Relaxed);
+                    }
+                    break;
+                }
                 Err(RecvTimeoutError::Disconnected) => break,
             }
         }
@@ -300,6 +366,10 @@ impl WorldModel for NetSim {
 }
 
 impl Simulator for NetSim {
+    fn expect(&self, steps: usize) {
+        self.expected.fetch_add(steps, Ordering::Relaxed);
+    }
+
     fn describe(&self) -> ModelInfo {
         let m = &self.meta;
         ModelInfo {
@@ -438,6 +508,51 @@ mod tests {
         // Values go through the same worker.
         let v = handle.values(input(0).states, Leaf::QPrime).unwrap();
         assert_eq!((v.len(), v[0].len()), (1, 6));
+    }
+
+    /// Steps a batch request announced run as one model call even when they reach the
+    /// worker far apart (a loaded machine's threads), where unannounced ones that far
+    /// apart run alone; steps that never come are waited for once, not forever.
+    #[test]
+    fn announced_steps_run_together_however_they_straggle() {
+        // Gaps of 20 ms, far past the linger (0.1 ms), well inside the announced wait.
+        let handle = small_model().with_announced_wait(Duration::from_millis(500));
+        let straggle = |announce: bool| {
+            let before = handle.batches();
+            if announce {
+                handle.expect(6);
+            }
+            std::thread::scope(|s| {
+                for i in 0..6 {
+                    let h = &handle;
+                    s.spawn(move || {
+                        std::thread::sleep(Duration::from_millis(20 * i as u64));
+                        h.dream(input(i)).unwrap()
+                    });
+                }
+            });
+            handle.batches() - before
+        };
+        assert!(
+            straggle(false) > 1,
+            "unannounced stragglers were batched anyway"
+        );
+        assert_eq!(
+            straggle(true),
+            1,
+            "announced steps took several model calls"
+        );
+        // Announced, never sent: the next step waits once, then the count is dropped.
+        handle.expect(4);
+        let t = Instant::now();
+        handle.dream(input(0)).unwrap();
+        assert!(
+            t.elapsed() < Duration::from_secs(5),
+            "waited {:?}",
+            t.elapsed()
+        );
+        assert_eq!(handle.expected.load(Ordering::Relaxed), 0);
+        assert!(t.elapsed() >= Duration::from_millis(500), "it did not wait");
     }
 
     /// Work queued past its deadline is dropped unrun with `Expired` (the planner and
