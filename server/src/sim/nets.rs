@@ -88,8 +88,8 @@ pub const DEFAULT_ANNOUNCED_WAIT: Duration = Duration::from_millis(5);
 /// What the worker knows of announced steps: how many are still to come, and how long
 /// to wait for each.
 struct Announced {
-    steps: Arc<AtomicUsize>,
-    wait_us: Arc<AtomicU64>,
+    steps: AtomicUsize,
+    wait_us: AtomicU64,
 }
 
 impl Announced {
@@ -120,10 +120,9 @@ pub struct NetSim {
     job_timeout: Duration,
     num_actions: usize,
     batches: Arc<AtomicU64>,
-    /// Dream steps announced by batch requests ([`Simulator::expect`]) and not yet taken.
-    expected: Arc<AtomicUsize>,
-    /// How long the worker waits for the next announced step, in microseconds.
-    announced_wait_us: Arc<AtomicU64>,
+    /// Dream steps announced by batch requests ([`Simulator::expect`]) and not yet taken,
+    /// shared with the worker.
+    announced: Arc<Announced>,
     meta: ServedMeta,
     path: PathBuf,
     digest: String,
@@ -137,23 +136,20 @@ impl NetSim {
         let (tx, rx) = mpsc::channel();
         let num_actions = nets.num_actions;
         let batches = Arc::new(AtomicU64::new(0));
-        let expected = Arc::new(AtomicUsize::new(0));
-        let announced_wait_us = Arc::new(AtomicU64::new(DEFAULT_ANNOUNCED_WAIT.as_micros() as u64));
-        let announced = Announced {
-            steps: expected.clone(),
-            wait_us: announced_wait_us.clone(),
-        };
-        let counter = batches.clone();
+        let announced = Arc::new(Announced {
+            steps: AtomicUsize::new(0),
+            wait_us: AtomicU64::new(DEFAULT_ANNOUNCED_WAIT.as_micros() as u64),
+        });
+        let (counter, to_come) = (batches.clone(), announced.clone());
         std::thread::Builder::new()
             .name("gats-model".into())
-            .spawn(move || worker(&nets, &rx, &counter, &announced))?;
+            .spawn(move || worker(&nets, &rx, &counter, &to_come))?;
         Ok(NetSim {
             tx: Mutex::new(tx),
             job_timeout: DEFAULT_JOB_TIMEOUT,
             num_actions,
             batches,
-            expected,
-            announced_wait_us,
+            announced,
             meta,
             path: path.to_path_buf(),
             digest,
@@ -177,7 +173,8 @@ impl NetSim {
     /// runs what it has ([`DEFAULT_ANNOUNCED_WAIT`]); a step that never comes costs this
     /// once.
     pub fn with_announced_wait(self, wait: Duration) -> Self {
-        self.announced_wait_us
+        self.announced
+            .wait_us
             .store(wait.as_micros() as u64, Ordering::Relaxed);
         self
     }
@@ -367,7 +364,7 @@ impl WorldModel for NetSim {
 
 impl Simulator for NetSim {
     fn expect(&self, steps: usize) {
-        self.expected.fetch_add(steps, Ordering::Relaxed);
+        self.announced.steps.fetch_add(steps, Ordering::Relaxed);
     }
 
     fn describe(&self) -> ModelInfo {
@@ -551,7 +548,7 @@ mod tests {
             "waited {:?}",
             t.elapsed()
         );
-        assert_eq!(handle.expected.load(Ordering::Relaxed), 0);
+        assert_eq!(handle.announced.steps.load(Ordering::Relaxed), 0);
         assert!(t.elapsed() >= Duration::from_millis(500), "it did not wait");
     }
 
