@@ -83,20 +83,23 @@ fn reuse(buf: &mut Vec<u16>, len: usize) -> &mut [u16] {
 fn pack_a(a: MatRef<'_>, kb: usize, par: Parallelism, p: &mut [u16]) {
     let (_, rs, cs) = a.raw();
     each_block(p, kb * TILE, par, |ib, blk| {
+        // The block's rows inside the matrix.
         let h = TR.min(a.rows().saturating_sub(ib * TR));
         if h < TR || cs != 1 {
             // Rows past the matrix, and (column-wise packing) the depth past it.
             blk.fill(0);
         }
         if h == 0 {
-        } else if cs == 1 {
+            return;
+        }
+        if cs == 1 {
             // SAFETY: `available` checked AVX-512 BF16; `blk` holds `kb` tiles.
-            unsafe { imp::pack_a_rows(a, ib, kb, blk) }
+            unsafe { imp::pack_a_rows(a, ib * TR, h, kb, blk) }
         } else if rs == 1 {
             // SAFETY: as above.
-            unsafe { imp::pack_a_columns(a, ib, kb, blk) }
+            unsafe { imp::pack_a_columns(a, ib * TR, h, kb, blk) }
         } else {
-            for r in 0..TR.min(a.rows().saturating_sub(ib * TR)) {
+            for r in 0..h {
                 for k in 0..a.cols() {
                     blk[(k / TK) * TILE + r * TK + k % TK] = bf16(a.at(ib * TR + r, k));
                 }
@@ -119,7 +122,9 @@ fn pack_b(b: MatRef<'_>, kb: usize, par: Parallelism, p: &mut [u16]) {
             blk[(kb - 1) * TILE + (k - (kb - 1) * TK).div_ceil(2) * TK..].fill(0);
         }
         if j0 >= b.cols() {
-        } else if cs == 1 {
+            return;
+        }
+        if cs == 1 {
             // SAFETY: `available` checked AVX-512 BF16; `blk` holds `kb` tiles.
             unsafe { imp::pack_b_rows(b, j0, blk) }
         } else {
@@ -271,16 +276,21 @@ mod imp {
     use super::{MatRef, TILE, TK, TR};
     use std::arch::x86_64::*;
 
-    /// Interleaves the two 16-lane halves of 32 bf16: `[x0 y0 x1 y1 …]` from `[x0‥x15 y0‥y15]`.
+    /// 32 bf16, `lo`'s 16 values then `hi`'s.
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    fn bf16x32(lo: __m512, hi: __m512) -> __m512i {
+        // SAFETY: __m512bh and __m512i are both 64 plain bytes.
+        unsafe { std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo)) }
+    }
+
+    /// The same, interleaved: `[x0 y0 x1 y1 …]` for `lo = x`, `hi = y`.
     #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
     fn pairs(lo: __m512, hi: __m512) -> __m512i {
         let idx = _mm512_set_epi16(
             31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20,
             4, 19, 3, 18, 2, 17, 1, 16, 0,
         );
-        // SAFETY: __m512bh and __m512i are both 64 plain bytes.
-        let v: __m512i = unsafe { std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo)) };
-        _mm512_permutexvar_epi16(idx, v)
+        _mm512_permutexvar_epi16(idx, bf16x32(lo, hi))
     }
 
     /// Lanes `0..n` of a 16-lane mask.
@@ -301,51 +311,55 @@ mod imp {
         unsafe { _mm512_maskz_loadu_ps(lanes(n), p) }
     }
 
-    /// The `ib`-th 16-row block of a row-contiguous `a`: 32 values of a row per tile row.
+    /// [`load`] of a slice's first (up to) 16 values, or zeros where there is none.
+    #[target_feature(enable = "avx512f")]
+    fn load_or_zero(v: Option<&[f32]>) -> __m512 {
+        match v {
+            // SAFETY: the slice's `len()` values are readable.
+            Some(v) => unsafe { load(v.as_ptr(), v.len()) },
+            None => _mm512_setzero_ps(),
+        }
+    }
+
+    /// The `h` rows from row `i0` of a row-contiguous `a`: 32 values of a row per tile row.
     ///
     /// # Safety
     /// AVX-512 BF16 available; `blk` holds `kb` tiles.
     #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-    pub unsafe fn pack_a_rows(a: MatRef<'_>, ib: usize, kb: usize, blk: &mut [u16]) {
+    pub unsafe fn pack_a_rows(a: MatRef<'_>, i0: usize, h: usize, kb: usize, blk: &mut [u16]) {
         let (data, rs, _) = a.raw();
         let k = a.cols();
-        assert!(blk.len() >= kb * TILE && k <= kb * TK);
-        for r in 0..TR.min(a.rows().saturating_sub(ib * TR)) {
-            let row = &data[(ib * TR + r) * rs..(ib * TR + r) * rs + k];
-            for t in 0..k.div_ceil(TK) {
-                let (k0, w) = (t * TK, (k - t * TK).min(TK));
-                unsafe {
-                    let lo = load(row.as_ptr().add(k0), w);
-                    let hi = if w > 16 {
-                        load(row.as_ptr().add(k0 + 16), w - 16)
-                    } else {
-                        _mm512_setzero_ps()
-                    };
-                    let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
-                    _mm512_storeu_si512(blk.as_mut_ptr().add(t * TILE + r * TK).cast(), v);
-                }
+        assert!(blk.len() >= kb * TILE && k <= kb * TK && h <= TR);
+        for r in 0..h {
+            let row = &data[(i0 + r) * rs..(i0 + r) * rs + k];
+            for (t, part) in row.chunks(TK).enumerate() {
+                let (lo, hi) = part.split_at(part.len().min(16));
+                let v = bf16x32(
+                    load_or_zero(Some(lo)),
+                    load_or_zero((!hi.is_empty()).then_some(hi)),
+                );
+                // SAFETY: tile `t`, row `r` of `blk` is 64 writable bytes.
+                unsafe { _mm512_storeu_si512(blk.as_mut_ptr().add(t * TILE + r * TK).cast(), v) };
             }
         }
     }
 
-    /// The `ib`-th 16-row block of a column-contiguous `a` (a transposed row-major
-    /// matrix): two columns' 16 values at a time, interleaved, scattered down the rows.
+    /// The `h` rows from row `i0` of a column-contiguous `a` (a transposed row-major
+    /// matrix): two columns' values at a time, interleaved, scattered down the rows.
     ///
     /// # Safety
     /// AVX-512 BF16 available; `blk` holds `kb` tiles.
     #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-    pub unsafe fn pack_a_columns(a: MatRef<'_>, ib: usize, kb: usize, blk: &mut [u16]) {
+    pub unsafe fn pack_a_columns(a: MatRef<'_>, i0: usize, h: usize, kb: usize, blk: &mut [u16]) {
         let (data, _, cs) = a.raw();
-        let (i0, k) = (ib * TR, a.cols());
-        assert!(blk.len() >= kb * TILE && k <= kb * TK);
-        let h = TR.min(a.rows().saturating_sub(i0));
-        if h == 0 {
-            return;
-        }
+        let k = a.cols();
+        assert!(blk.len() >= kb * TILE && k <= kb * TK && h <= TR);
         // Row r of a tile is 16 u32 (pairs) further on.
         let rows = _mm512_set_epi32(
             240, 224, 208, 192, 176, 160, 144, 128, 112, 96, 80, 64, 48, 32, 16, 0,
         );
+        // (Written out rather than through `load_or_zero`: this loop is hot, and the
+        // helper's form measured twice as slow here.)
         for l in (0..k).step_by(2) {
             let c0 = &data[i0 + l * cs..i0 + l * cs + h];
             unsafe {
@@ -356,9 +370,8 @@ mod imp {
                 } else {
                     _mm512_setzero_ps()
                 };
-                let v = pairs(lo, hi);
                 let base = blk.as_mut_ptr().add((l / TK) * TILE + l % TK).cast::<i32>();
-                _mm512_mask_i32scatter_epi32::<4>(base, lanes(h), rows, v);
+                _mm512_mask_i32scatter_epi32::<4>(base, lanes(h), rows, pairs(lo, hi));
             }
         }
     }
@@ -372,6 +385,7 @@ mod imp {
         let (data, rs, _) = b.raw();
         let (k, w) = (b.rows(), TR.min(b.cols() - j0));
         assert!(blk.len() >= k.div_ceil(TK) * TILE);
+        // (Written out like `pack_a_columns`' loop, for the same reason.)
         for k0 in (0..k).step_by(2) {
             let r0 = &data[k0 * rs + j0..k0 * rs + j0 + w];
             unsafe {
@@ -462,10 +476,10 @@ mod imp {
     pub fn request() -> bool {
         false
     }
-    pub unsafe fn pack_a_rows(_: MatRef<'_>, _: usize, _: usize, _: &mut [u16]) {
+    pub unsafe fn pack_a_rows(_: MatRef<'_>, _: usize, _: usize, _: usize, _: &mut [u16]) {
         unreachable!("AMX is never available here")
     }
-    pub unsafe fn pack_a_columns(_: MatRef<'_>, _: usize, _: usize, _: &mut [u16]) {
+    pub unsafe fn pack_a_columns(_: MatRef<'_>, _: usize, _: usize, _: usize, _: &mut [u16]) {
         unreachable!("AMX is never available here")
     }
     pub unsafe fn pack_b_rows(_: MatRef<'_>, _: usize, _: &mut [u16]) {
