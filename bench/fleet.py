@@ -21,42 +21,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import zenoh
+from servers import free_port, start
 
 import gats_client
-
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start(binary: str, *args: str) -> subprocess.Popen[str]:
-    p = subprocess.Popen(
-        [binary, "--namespace", "bench", "--max-sessions-per-client", "64", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
-    )
-    assert p.stdout is not None
-    line = p.stdout.readline()
-    if not line.startswith("gats-serve ready"):
-        p.kill()
-        raise SystemExit(f"gats-serve did not start: {line!r}")
-    threading.Thread(target=lambda: [None for _ in p.stdout or []], daemon=True).start()
-    return p
 
 
 def pct(xs: list[float], q: float) -> float:

@@ -12,37 +12,21 @@ Prints ``ROW <name> <f32> <bf16> <bf16 speed / f32 speed>``.
 from __future__ import annotations
 
 import argparse
-import socket
 import statistics
-import subprocess
-import threading
 import time
 
 import gymnasium as gym
+from servers import free_port, start
 
 import gats_client
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def measure(server: str, precision: str, seed: int, steps: int) -> tuple[float, float, float]:
     """(vector-32 frames/s, depth-2 plan ms, depth-3 plan ms) against a fresh server."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    args = [server, "--listen", endpoint, "--max-sessions", "128", "--max-sessions-per-client", "128"]
-    args += ["--precision", precision]
-    srv = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    srv = start(server, "--listen", endpoint, "--precision", precision)
     try:
-        out = srv.stdout
-        assert out is not None
-        for line in out:  # the server says when it serves
-            if b"gats-serve ready" in line:
-                break
-        threading.Thread(target=out.read, daemon=True).start()  # and is never blocked on it
-        vec = gym.make_vec("gats/DreamPong-v0", num_envs=32, endpoint=endpoint)
+        vec = gym.make_vec("gats/DreamPong-v0", num_envs=32, endpoint=endpoint, namespace="bench")
         vec.reset(seed=seed)
         for _ in range(2):
             vec.step(vec.action_space.sample())
@@ -50,7 +34,7 @@ def measure(server: str, precision: str, seed: int, steps: int) -> tuple[float, 
         for _ in range(steps):
             vec.step(vec.action_space.sample())
         fps = 32 * steps / (time.perf_counter() - t)
-        single = gats_client.DreamPongEnv(endpoint=endpoint)
+        single = gats_client.DreamPongEnv(endpoint=endpoint, namespace="bench")
         obs, _ = single.reset(seed=seed)
         plan_ms = []
         for depth in (2, 3):
