@@ -13,7 +13,7 @@
 //! are also what each create costs a whole server.
 
 mod common;
-use common::arg;
+use common::{arg, median};
 use gats_schemas::EnvOptions;
 use gats_server::env::ale::Ale;
 use gats_server::env::{AtariEnv, Rom};
@@ -23,11 +23,6 @@ fn ms(f: &mut dyn FnMut()) -> f64 {
     let t = Instant::now();
     f();
     t.elapsed().as_secs_f64() * 1e3
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 fn main() {

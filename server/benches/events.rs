@@ -11,7 +11,7 @@
 //! of the per-round median step) and `RATIO unwatched/none` and `watched/none`.
 
 mod common;
-use common::arg;
+use common::{arg, median};
 use gats_schemas::*;
 use gats_server::env::Rom;
 use gats_server::serve::zenoh::ZenohEvents;
@@ -20,11 +20,6 @@ use gats_server::sim::CopySim;
 use std::sync::Arc;
 use std::time::Instant;
 use zenoh::Wait;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
 
 fn session(svc: &Service<CopySim>) -> u64 {
     let req = CreateRequest {

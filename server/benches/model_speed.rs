@@ -11,7 +11,7 @@
 
 mod common;
 use clap::ValueEnum;
-use common::arg;
+use common::{arg, median};
 use gats_schemas::EnvOptions;
 use gats_server::env::{AtariEnv, Rom};
 use gats_server::nets::{draw_noise, Leaf, Nets, Precision, FRAMES, PIX, SIDE};
@@ -22,11 +22,6 @@ use std::time::Instant;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
 
 /// Median milliseconds of `f` over `reps` calls after one warm-up call.
 fn time_ms(reps: usize, mut f: impl FnMut()) -> f64 {
