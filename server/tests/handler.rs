@@ -473,11 +473,21 @@ fn session_ids_are_unguessable_and_die_with_the_server() {
 }
 
 /// Copying, with a hook on each model call: it can be made to fail (`fail`) or slow
-/// (`delay`).
+/// (`delay`), and it keeps which threads called it and how many calls were in flight at
+/// once (`calls`).
 struct Hooked {
     inner: CopySim,
     fail: std::sync::atomic::AtomicBool,
     delay: std::time::Duration,
+    calls: std::sync::Mutex<Calls>,
+}
+
+/// The model calls a [`Hooked`] saw since [`Hooked::take_calls`].
+#[derive(Default)]
+struct Calls {
+    in_flight: usize,
+    most_in_flight: usize,
+    threads: Vec<(std::thread::ThreadId, Option<String>)>,
 }
 
 impl Hooked {
@@ -486,7 +496,12 @@ impl Hooked {
             inner: CopySim::new(6),
             fail: false.into(),
             delay,
+            calls: Default::default(),
         }
+    }
+
+    fn take_calls(&self) -> Calls {
+        std::mem::take(&mut *self.calls.lock().unwrap())
     }
 }
 
@@ -503,7 +518,15 @@ impl gats_server::plan::WorldModel for Hooked {
         actions: &[usize],
         rng: &mut rand_pcg::Pcg64,
     ) -> gats_server::plan::BlockResult<Vec<gats_server::plan::Transition<Vec<u8>>>> {
+        {
+            let mut c = self.calls.lock().unwrap();
+            c.in_flight += 1;
+            c.most_in_flight = c.most_in_flight.max(c.in_flight);
+            let me = std::thread::current();
+            c.threads.push((me.id(), me.name().map(str::to_string)));
+        }
         std::thread::sleep(self.delay);
+        self.calls.lock().unwrap().in_flight -= 1;
         if self.fail.load(std::sync::atomic::Ordering::Relaxed) {
             return Err(gats_server::plan::BlockError::Worker("model down".into()));
         }
@@ -527,6 +550,60 @@ impl Simulator for Hooked {
     fn leaf_values(&self, states: &[Vec<u8>]) -> gats_server::plan::BlockResult<Vec<Vec<f32>>> {
         self.inner.leaf_values(states)
     }
+}
+
+/// A 32-env vector step reaches the model as 32 steps in flight at once (so that the
+/// model worker runs them as one call), on the server's kept batch threads: spawning a
+/// thread per op per request cost ~0.1 ms each on 2 cores, and a 32-env dream step
+/// waited ~4 ms longer for its model call.
+#[test]
+fn a_batchs_model_steps_run_at_once_on_kept_threads() {
+    let limits = Limits {
+        max_sessions: 64,
+        max_sessions_per_client: 64,
+        ..Limits::default()
+    };
+    let svc = Service::new("t", rom(), limits)
+        .with_model(Hooked::new(std::time::Duration::from_millis(40)), 3)
+        .unwrap();
+    let k = svc.keys().clone();
+    let ids: Vec<u64> = (0..32)
+        .map(|_| session(&svc, EnvKind::Dream, Phase::Running))
+        .collect();
+    let hooked = svc.simulator().unwrap();
+    hooked.take_calls();
+    let req = BatchRequest {
+        ops: ids
+            .iter()
+            .map(|&env_id| BatchOp {
+                env_id,
+                action: Some(2),
+                reset: false,
+                seed: None,
+            })
+            .collect(),
+    };
+    let mut threads = std::collections::HashSet::new();
+    for _ in 0..3 {
+        let reply: BatchReply = decode(&call(&svc, &k.batch(), &req).unwrap()).unwrap();
+        assert!(reply.results.iter().all(|r| r.ok.is_some()));
+        let calls = hooked.take_calls();
+        assert_eq!(calls.threads.len(), 32);
+        assert_eq!(calls.most_in_flight, 32, "the steps did not run at once");
+        for (id, name) in calls.threads {
+            assert!(
+                name.as_deref()
+                    .is_some_and(|n| n.starts_with("gats-batch-")),
+                "a step ran on {name:?}"
+            );
+            threads.insert(id);
+        }
+    }
+    assert!(
+        threads.len() <= gats_server::serve::MAX_BATCH_THREADS,
+        "3 batches of 32 ran on {} threads: new ones per request",
+        threads.len()
+    );
 }
 
 /// A paired step whose model call fails changes nothing: the real env did not move (it

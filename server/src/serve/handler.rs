@@ -75,6 +75,9 @@ pub struct Service<S: Simulator> {
     create_lane: Gate,
     classes: ActionClasses,
     events: Vec<Arc<dyn EventSink>>,
+    /// The threads batch ops run on, started at the first batch and kept (`None` where
+    /// they could not be started: ops then run on the request's thread).
+    batch_pool: std::sync::OnceLock<Option<rayon::ThreadPool>>,
 }
 
 /// Creates admitted at once. Past the ROM's spare emulators each loads the ROM into a new
@@ -179,6 +182,7 @@ impl<S: Simulator> Service<S> {
             sim: None,
             model_info: None,
             events: Vec::new(),
+            batch_pool: std::sync::OnceLock::new(),
         }
     }
 
@@ -681,6 +685,23 @@ impl<S: Simulator> Service<S> {
         })
     }
 
+    /// The batch threads: [`MAX_BATCH_THREADS`] kept between requests (a thread of its
+    /// own per op, spawned per request, cost ~0.1 ms each on 2 cores: 4 ms of a 32-env
+    /// vector step's wait for its model call). A pool of their own, not rayon's global
+    /// one: ops block on the model worker, whose products run on the global pool.
+    fn batch_pool(&self) -> Option<&rayon::ThreadPool> {
+        self.batch_pool
+            .get_or_init(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(MAX_BATCH_THREADS)
+                    .thread_name(|i| format!("gats-batch-{i}"))
+                    .build()
+                    .map_err(|e| tracing::warn!("no batch threads ({e}): batch ops run in turn"))
+                    .ok()
+            })
+            .as_ref()
+    }
+
     fn batch_op(&self, op: &BatchOp) -> BatchResult {
         let result = self.step_or_reset(op.env_id, op.action, op.reset, op.seed, false);
         match result {
@@ -745,14 +766,14 @@ impl<S: Simulator> Service<S> {
                 });
             *results[i].lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
         };
-        std::thread::scope(|s| {
-            let work = &work;
-            // A thread that cannot be spawned leaves its share to the others.
-            for _ in 1..workers {
-                let _ = std::thread::Builder::new().spawn_scoped(s, work);
-            }
-            work();
-        });
+        match self.batch_pool() {
+            Some(pool) => pool.scope(|s| {
+                for _ in 0..workers {
+                    s.spawn(|_| work());
+                }
+            }),
+            None => work(),
+        }
         let results = results
             .into_iter()
             .map(|r| {

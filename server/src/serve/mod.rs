@@ -10,7 +10,7 @@ pub mod sessions;
 pub mod viewer;
 pub mod zenoh;
 
-pub use handler::{Limits, Service, CREATE_LANE};
+pub use handler::{Limits, Service, CREATE_LANE, MAX_BATCH_THREADS};
 pub use zenoh::{
     serve, shutdown_signal, zenoh_config, ZenohOptions, DEFAULT_ENDPOINT, SERVER_LEASE_MS,
 };

@@ -372,7 +372,9 @@ async fn answer<S: Simulator>(service: Arc<Service<S>>, query: zenoh::query::Que
         .map(|p| p.to_bytes().into_owned())
         .unwrap_or_default();
     let k = key.clone();
+    let started = std::time::Instant::now();
     let result = tokio::task::spawn_blocking(move || service.handle(&k, &payload)).await;
+    let handled = started.elapsed();
     let result = result.unwrap_or_else(|e| {
         // The panic's text stays in the server's log: it is not the client's business.
         tracing::error!(%key, "handler failed: {e}");
@@ -397,6 +399,12 @@ async fn answer<S: Simulator>(service: Arc<Service<S>>, query: zenoh::query::Que
     if let Err(e) = sent {
         tracing::warn!(%key, "reply not sent: {e}");
     }
+    tracing::debug!(
+        %key,
+        handled_us = handled.as_micros() as u64,
+        replied_us = (started.elapsed() - handled).as_micros() as u64,
+        "answered"
+    );
 }
 
 /// Resolves on SIGINT or SIGTERM.

@@ -226,6 +226,7 @@ fn job_states(j: &Job) -> usize {
 /// GDM+RP call and the value jobs as one call per net, and answers each.
 fn worker(nets: &Nets, rx: &Receiver<Job>, batches: &AtomicU64, announced: &Announced) {
     while let Ok(first) = rx.recv() {
+        let arrived = Instant::now();
         let mut n = job_states(&first);
         announced.take(&first);
         let mut jobs = vec![first];
@@ -254,9 +255,17 @@ fn worker(nets: &Nets, rx: &Receiver<Job>, batches: &AtomicU64, announced: &Anno
             }
         }
         batches.fetch_add(1, Ordering::Relaxed);
+        let (jobs_n, gathered) = (jobs.len(), arrived.elapsed());
         // A panic inside candle drops this batch's reply channels (those callers get an
         // error) but must not stop the worker for everyone else.
         let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_batch(nets, jobs)));
+        tracing::debug!(
+            jobs = jobs_n,
+            states = n,
+            gathered_us = gathered.as_micros() as u64,
+            ran_us = (arrived.elapsed() - gathered).as_micros() as u64,
+            "model call"
+        );
     }
 }
 
