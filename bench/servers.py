@@ -1,12 +1,19 @@
-"""Release servers for the benchmarks: a free loopback port, and a ``gats-serve`` started
-in namespace ``bench`` that is serving when this returns."""
+"""Release servers for the benchmarks: a free loopback port, a ``gats-serve`` started
+in namespace ``bench`` that is serving when this returns, and the served model's speed
+as a client sees it from such a server."""
 
 from __future__ import annotations
 
 import socket
+import statistics
 import subprocess
 import threading
+import time
 from pathlib import Path
+
+import gymnasium as gym
+
+import gats_client
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -34,3 +41,48 @@ def start(binary: str, *args: str) -> subprocess.Popen[str]:
         raise SystemExit(f"gats-serve did not start: {line!r}")
     threading.Thread(target=lambda: [None for _ in p.stdout or []], daemon=True).start()
     return p
+
+
+def served_speed(server: str, args: list[str], seed: int, steps: int) -> dict[str, float]:
+    """Against a fresh ``server`` started with ``args``: vector dream frames/s at 8 and 32
+    envs (``steps`` steps each after two warm-up steps) and the median of 5 plans at depth
+    2 and 3 (ms), keyed by ``bench/dream.py``'s row names."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    srv = start(server, "--listen", endpoint, *args)
+    out: dict[str, float] = {}
+    try:
+        for n in (8, 32):
+            vec = gym.make_vec("gats/DreamPong-v0", num_envs=n, endpoint=endpoint, namespace="bench")
+            vec.reset(seed=seed)
+            for _ in range(2):
+                vec.step(vec.action_space.sample())
+            t = time.perf_counter()
+            for _ in range(steps):
+                vec.step(vec.action_space.sample())
+            out[f"dream_vector{n}_frames_per_s"] = n * steps / (time.perf_counter() - t)
+            vec.close()
+        single = gats_client.DreamPongEnv(endpoint=endpoint, namespace="bench")
+        obs, _ = single.reset(seed=seed)
+        for depth in (2, 3):
+            single.conn.plan(obs, depth=depth)
+            times = []
+            for _ in range(5):
+                t = time.perf_counter()
+                single.conn.plan(obs, depth=depth)
+                times.append((time.perf_counter() - t) * 1e3)
+            out[f"plan_depth{depth}_ms"] = statistics.median(times)
+        single.close()
+        return out
+    finally:
+        srv.terminate()
+        srv.wait()
+
+
+def print_ab(results: dict[str, list[dict[str, float]]]) -> None:
+    """``ROW <name> <a> <b> <b speed / a speed>`` per row, medians over rounds, for the
+    two sides of ``results`` (in its order)."""
+    (_, a), (_, b) = results.items()
+    for name in a[0]:
+        ma, mb = statistics.median(r[name] for r in a), statistics.median(r[name] for r in b)
+        ratio = ma / mb if name.endswith("_ms") else mb / ma
+        print(f"ROW {name} {ma:.1f} {mb:.1f} {ratio:.2f}")
