@@ -402,7 +402,7 @@ async fn answer<S: Simulator>(service: Arc<Service<S>>, query: zenoh::query::Que
     tracing::debug!(
         %key,
         handled_us = handled.as_micros() as u64,
-        replied_us = (started.elapsed() - handled).as_micros() as u64,
+        replied_us = started.elapsed().saturating_sub(handled).as_micros() as u64,
         "answered"
     );
 }

@@ -263,7 +263,7 @@ fn worker(nets: &Nets, rx: &Receiver<Job>, batches: &AtomicU64, announced: &Anno
             jobs = jobs_n,
             states = n,
             gathered_us = gathered.as_micros() as u64,
-            ran_us = (arrived.elapsed() - gathered).as_micros() as u64,
+            ran_us = arrived.elapsed().saturating_sub(gathered).as_micros() as u64,
             "model call"
         );
     }
