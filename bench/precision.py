@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from servers import print_ab, served_speed
+from servers import alternate, print_ab
 
 
 def main() -> None:
@@ -22,12 +22,8 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=4)
     p.add_argument("--steps", type=int, default=8)
     args = p.parse_args()
-    results: dict[str, list[dict[str, float]]] = {"f32": [], "bf16": []}
-    for r in range(args.rounds):
-        for precision in ("f32", "bf16") if r % 2 == 0 else ("bf16", "f32"):
-            m = served_speed(args.server, ["--precision", precision], r, args.steps)
-            results[precision].append(m)
-            print(f"# round {r} {precision}: " + ", ".join(f"{k} {v:.1f}" for k, v in m.items()))
+    sides = {precision: (args.server, ["--precision", precision]) for precision in ("f32", "bf16")}
+    results = alternate(sides, args.rounds, args.steps)
     print_ab(results)
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from servers import print_ab, served_speed
+from servers import alternate, print_ab
 
 
 def main() -> None:
@@ -22,12 +22,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=6)
     p.add_argument("--steps", type=int, default=10)
     args = p.parse_args()
-    results: dict[str, list[dict[str, float]]] = {"a": [], "b": []}
-    for r in range(args.rounds):
-        for side in ("a", "b") if r % 2 == 0 else ("b", "a"):
-            m = served_speed(getattr(args, side), [], r, args.steps)
-            results[side].append(m)
-            print(f"# round {r} {side}: " + ", ".join(f"{k} {v:.1f}" for k, v in m.items()))
+    results = alternate({"a": (args.a, []), "b": (args.b, [])}, args.rounds, args.steps)
     print_ab(results)
 
 

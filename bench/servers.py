@@ -78,6 +78,22 @@ def served_speed(server: str, args: list[str], seed: int, steps: int) -> dict[st
         srv.wait()
 
 
+def alternate(
+    sides: dict[str, tuple[str, list[str]]], rounds: int, steps: int
+) -> dict[str, list[dict[str, float]]]:
+    """``served_speed`` of each side (a name: its binary and arguments) in ``rounds``
+    rounds, which side goes first alternating; each round printed as a comment line."""
+    results: dict[str, list[dict[str, float]]] = {name: [] for name in sides}
+    for r in range(rounds):
+        order = list(sides) if r % 2 == 0 else list(sides)[::-1]
+        for name in order:
+            server, args = sides[name]
+            m = served_speed(server, args, r, steps)
+            results[name].append(m)
+            print(f"# round {r} {name}: " + ", ".join(f"{k} {v:.1f}" for k, v in m.items()))
+    return results
+
+
 def print_ab(results: dict[str, list[dict[str, float]]]) -> None:
     """``ROW <name> <a> <b> <b speed / a speed>`` per row, medians over rounds, for the
     two sides of ``results`` (in its order)."""
