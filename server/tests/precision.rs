@@ -82,8 +82,9 @@ fn bf16_inference_stays_close_to_f32_on_the_shipped_model() {
         paddle.extend(e.player_px);
     }
     // A one-level change of a faint pixel at the detector's threshold moves a centroid a
-    // little (up to half a pixel seen); the typical object does not move at all.
-    for (name, mut moved) in [("ball", ball), ("player paddle", paddle)] {
+    // little (the ball's worst seen 0.16 px, the taller paddle's 0.48); the typical object
+    // does not move at all. Each keeps its own bound.
+    for (name, mut moved, bound) in [("ball", ball, 0.5), ("player paddle", paddle, 1.0)] {
         moved.sort_by(f32::total_cmp);
         let (median, worst) = (moved[moved.len() / 2], moved[moved.len() - 1]);
         eprintln!(
@@ -91,7 +92,7 @@ fn bf16_inference_stays_close_to_f32_on_the_shipped_model() {
             moved.len()
         );
         assert!(median < 0.05, "{name} moved by {median} px (median)");
-        assert!(worst < 1.0, "{name} moved by {worst} px");
+        assert!(worst < bound, "{name} moved by {worst} px");
     }
 
     // Rewards: the same expected reward to a hundredth, the same episode ends.
