@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import signal
 import socket
 import subprocess
 import threading
@@ -96,6 +97,24 @@ def _start_server(extra: tuple[str, ...], namespace: str, endpoint: str) -> Serv
             break
     proc.kill()
     raise RuntimeError(f"gats-serve did not start: {''.join(stderr)}")
+
+
+def freeze(server: Server) -> None:
+    """SIGSTOP ``server`` and wait (at most 2 s) until every one of its threads is stopped.
+
+    The kill returns before the stop takes hold: on a loaded VM a server thread already
+    running on the other core has been seen to answer a request sent 2 ms after it."""
+    pid = server.proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    tasks = Path(f"/proc/{pid}/task")
+    deadline = time.monotonic() + 2
+    while time.monotonic() < deadline:
+        # The state is the field after the parenthesised command name, which may hold spaces.
+        states = [(t / "stat").read_text().rsplit(")", 1)[1].split()[0] for t in tasks.iterdir()]
+        if all(state in ("T", "t") for state in states):
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"gats-serve (pid {pid}) did not stop within 2 s of SIGSTOP")
 
 
 def stop_server(server: Server) -> None:

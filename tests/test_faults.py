@@ -12,7 +12,7 @@ import gymnasium as gym
 import pytest
 
 import gats_client
-from conftest import start_server, stop_server
+from conftest import freeze, start_server, stop_server
 from gats_client import errors
 
 
@@ -68,7 +68,7 @@ def test_a_frozen_server_times_out_cleanly_and_recovers() -> None:
         envs = gym.make_vec("gats/RealPong-v0", num_envs=3, **kw)
         envs.reset(seed=0)
         env.conn.timeout = envs.unwrapped.conn.timeout = 0.5
-        os.kill(s.proc.pid, signal.SIGSTOP)
+        freeze(s)
         try:
             t = time.monotonic()
             with pytest.raises(errors.RequestTimeout):
