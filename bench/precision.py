@@ -23,7 +23,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=8)
     args = p.parse_args()
     sides = {precision: (args.server, ["--precision", precision]) for precision in ("f32", "bf16")}
-    results = alternate(sides, args.rounds, args.steps)
+    # The nets' precision does not touch the real env.
+    results = alternate(sides, args.rounds, args.steps, ("dream", "plan"))
     print_ab(results)
 
 

@@ -43,35 +43,64 @@ def start(binary: str, *args: str) -> subprocess.Popen[str]:
     return p
 
 
-def served_speed(server: str, args: list[str], seed: int, steps: int) -> dict[str, float]:
-    """Against a fresh ``server`` started with ``args``: vector dream frames/s at 8 and 32
-    envs (``steps`` steps each after two warm-up steps) and the median of 5 plans at depth
-    2 and 3 (ms), keyed by ``bench/dream.py``'s row names."""
+#: The parts of ``served_speed``, each a set of rows.
+PARTS = ("dream", "real", "plan")
+
+
+def served_speed(
+    server: str, args: list[str], seed: int, steps: int, parts: tuple[str, ...] = PARTS
+) -> dict[str, float]:
+    """Against a fresh ``server`` started with ``args``, the ``parts`` asked for: ``dream``,
+    vector dream frames/s at 8 and 32 envs (``steps`` steps each after two warm-up steps);
+    ``real``, the 16-env real vector env's agent steps/s (8 times ``steps`` steps) and one
+    real env's step latency (the median of 20 times ``steps`` steps, ms); ``plan``,
+    the median of 5 plans at depth 2 and 3 (ms). Keyed by row name (``bench/dream.py``'s
+    for the dream and the plans)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     srv = start(server, "--listen", endpoint, *args)
     out: dict[str, float] = {}
+
+    def vector(env_id: str, n: int, n_steps: int) -> float:
+        vec = gym.make_vec(env_id, num_envs=n, endpoint=endpoint, namespace="bench")
+        vec.reset(seed=seed)
+        for _ in range(2):
+            vec.step(vec.action_space.sample())
+        t = time.perf_counter()
+        for _ in range(n_steps):
+            vec.step(vec.action_space.sample())
+        rate = n * n_steps / (time.perf_counter() - t)
+        vec.close()
+        return rate
+
     try:
-        for n in (8, 32):
-            vec = gym.make_vec("gats/DreamPong-v0", num_envs=n, endpoint=endpoint, namespace="bench")
-            vec.reset(seed=seed)
-            for _ in range(2):
-                vec.step(vec.action_space.sample())
-            t = time.perf_counter()
-            for _ in range(steps):
-                vec.step(vec.action_space.sample())
-            out[f"dream_vector{n}_frames_per_s"] = n * steps / (time.perf_counter() - t)
-            vec.close()
-        single = gats_client.DreamPongEnv(endpoint=endpoint, namespace="bench")
-        obs, _ = single.reset(seed=seed)
-        for depth in (2, 3):
-            single.conn.plan(obs, depth=depth)
-            times = []
-            for _ in range(5):
+        if "dream" in parts:
+            for n in (8, 32):
+                out[f"dream_vector{n}_frames_per_s"] = vector("gats/DreamPong-v0", n, steps)
+        if "real" in parts:
+            out["real_vector16_steps_per_s"] = vector("gats/RealPong-v0", 16, steps * 8)
+            env = gats_client.RealPongEnv(endpoint=endpoint, namespace="bench")
+            env.reset(seed=seed)
+            lat = []
+            for _ in range(steps * 20):
                 t = time.perf_counter()
+                _, _, term, trunc, _ = env.step(env.action_space.sample())
+                lat.append((time.perf_counter() - t) * 1e3)
+                if term or trunc:
+                    env.reset()
+            out["real_step_p50_ms"] = statistics.median(lat)
+            env.close()
+        if "plan" in parts:
+            single = gats_client.DreamPongEnv(endpoint=endpoint, namespace="bench")
+            obs, _ = single.reset(seed=seed)
+            for depth in (2, 3):
                 single.conn.plan(obs, depth=depth)
-                times.append((time.perf_counter() - t) * 1e3)
-            out[f"plan_depth{depth}_ms"] = statistics.median(times)
-        single.close()
+                times = []
+                for _ in range(5):
+                    t = time.perf_counter()
+                    single.conn.plan(obs, depth=depth)
+                    times.append((time.perf_counter() - t) * 1e3)
+                out[f"plan_depth{depth}_ms"] = statistics.median(times)
+            single.close()
         return out
     finally:
         srv.terminate()
@@ -79,7 +108,7 @@ def served_speed(server: str, args: list[str], seed: int, steps: int) -> dict[st
 
 
 def alternate(
-    sides: dict[str, tuple[str, list[str]]], rounds: int, steps: int
+    sides: dict[str, tuple[str, list[str]]], rounds: int, steps: int, parts: tuple[str, ...] = PARTS
 ) -> dict[str, list[dict[str, float]]]:
     """``served_speed`` of each side (a name: its binary and arguments) in ``rounds``
     rounds, which side goes first alternating; each round printed as a comment line."""
@@ -88,7 +117,7 @@ def alternate(
         order = list(sides) if r % 2 == 0 else list(sides)[::-1]
         for name in order:
             server, args = sides[name]
-            m = served_speed(server, args, r, steps)
+            m = served_speed(server, args, r, steps, parts)
             results[name].append(m)
             print(f"# round {r} {name}: " + ", ".join(f"{k} {v:.1f}" for k, v in m.items()))
     return results

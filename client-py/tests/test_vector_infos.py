@@ -24,3 +24,19 @@ def test_none_counts_as_absent_and_a_key_no_one_has_is_left_out() -> None:
     infos = stack_infos([{"a": None, "b": 1.5}, {"a": None, "b": 2.5}])
     assert "a" not in infos and "_a" not in infos
     assert infos["b"].tolist() == [1.5, 2.5]
+
+
+def test_keys_every_sub_env_reports_keep_their_types_and_mixed_ones_take_the_general_path() -> None:
+    infos = stack_infos(
+        [
+            {"lives": 3, "episode_return": -1.0, "done": False, "mixed": 1},
+            {"lives": 2, "episode_return": 2.5, "done": True, "mixed": 0.5},
+        ]
+    )
+    assert infos["lives"].dtype == np.int64 and infos["lives"].tolist() == [3, 2]
+    assert infos["episode_return"].dtype == np.float64 and infos["episode_return"].tolist() == [-1.0, 2.5]
+    assert infos["done"].dtype == np.bool_ and infos["done"].tolist() == [False, True]
+    # An int beside a float is stacked as numpy promotes them, as before.
+    assert infos["mixed"].dtype == np.float64 and infos["mixed"].tolist() == [1.0, 0.5]
+    for key in ("lives", "episode_return", "done", "mixed"):
+        assert infos[f"_{key}"].dtype == np.bool_ and infos[f"_{key}"].tolist() == [True, True]

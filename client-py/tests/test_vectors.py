@@ -69,6 +69,11 @@ def test_replies_decode_to_arrays() -> None:
     assert obs.flags.writeable
     assert int(obs[0, 0, 1]) == 37
     assert step["truncated"] is True and step["info"]["episode_return"] == -3.0
+    # The vector envs copy each sub-env's bytes once, through a view of the expected shape.
+    view = protocol.array_view(step["obs"], (4, 2, 3))
+    assert np.array_equal(view, obs) and not view.flags.writeable
+    with pytest.raises(ValueError, match="shape"):
+        protocol.array_view(step["obs"], (4, 3, 2))
 
 
 def test_unknown_option_names_fail_on_the_client() -> None:

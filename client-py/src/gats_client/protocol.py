@@ -197,3 +197,13 @@ def to_array(obs: dict[str, Any]) -> npt.NDArray[np.uint8]:
         raise ValueError(f"unsupported dtype {obs.get('dtype')!r}")
     shape = tuple(int(s) for s in obs["shape"])
     return np.frombuffer(obs["data"], dtype=np.uint8).reshape(shape).copy()
+
+
+def array_view(obs: dict[str, Any], shape: tuple[int, ...]) -> npt.NDArray[np.uint8]:
+    """An ``Observation`` body of this ``shape`` as a read-only view of its bytes (no copy);
+    ``ValueError`` if it is of another dtype or shape."""
+    if obs.get("dtype") != "uint8" or tuple(int(s) for s in obs["shape"]) != shape:
+        raise ValueError(
+            f"expected a uint8 observation of shape {shape}, got {obs.get('dtype')!r} {obs.get('shape')}"
+        )
+    return np.frombuffer(obs["data"], dtype=np.uint8).reshape(shape)

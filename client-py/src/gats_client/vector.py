@@ -27,6 +27,11 @@ from .streaming import Streamer
 ArrayU8 = npt.NDArray[np.uint8]
 
 
+#: Info values of these exact types (not numpy scalars, not None) that every sub-env
+#: reports are stacked in one ``np.array`` call.
+_SCALARS = (int, float, bool)
+
+
 def stack_infos(infos: list[dict[str, Any]]) -> dict[str, Any]:
     """Gymnasium's vector info layout: ``infos[key]`` holds one entry per sub-env and
     ``infos["_" + key]`` says which sub-envs have it. A key that only some sub-envs
@@ -37,6 +42,13 @@ def stack_infos(infos: list[dict[str, Any]]) -> dict[str, Any]:
         keys.extend(k for k in info if k not in keys)
     out: dict[str, Any] = {}
     for key in keys:
+        values = [info.get(key) for info in infos]
+        kind = type(values[0])
+        if kind in _SCALARS and all(type(v) is kind for v in values):
+            # What every step reports (lives, frame numbers, return): one array at once.
+            out[key] = np.array(values)
+            out[f"_{key}"] = np.ones(len(infos), dtype=bool)
+            continue
         mask = np.array([info.get(key) is not None for info in infos], dtype=bool)
         present = [np.asarray(info[key]) for info in infos if info.get(key) is not None]
         if not present:
@@ -118,7 +130,12 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         return out
 
     def _collect(self, results: list[dict[str, Any]]) -> tuple[ArrayU8, dict[str, Any]]:
-        obs = np.stack([protocol.to_array(r["obs"]) for r in results])
+        # Each observation's bytes copied once, straight into the batch.
+        first = protocol.to_array(results[0]["obs"])
+        obs = np.empty((len(results), *first.shape), dtype=np.uint8)
+        obs[0] = first
+        for i, r in enumerate(results[1:], 1):
+            obs[i] = protocol.array_view(r["obs"], first.shape)
         return obs, stack_infos([r["info"] for r in results])
 
     def reset(
