@@ -60,9 +60,10 @@ def served_speed(
     srv = start(server, "--listen", endpoint, *args)
     out: dict[str, float] = {}
 
-    def vector(env_id: str, n: int, n_steps: int) -> float:
+    def vector(env_id: str, n: int, n_steps: int, settle_s: float = 0.0) -> float:
         vec = gym.make_vec(env_id, num_envs=n, endpoint=endpoint, namespace="bench")
         vec.reset(seed=seed)
+        time.sleep(settle_s)
         for _ in range(2):
             vec.step(vec.action_space.sample())
         t = time.perf_counter()
@@ -77,7 +78,10 @@ def served_speed(
             for n in (8, 32):
                 out[f"dream_vector{n}_frames_per_s"] = vector("gats/DreamPong-v0", n, steps)
         if "real" in parts:
-            out["real_vector16_steps_per_s"] = vector("gats/RealPong-v0", 16, steps * 8)
+            # The creates took the server's spare emulators; it loads new ones (a ROM load,
+            # ~0.15 s each here) on a thread of its own, which would share the cores with
+            # the measured steps: wait them out.
+            out["real_vector16_steps_per_s"] = vector("gats/RealPong-v0", 16, steps * 8, settle_s=3.0)
             env = gats_client.RealPongEnv(endpoint=endpoint, namespace="bench")
             env.reset(seed=seed)
             lat = []

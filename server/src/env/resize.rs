@@ -180,9 +180,13 @@ fn horizontal_k<const K: usize>(xs: &[usize], xa: &[f32], row: &[u8], out: &mut 
     }
 }
 
-/// OpenCV's `saturate_cast<uchar>(float)`: round half to even, then clamp.
+/// OpenCV's `saturate_cast<uchar>(float)`: round half to even, then clamp (the same as
+/// clamping first). Adding and taking away 2^23 rounds a float in [0, 2^22) to an integer
+/// half to even in the default rounding mode: `round_ties_even` is a call to `rintf` on
+/// x86-64's baseline (no SSE4.1 `roundss`), 1.5 % of a served real vector env's CPU.
 fn saturate_u8(v: f32) -> u8 {
-    v.round_ties_even().clamp(0.0, 255.0) as u8
+    const TWO_POW_23: f32 = 8_388_608.0;
+    ((v.clamp(0.0, 255.0) + TWO_POW_23) - TWO_POW_23) as u8
 }
 
 #[cfg(test)]
@@ -233,5 +237,14 @@ mod tests {
         assert_eq!(saturate_u8(3.5), 4);
         assert_eq!(saturate_u8(-3.0), 0);
         assert_eq!(saturate_u8(300.0), 255);
+        assert_eq!(saturate_u8(255.4), 255);
+        assert_eq!(saturate_u8(-0.4), 0);
+        // Every half and its neighbours in range, against the library's rounding.
+        for i in 0..=510 {
+            for v in [i as f32 / 2.0, i as f32 / 2.0 - 1e-3, i as f32 / 2.0 + 1e-3] {
+                let expect = v.round_ties_even().clamp(0.0, 255.0) as u8;
+                assert_eq!(saturate_u8(v), expect, "{v}");
+            }
+        }
     }
 }
