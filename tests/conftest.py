@@ -109,8 +109,14 @@ def freeze(server: Server) -> None:
     tasks = Path(f"/proc/{pid}/task")
     deadline = time.monotonic() + 2
     while time.monotonic() < deadline:
-        # The state is the field after the parenthesised command name, which may hold spaces.
-        states = [(t / "stat").read_text().rsplit(")", 1)[1].split()[0] for t in tasks.iterdir()]
+        states = []
+        for t in tasks.iterdir():
+            try:
+                stat = (t / "stat").read_text()
+            except FileNotFoundError:  # a thread that has just exited
+                continue
+            # The state is the field after the parenthesised command name (it may hold spaces).
+            states.append(stat.rsplit(")", 1)[1].split()[0])
         if all(state in ("T", "t") for state in states):
             return
         time.sleep(0.001)
