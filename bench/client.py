@@ -27,30 +27,11 @@ import ale_py
 import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation
+from servers import single_round, vector_round
 
 import gats_client
 
 gym.register_envs(ale_py)
-
-
-def single_round(env: gym.Env[np.ndarray, int], steps: int, rng: np.random.Generator) -> list[float]:
-    lat = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        _, _, term, trunc, _ = env.step(int(rng.integers(6)))
-        if term or trunc:
-            env.reset()
-        lat.append(time.perf_counter() - t)
-    return lat
-
-
-def vector_round(venv: gats_client.RealPongVectorEnv, steps: int, rng: np.random.Generator) -> float:
-    n = venv.num_envs
-    batches = max(1, steps // n)
-    t = time.perf_counter()
-    for _ in range(batches):
-        venv.step(rng.integers(6, size=n))
-    return batches * n / (time.perf_counter() - t)
 
 
 def envpool_round(pool: Any, steps: int, rng: np.random.Generator) -> float:

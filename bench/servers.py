@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 
 import gats_client
 
@@ -43,6 +44,28 @@ def start(binary: str, *args: str) -> subprocess.Popen[str]:
     return p
 
 
+def single_round(env: gym.Env[np.ndarray, int], steps: int, rng: np.random.Generator) -> list[float]:
+    """Per-step latencies (s) of ``steps`` random steps of ``env``, resetting at episode ends."""
+    lat = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        _, _, term, trunc, _ = env.step(int(rng.integers(6)))
+        if term or trunc:
+            env.reset()
+        lat.append(time.perf_counter() - t)
+    return lat
+
+
+def vector_round(venv: gats_client.RealPongVectorEnv, steps: int, rng: np.random.Generator) -> float:
+    """Agent steps/s of about ``steps`` random steps of a vector env, one batch per step."""
+    n = venv.num_envs
+    batches = max(1, steps // n)
+    t = time.perf_counter()
+    for _ in range(batches):
+        venv.step(rng.integers(6, size=n))
+    return batches * n / (time.perf_counter() - t)
+
+
 #: The parts of ``served_speed``, each a set of rows.
 PARTS = ("dream", "real", "plan")
 
@@ -60,16 +83,14 @@ def served_speed(
     srv = start(server, "--listen", endpoint, *args)
     out: dict[str, float] = {}
 
+    rng = np.random.default_rng(seed)
+
     def vector(env_id: str, n: int, n_steps: int, settle_s: float = 0.0) -> float:
         vec = gym.make_vec(env_id, num_envs=n, endpoint=endpoint, namespace="bench")
         vec.reset(seed=seed)
         time.sleep(settle_s)
-        for _ in range(2):
-            vec.step(vec.action_space.sample())
-        t = time.perf_counter()
-        for _ in range(n_steps):
-            vec.step(vec.action_space.sample())
-        rate = n * n_steps / (time.perf_counter() - t)
+        vector_round(vec, 2 * n, rng)  # warm-up
+        rate = vector_round(vec, n_steps * n, rng)
         vec.close()
         return rate
 
@@ -84,14 +105,7 @@ def served_speed(
             out["real_vector16_steps_per_s"] = vector("gats/RealPong-v0", 16, steps * 8, settle_s=3.0)
             env = gats_client.RealPongEnv(endpoint=endpoint, namespace="bench")
             env.reset(seed=seed)
-            lat = []
-            for _ in range(steps * 20):
-                t = time.perf_counter()
-                _, _, term, trunc, _ = env.step(env.action_space.sample())
-                lat.append((time.perf_counter() - t) * 1e3)
-                if term or trunc:
-                    env.reset()
-            out["real_step_p50_ms"] = statistics.median(lat)
+            out["real_step_p50_ms"] = statistics.median(single_round(env, steps * 20, rng)) * 1e3
             env.close()
         if "plan" in parts:
             single = gats_client.DreamPongEnv(endpoint=endpoint, namespace="bench")
