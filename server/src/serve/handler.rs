@@ -76,8 +76,11 @@ pub struct Service<S: Simulator> {
     classes: ActionClasses,
     events: Vec<Arc<dyn EventSink>>,
     /// The threads batch ops run on, started at the first batch and kept (`None` where
-    /// they could not be started: ops then run on the request's thread).
+    /// they could not be started: ops then run on the request's thread): model steps on
+    /// `batch_pool` ([`MAX_BATCH_THREADS`]), emulator-only batches on `emulator_pool`
+    /// (one thread per core, the request's own thread among them).
     batch_pool: std::sync::OnceLock<Option<rayon::ThreadPool>>,
+    emulator_pool: std::sync::OnceLock<Option<rayon::ThreadPool>>,
 }
 
 /// Creates admitted at once. Past the ROM's spare emulators each loads the ROM into a new
@@ -183,6 +186,7 @@ impl<S: Simulator> Service<S> {
             model_info: None,
             events: Vec::new(),
             batch_pool: std::sync::OnceLock::new(),
+            emulator_pool: std::sync::OnceLock::new(),
         }
     }
 
@@ -685,21 +689,32 @@ impl<S: Simulator> Service<S> {
         })
     }
 
-    /// The batch threads: [`MAX_BATCH_THREADS`] kept between requests (a thread of its
-    /// own per op, spawned per request, cost ~0.1 ms each on 2 cores: 4 ms of a 32-env
-    /// vector step's wait for its model call). A pool of their own, not rayon's global
-    /// one: ops block on the model worker, whose products run on the global pool.
-    fn batch_pool(&self) -> Option<&rayon::ThreadPool> {
-        self.batch_pool
-            .get_or_init(|| {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(MAX_BATCH_THREADS)
-                    .thread_name(|i| format!("gats-batch-{i}"))
-                    .build()
-                    .map_err(|e| tracing::warn!("no batch threads ({e}): batch ops run in turn"))
-                    .ok()
-            })
-            .as_ref()
+    /// The batch threads: [`MAX_BATCH_THREADS`] kept between requests for batches with
+    /// model steps (a thread of its own per op, spawned per request, cost ~0.1 ms each on
+    /// 2 cores: 4 ms of a 32-env vector step's wait for its model call), and one per core
+    /// but one for emulator-only batches, whose request thread works beside them (on the
+    /// big pool, idle threads woke and searched for work beside every emulator step). Pools
+    /// of their own, not rayon's global one: ops block on the model worker, whose products
+    /// run on the global pool.
+    fn pool(&self, model_steps: bool) -> Option<&rayon::ThreadPool> {
+        let (cell, threads, name) = if model_steps {
+            (&self.batch_pool, MAX_BATCH_THREADS, "gats-batch")
+        } else {
+            (
+                &self.emulator_pool,
+                self.threads.saturating_sub(1).max(1),
+                "gats-emulator",
+            )
+        };
+        cell.get_or_init(|| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(move |i| format!("{name}-{i}"))
+                .build()
+                .map_err(|e| tracing::warn!("no {name} threads ({e}): batch ops run in turn"))
+                .ok()
+        })
+        .as_ref()
     }
 
     fn batch_op(&self, op: &BatchOp) -> BatchResult {
@@ -766,13 +781,18 @@ impl<S: Simulator> Service<S> {
                 });
             *results[i].lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
         };
-        match self.batch_pool() {
-            Some(pool) => pool.scope(|s| {
-                for _ in 0..workers {
+        // Model steps all on the pool's threads; of emulator steps, one share on this one.
+        let here = usize::from(model_ops == 0);
+        match self.pool(model_ops > 0) {
+            Some(pool) if workers > here => pool.in_place_scope(|s| {
+                for _ in here..workers {
                     s.spawn(|_| work());
                 }
+                if here == 1 {
+                    work();
+                }
             }),
-            None => work(),
+            _ => work(),
         }
         let results = results
             .into_iter()
