@@ -36,6 +36,81 @@ pub const ACTION_NAMES: [&str; 18] = [
 
 static QUIET: Once = Once::new();
 
+/// Grayscale screens exactly as [`Ale::screen_grayscale`] makes them, but made row by
+/// row from the raw palette indices, and only for the rows whose indices differ from the
+/// last screen this converter made (in Pong, between two frames, the ball's and the
+/// paddles' rows): ALE converts every pixel of every screen, 7 % of a served real env's
+/// CPU. The grey level of each palette index is learnt from ALE's own conversion of the
+/// first screen that shows it, so the result is ALE's by construction. Any emulator's
+/// screens may be passed in any order (the comparison is by content). 100 KB.
+#[derive(Clone)]
+pub struct GrayScreens {
+    /// Grey level of each palette index; above 255: not yet seen.
+    lut: [u16; 256],
+    /// The last screen's raw indices and their grey levels.
+    raw: Vec<u8>,
+    gray: Vec<u8>,
+    /// The screen being converted.
+    next: Vec<u8>,
+    /// Whether `raw` and `gray` hold a screen.
+    primed: bool,
+}
+
+impl Default for GrayScreens {
+    fn default() -> Self {
+        let n = SCREEN_HEIGHT * SCREEN_WIDTH;
+        GrayScreens {
+            lut: [u16::MAX; 256],
+            raw: vec![0; n],
+            gray: vec![0; n],
+            next: vec![0; n],
+            primed: false,
+        }
+    }
+}
+
+impl GrayScreens {
+    /// The emulator's screen in grayscale into `out` (210×160).
+    pub fn fetch(&mut self, ale: &mut Ale, out: &mut [u8]) {
+        ale.screen_raw(&mut self.next);
+        if !self.convert_changed_rows() {
+            // A palette index not seen before: learn the screen's from ALE, then again.
+            ale.screen_grayscale(out);
+            for (&p, &g) in self.next.iter().zip(out.iter()) {
+                self.lut[p as usize] = g as u16;
+            }
+            self.primed = false;
+            let known = self.convert_changed_rows();
+            debug_assert!(known);
+        }
+        std::mem::swap(&mut self.raw, &mut self.next);
+        self.primed = true;
+        out.copy_from_slice(&self.gray);
+    }
+
+    /// Converts the rows of `next` that differ from `raw` into `gray`; false (leaving
+    /// `gray` part-made) where an index has no grey level yet.
+    fn convert_changed_rows(&mut self) -> bool {
+        let mut unknown = 0u16;
+        for ((next, raw), gray) in self
+            .next
+            .chunks_exact(SCREEN_WIDTH)
+            .zip(self.raw.chunks_exact(SCREEN_WIDTH))
+            .zip(self.gray.chunks_exact_mut(SCREEN_WIDTH))
+        {
+            if self.primed && next == raw {
+                continue;
+            }
+            for (g, &p) in gray.iter_mut().zip(next) {
+                let v = self.lut[p as usize];
+                unknown |= v & 0xFF00;
+                *g = v as u8;
+            }
+        }
+        unknown == 0
+    }
+}
+
 /// One emulator. Not shared between threads at once (`Send`, not `Sync`).
 pub struct Ale {
     ptr: *mut ale_sys::ALEInterface,
@@ -369,6 +444,13 @@ impl Ale {
         unsafe { ale_sys::getScreenGrayscale(self.ptr, out.as_mut_ptr()) }
     }
 
+    /// Writes the raw screen (210×160 palette indices) into `out`.
+    pub fn screen_raw(&mut self, out: &mut [u8]) {
+        assert_eq!(out.len(), SCREEN_HEIGHT * SCREEN_WIDTH);
+        // SAFETY: out holds exactly one screen of one-byte pixels.
+        unsafe { ale_sys::getScreen(self.ptr, out.as_mut_ptr()) }
+    }
+
     /// Writes the RGB screen (210×160×3) into `out`.
     pub fn screen_rgb(&mut self, out: &mut [u8]) {
         assert_eq!(out.len(), SCREEN_HEIGHT * SCREEN_WIDTH * 3);
@@ -444,6 +526,36 @@ pub(super) mod tests {
                 (screen.clone(), ale.ram(), counters.0, counters.1)
             })
             .collect()
+    }
+
+    #[test]
+    fn gray_screens_are_ales_own_for_every_screen() {
+        // One converter fed every frame of two emulators in turn (different games: one
+        // reset often), each fetch against ALE's conversion of the same screen.
+        let rom = Rom::locate(None).expect("these tests need the ROM: run scripts/setup");
+        let (mut a, mut b) = (Ale::new(&rom, 0), Ale::new(&rom, 1));
+        let actions = a.minimal_actions();
+        let mut gray = GrayScreens::default();
+        let n = SCREEN_HEIGHT * SCREEN_WIDTH;
+        let (mut want, mut got) = (vec![0u8; n], vec![0u8; n]);
+        let mut x: u64 = 0x2545_F491_4F6C_DD1D;
+        let mut changed = 0;
+        for t in 0..3000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let ale = if t % 3 == 0 { &mut b } else { &mut a };
+            ale.act(actions[(x >> 40) as usize % actions.len()]);
+            if t % 700 == 0 {
+                ale.reset_game();
+            }
+            ale.screen_grayscale(&mut want);
+            let before = got.clone();
+            gray.fetch(ale, &mut got);
+            assert!(got == want, "screen {t}");
+            changed += usize::from(got != before);
+        }
+        assert!(changed > 1000, "the screens changed ({changed} of 3000)");
     }
 
     #[test]

@@ -4,8 +4,8 @@
 //! (padding with the reset frame), with sticky actions done here per emulator frame
 //! with our own seeded RNG, exactly where ALE does them.
 
-use super::ale::{Ale, Ram, ACTION_NAMES, RAM_BYTES, SCREEN_HEIGHT, SCREEN_WIDTH};
-use super::resize::AreaResize;
+use super::ale::{Ale, GrayScreens, Ram, ACTION_NAMES, RAM_BYTES, SCREEN_HEIGHT, SCREEN_WIDTH};
+use super::resize::{AreaResize, RowCachedResize};
 use super::rom::Rom;
 use gats_schemas::{EnvOptions, StepInfo};
 use rand::{Rng, SeedableRng};
@@ -149,7 +149,8 @@ pub struct AtariEnv {
     actions: Vec<i32>,
     rng: Pcg64,
     seeded: bool,
-    resize: AreaResize,
+    resize: RowCachedResize,
+    gray: GrayScreens,
     /// AtariPreprocessing's `obs_buffer[0]` and `[1]`.
     buf: [Vec<u8>; 2],
     /// The RAM at the frames of `buf` (not in snapshots: only for detector checks).
@@ -180,7 +181,8 @@ impl AtariEnv {
             actions,
             rng: Pcg64::seed_from_u64(0),
             seeded: false,
-            resize: AreaResize::new(SCREEN_HEIGHT, SCREEN_WIDTH, s, s),
+            resize: RowCachedResize::new(AreaResize::new(SCREEN_HEIGHT, SCREEN_WIDTH, s, s)),
+            gray: GrayScreens::default(),
             buf: [vec![0; RAW], vec![0; RAW]],
             rams: [[0; RAM_BYTES]; 2],
             stack: vec![vec![0; s * s]; options.stack_size as usize],
@@ -250,7 +252,7 @@ impl AtariEnv {
             }
         }
         let [b0, b1] = &mut self.buf;
-        self.ale.screen_grayscale(b0);
+        self.gray.fetch(&mut self.ale, b0);
         b1.fill(0);
         let frame = self.pooled_frame();
         for f in &mut self.stack {
@@ -284,10 +286,10 @@ impl AtariEnv {
                 break;
             }
             if fs >= 2 && t == fs - 2 {
-                self.ale.screen_grayscale(&mut self.buf[1]);
+                self.gray.fetch(&mut self.ale, &mut self.buf[1]);
                 self.rams[1] = self.ale.ram();
             } else if t == fs - 1 {
-                self.ale.screen_grayscale(&mut self.buf[0]);
+                self.gray.fetch(&mut self.ale, &mut self.buf[0]);
                 self.rams[0] = self.ale.ram();
             }
         }

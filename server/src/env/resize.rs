@@ -113,16 +113,34 @@ impl AreaResize {
 
     /// Resizes `src` (row-major `src_h×src_w`) into `dst` (`dst_h×dst_w`).
     pub fn apply(&self, src: &[u8], dst: &mut [u8]) {
+        self.apply_reusing(src, dst, None);
+    }
+
+    /// [`AreaResize::apply`], but where `prev` is `(an earlier source, its result)`, each
+    /// destination row whose source rows are all unchanged is copied from that result.
+    fn apply_reusing(&self, src: &[u8], dst: &mut [u8], prev: Option<(&[u8], &[u8])>) {
         assert_eq!(src.len(), self.src_h * self.src_w, "source size");
         assert_eq!(dst.len(), self.dst_h * self.dst_w, "destination size");
-        let w = self.dst_w;
+        let (w, sw) = (self.dst_w, self.src_w);
+        fn row(img: &[u8], si: usize, sw: usize) -> &[u8] {
+            &img[si * sw..(si + 1) * sw]
+        }
         let mut xbuf = vec![0f32; w];
         let mut sum = vec![0f32; w];
         let mut cached = usize::MAX;
-        for (taps, out) in self.rows.iter().zip(dst.chunks_exact_mut(w)) {
+        for (y, (taps, out)) in self.rows.iter().zip(dst.chunks_exact_mut(w)).enumerate() {
+            if let Some((ps, pd)) = prev {
+                if taps
+                    .iter()
+                    .all(|&(si, _)| row(src, si, sw) == row(ps, si, sw))
+                {
+                    out.copy_from_slice(&pd[y * w..(y + 1) * w]);
+                    continue;
+                }
+            }
             for (k, &(si, beta)) in taps.iter().enumerate() {
                 if si != cached {
-                    self.horizontal(&src[si * self.src_w..(si + 1) * self.src_w], &mut xbuf);
+                    self.horizontal(row(src, si, sw), &mut xbuf);
                     cached = si;
                 }
                 if k == 0 {
@@ -163,6 +181,39 @@ impl AreaResize {
                 }
             }
         }
+    }
+}
+
+/// An [`AreaResize`] that keeps its last source and result and recomputes only the
+/// destination rows whose source rows changed: between two Atari frames most rows do not
+/// (in Pong, the ball's and the paddles' rows), so a step's resize is mostly row compares
+/// and copies. Checked by content, not by who called: any source gives exactly
+/// [`AreaResize::apply`]'s result, whatever came before it.
+#[derive(Debug, Clone)]
+pub struct RowCachedResize {
+    resize: AreaResize,
+    /// The last source and its result; empty before the first.
+    src: Vec<u8>,
+    dst: Vec<u8>,
+}
+
+impl RowCachedResize {
+    pub fn new(resize: AreaResize) -> Self {
+        RowCachedResize {
+            resize,
+            src: Vec::new(),
+            dst: Vec::new(),
+        }
+    }
+
+    /// [`AreaResize::apply`], reusing the rows the last call's source shares with `src`.
+    pub fn apply(&mut self, src: &[u8], dst: &mut [u8]) {
+        let prev = (!self.src.is_empty()).then_some((&self.src[..], &self.dst[..]));
+        self.resize.apply_reusing(src, dst, prev);
+        self.src.clear();
+        self.src.extend_from_slice(src);
+        self.dst.clear();
+        self.dst.extend_from_slice(dst);
     }
 }
 
@@ -228,6 +279,42 @@ mod tests {
                 "{} vs {expect}",
                 dst[y * 84 + 10]
             );
+        }
+    }
+
+    #[test]
+    fn the_row_cache_gives_the_full_resize_of_every_frame() {
+        // Frames that change a few rows at a time (a moving block), then wholly (a new
+        // frame unrelated to the last), then not at all: each must come out exactly as a
+        // fresh resize of it, the rows copied from the last result included.
+        let full = AreaResize::new(210, 160, 84, 84);
+        let mut cached = RowCachedResize::new(full.clone());
+        let mut frames = Vec::new();
+        for t in 0..40usize {
+            let mut f = vec![87u8; 210 * 160];
+            for y in (3 * t)..(3 * t + 7) {
+                for x in (t * 2)..(t * 2 + 5) {
+                    f[y * 160 + x] = 236;
+                }
+            }
+            frames.push(f);
+        }
+        let mut x: u32 = 12345;
+        frames.push(
+            (0..210 * 160)
+                .map(|_| {
+                    x = x.wrapping_mul(1_103_515_245).wrapping_add(12345);
+                    (x >> 24) as u8
+                })
+                .collect(),
+        );
+        frames.push(frames[frames.len() - 1].clone());
+        frames.push(frames[5].clone());
+        for (i, f) in frames.iter().enumerate() {
+            let (mut a, mut b) = (vec![0; 84 * 84], vec![1; 84 * 84]);
+            full.apply(f, &mut a);
+            cached.apply(f, &mut b);
+            assert_eq!(a, b, "frame {i}");
         }
     }
 
