@@ -37,7 +37,7 @@ def python_round(env: gym.Env[np.ndarray, int], steps: int, rng: np.random.Gener
 
 def rust_round(steps: int) -> float:
     out = subprocess.run(
-        [*CARGO_BENCH, "--rounds", "1", "--steps", str(steps)],
+        [*CARGO_BENCH, "--rounds", "1", "--steps", str(steps), "--preprocessing", "0"],
         cwd=ROOT,
         check=True,
         capture_output=True,

@@ -11,6 +11,7 @@
 //! `MEDIAN gray_rows_us`: per screen, both on every screen), and over those steps'
 //! max-pooled frames the full area resize against the row-cached one (`MEDIAN
 //! resize_full_us`, `MEDIAN resize_cached_us`, rounds alternating); each with its ratio.
+//! `--preprocessing 0` leaves that part out (`bench/env.py` wants the env's rounds only).
 
 mod common;
 use common::{arg, median};
@@ -48,7 +49,9 @@ fn main() {
     }
     rates.sort_by(f64::total_cmp);
     println!("MEDIAN rust_env {:.1}", rates[rates.len() / 2]);
-    resize_rounds(&rom, rounds);
+    if arg("--preprocessing", 1) != 0 {
+        resize_rounds(&rom, rounds);
+    }
 }
 
 /// Per-screen µs of the two grayscale conversions, then per-frame µs of the full and the
