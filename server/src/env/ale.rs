@@ -74,14 +74,12 @@ impl GrayScreens {
     pub fn fetch(&mut self, ale: &mut Ale, out: &mut [u8]) {
         ale.screen_raw(&mut self.next);
         if !self.convert_changed_rows() {
-            // A palette index not seen before: learn the screen's from ALE, then again.
-            ale.screen_grayscale(out);
-            for (&p, &g) in self.next.iter().zip(out.iter()) {
+            // A palette index not seen before: this screen is ALE's conversion, and its
+            // grey levels are learnt from it.
+            ale.screen_grayscale(&mut self.gray);
+            for (&p, &g) in self.next.iter().zip(&self.gray) {
                 self.lut[p as usize] = g as u16;
             }
-            self.primed = false;
-            let known = self.convert_changed_rows();
-            debug_assert!(known);
         }
         std::mem::swap(&mut self.raw, &mut self.next);
         self.primed = true;
