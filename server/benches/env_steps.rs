@@ -33,10 +33,7 @@ fn main() {
     for _ in 0..rounds {
         let start = Instant::now();
         for _ in 0..steps {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            let s = env.step((x % 6) as i64).expect("step");
+            let s = env.step((xorshift(&mut x) % 6) as i64).expect("step");
             // Like a Gymnasium user, take the observation out every step.
             env.write_observation(&mut obs);
             if s.terminated || s.truncated {
@@ -67,10 +64,7 @@ fn resize_rounds(rom: &Rom, rounds: usize) {
     let mut frames = Vec::new();
     let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
     for i in 0..2000 {
-        x ^= x << 13;
-        x ^= x >> 7;
-        x ^= x << 17;
-        let act = actions[(x % actions.len() as u64) as usize];
+        let act = actions[(xorshift(&mut x) % actions.len() as u64) as usize];
         for t in 0..4 {
             ale.act(act);
             if t < 2 {
@@ -123,4 +117,12 @@ fn resize_rounds(rom: &Rom, rounds: usize) {
     println!("MEDIAN resize_full_us {f:.2}");
     println!("MEDIAN resize_cached_us {c:.2}");
     println!("RATIO resize_full_over_cached {:.2}", f / c);
+}
+
+/// The next number of a xorshift64 stream (the actions of both parts).
+fn xorshift(x: &mut u64) -> u64 {
+    *x ^= *x << 13;
+    *x ^= *x >> 7;
+    *x ^= *x << 17;
+    *x
 }
