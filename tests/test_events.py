@@ -3,6 +3,8 @@ session it watches, in order, with what the session's client was answered."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 
@@ -156,3 +158,22 @@ def test_a_streamed_session_closed_under_its_client_is_unknown_env(emulator_serv
             env.step(0)
     finally:
         env.close()
+
+
+def test_a_script_that_dies_with_streams_open_still_exits(emulator_server: Server) -> None:
+    # Event stream subscribers still declared at interpreter exit deadlocked Zenoh's
+    # shutdown: a script that raised with a streamed env (or an EventStream) open never
+    # ended. It must end, with the exception's status.
+    script = (
+        "import gats_client\n"
+        "from gats_client.events import EventStream\n"
+        f"kw = {{'endpoint': {emulator_server.endpoint!r}, 'namespace': {emulator_server.namespace!r}}}\n"
+        "env = gats_client.RealPongEnv(stream=True, **kw)\n"
+        "env.reset(seed=0)\n"
+        "other = gats_client.RealPongEnv(**kw)\n"
+        "stream = EventStream(other.conn, other.env_id)\n"
+        "raise RuntimeError('the script failed')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1, out.stderr
+    assert "RuntimeError: the script failed" in out.stderr

@@ -18,6 +18,7 @@ import os
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -150,21 +151,49 @@ def _fleet(session: zenoh.Session, key: tuple[str, str | None, str], keys: proto
         return fleet
 
 
-def _undeclare_fleets() -> None:
-    """A Python callback still declared when the interpreter exits deadlocks Zenoh's
-    shutdown (the process never ends): the fleets' subscribers go first."""
+# Every other subscriber with a Python callback still declared (event streams not closed),
+# by id: undeclared at exit with the fleets'.
+_callback_subscribers: dict[int, Any] = {}
+
+
+def declare_callback_subscriber(
+    session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample], None]
+) -> Any:
+    """``session.declare_subscriber(key, callback)``, undeclared at interpreter exit if
+    :func:`undeclare_callback_subscriber` has not been called on it by then."""
+    subscriber = session.declare_subscriber(key, callback)
     with _lock:
-        fleets = list(_fleets.values())
+        _callback_subscribers[id(subscriber)] = subscriber
+    return subscriber
+
+
+def undeclare_callback_subscriber(subscriber: Any) -> None:
+    """Undeclares a subscriber of :func:`declare_callback_subscriber` (once: again is a
+    no-op)."""
+    with _lock:
+        declared = _callback_subscribers.pop(id(subscriber), None) is not None
+    if declared:
+        subscriber.undeclare()
+
+
+def _undeclare_callbacks() -> None:
+    """A Python callback still declared when the interpreter exits deadlocks Zenoh's
+    shutdown (the process never ends, after an uncaught exception too): the fleets'
+    subscribers and every event stream's go first."""
+    with _lock:
+        subscribers: list[Any] = [fleet.subscriber for fleet in _fleets.values()]
+        subscribers += _callback_subscribers.values()
         _fleets.clear()
-    for fleet in fleets:
+        _callback_subscribers.clear()
+    for subscriber in subscribers:
         with contextlib.suppress(Exception):
-            fleet.subscriber.undeclare()  # type: ignore[no-untyped-call]
+            subscriber.undeclare()
 
 
 # Before the interpreter waits for its threads (as concurrent.futures does): a plain
 # atexit hook runs after that wait, too late.
 _register = getattr(threading, "_register_atexit", atexit.register)
-_register(_undeclare_fleets)
+_register(_undeclare_callbacks)
 
 
 def _gone(server: str, why: str = "its liveliness token was dropped") -> ServerGone:
