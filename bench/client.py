@@ -11,7 +11,9 @@
 
     .venv/bin/python bench/client.py --endpoint tcp/127.0.0.1:7447 [--rounds 5] [--steps 1500]
 
-Needs a running release server (``bench/run`` starts one). Rounds are interleaved.
+Needs a running release server that lets one client hold the 42 sessions this opens at
+once (``bench/run`` starts one with ``--max-sessions-per-client 128``; the default is 32).
+Rounds are interleaved.
 Prints ``ROW <name> <value> <in-process value> <ratio>`` lines; for throughput the
 ratio is gats / in-process (goal >= 1.0 for the vector env).
 """
@@ -32,6 +34,9 @@ from servers import single_round, vector_round
 import gats_client
 
 gym.register_envs(ale_py)
+
+# Sessions open at once: the single env, the 8- and 16-env vector envs and the streamed pair.
+SESSIONS = 1 + 8 + 16 + 1 + 16
 
 
 def envpool_round(pool: Any, steps: int, rng: np.random.Generator) -> float:
@@ -66,6 +71,12 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=1500)
     args = p.parse_args()
     rng = np.random.default_rng(0)
+    cap = gats_client.Connection(args.endpoint).server_info["max_sessions_per_client"]
+    if cap < SESSIONS:
+        raise SystemExit(
+            f"this bench holds {SESSIONS} sessions at once and the server allows a client {cap}: "
+            f"start it with --max-sessions {SESSIONS} --max-sessions-per-client {SESSIONS} (or use bench/run)"
+        )
     local = FrameStackObservation(AtariPreprocessing(gym.make("ALE/Pong-v5", frameskip=1), noop_max=30), 4)
     local.reset(seed=0)
     remote = gats_client.RealPongEnv(endpoint=args.endpoint)
