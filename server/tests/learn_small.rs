@@ -5,7 +5,7 @@
 use clap::Parser;
 use gats_schemas::EnvOptions;
 use gats_server::env::{AtariEnv, Rom};
-use gats_server::learn::nets::{Agent, Chains, FRAMES, SIDE};
+use gats_server::learn::nets::{Agent, Chains, FRAMES, NET_NAMES, SIDE};
 use gats_server::learn::replay::{Replay, Taken};
 use gats_server::learn::Config;
 use gats_server::nets::Leaf;
@@ -435,4 +435,55 @@ fn a_q_prime_only_stage_distils_q_onto_generated_frames() {
         "Q' vs Q squared error {after:.2e}, before {before:.2e}"
     );
     assert_eq!(gen_before, gen_after, "the GDM was trained");
+}
+
+/// `--chain-weight` scales the long chains' part of the generator's loss: at 0 a chained
+/// update moves the GDM exactly as one without chains, at 1 it does not.
+#[test]
+fn the_chain_weight_scales_the_chains_part_of_the_gdm_loss() {
+    let replay = pong_replay(200, 4);
+    let base = [
+        "--ngf",
+        "8",
+        "--gan-batch",
+        "4",
+        "--rollout-len",
+        "2",
+        "--gdm-residual",
+        "true",
+        "--model-lr",
+        "1e-3",
+    ];
+    let gdm_after = |extra: &[&str]| {
+        let cfg = config(&[&base[..], extra].concat());
+        let mut rng = Pcg64::seed_from_u64(6);
+        let agent = Agent::new(&cfg, 6, &candle_core::Device::Cpu, &mut rng).unwrap();
+        let mut opts = agent.optimisers(&cfg).unwrap();
+        let mut chains = Chains::default();
+        // One update: the chains draw from `rng` after the rollout, so a second update's
+        // rollout would differ between the runs.
+        agent
+            .model_update(&mut opts, &mut chains, &replay, &cfg, 0, &mut rng)
+            .unwrap()
+            .expect("enough data");
+        assert_eq!(chains.len(), cfg.chain_batch);
+        // The GDM's weights, by name (one Adam step moves them by ±lr: too little to
+        // change a u8 frame of a fresh residual GDM, whose last layer starts at zero).
+        let gdm = &agent.vars[NET_NAMES.iter().position(|&n| n == "gdm").unwrap()];
+        let mut weights: Vec<(String, Vec<f32>)> = gdm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(name, v)| (name.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
+            .collect();
+        weights.sort_by(|a, b| a.0.cmp(&b.0));
+        weights
+    };
+    let plain = gdm_after(&[]);
+    let chains = ["--chain-batch", "4", "--chain-len", "8", "--chain-weight"];
+    let unweighted = gdm_after(&[&chains[..], &["0"]].concat()) == plain;
+    assert!(unweighted, "chains at weight 0 moved the GDM");
+    let weighted = gdm_after(&[&chains[..], &["1"]].concat()) == plain;
+    assert!(!weighted, "chains at weight 1 did not move the GDM");
 }

@@ -193,6 +193,11 @@ pub struct Config {
     #[arg(long, default_value_t = 32)]
     #[serde(default = "thirty_two")]
     pub chain_len: usize,
+    /// Weight of the chains' L1/L2 beside the rollout's, each a mean over its own samples:
+    /// 1 (every run before this flag) weighs a chain batch like the whole rollout batch.
+    #[arg(long, default_value_t = 1.0)]
+    #[serde(default = "one")]
+    pub chain_weight: f32,
     /// Model updates over which scheduled sampling moves from real to self-fed inputs.
     #[arg(long, default_value_t = 20_000)]
     pub self_feed_ramp: u64,
@@ -289,6 +294,9 @@ impl Config {
                 "batch sizes, --ngf, --rollout-len, --chain-len, --rp-updates and --n-step must be positive"
                     .into(),
             );
+        }
+        if !(self.chain_weight >= 0.0 && self.chain_weight.is_finite()) {
+            return Err("--chain-weight must be a finite number ≥ 0".into());
         }
         if self.replay_capacity < 1000 {
             return Err("--replay-capacity must be at least 1000 frames".into());

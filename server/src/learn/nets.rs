@@ -499,7 +499,9 @@ impl Agent {
         let mut chain_l1 = f32::NAN;
         if let Some((c1, c2)) = self.chain_step(chains, replay, cfg, rng)? {
             chain_l1 = c1.to_scalar()?;
-            g_loss = ((g_loss + (c1 * cfg.lambda_l1 as f64)?)? + (c2 * cfg.lambda_l2 as f64)?)?;
+            let w = cfg.chain_weight as f64;
+            g_loss = ((g_loss + (c1 * (cfg.lambda_l1 as f64 * w))?)?
+                + (c2 * (cfg.lambda_l2 as f64 * w))?)?;
         }
         opts.gdm.backward_step(&g_loss)?;
 
