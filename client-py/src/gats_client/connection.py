@@ -18,7 +18,6 @@ import os
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -102,8 +101,8 @@ class _Fleet:
         self.placing: Counter[str] = Counter()
         self.turn = itertools.count()
         self.alive: set[str] = set()
-        self.subscriber = session.liveliness().declare_subscriber(
-            keys.all_alive(), self._on_token, history=True
+        self.subscriber = track_callback_subscriber(
+            session.liveliness().declare_subscriber(keys.all_alive(), self._on_token, history=True)
         )
         # The tokens live now, before the first gathering (the subscriber's history
         # arrives in its own time).
@@ -151,26 +150,24 @@ def _fleet(session: zenoh.Session, key: tuple[str, str | None, str], keys: proto
         return fleet
 
 
-# Every other subscriber with a Python callback still declared (event streams not closed),
-# by id: undeclared at exit with the fleets'.
+# Every subscriber with a Python callback still declared (the fleets', event streams not
+# closed), by id: undeclared at exit. A lock of its own: fleets are made under `_lock`.
 _callback_subscribers: dict[int, Any] = {}
+_subscribers_lock = threading.Lock()
 
 
-def declare_callback_subscriber(
-    session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample], None]
-) -> Any:
-    """``session.declare_subscriber(key, callback)``, undeclared at interpreter exit if
-    :func:`undeclare_callback_subscriber` has not been called on it by then."""
-    subscriber = session.declare_subscriber(key, callback)
-    with _lock:
+def track_callback_subscriber(subscriber: Any) -> Any:
+    """Returns ``subscriber`` (one with a Python callback), to be undeclared at interpreter
+    exit if :func:`undeclare_callback_subscriber` has not been called on it by then."""
+    with _subscribers_lock:
         _callback_subscribers[id(subscriber)] = subscriber
     return subscriber
 
 
 def undeclare_callback_subscriber(subscriber: Any) -> None:
-    """Undeclares a subscriber of :func:`declare_callback_subscriber` (once: again is a
+    """Undeclares a subscriber of :func:`track_callback_subscriber` (once: again is a
     no-op)."""
-    with _lock:
+    with _subscribers_lock:
         declared = _callback_subscribers.pop(id(subscriber), None) is not None
     if declared:
         subscriber.undeclare()
@@ -178,12 +175,12 @@ def undeclare_callback_subscriber(subscriber: Any) -> None:
 
 def _undeclare_callbacks() -> None:
     """A Python callback still declared when the interpreter exits deadlocks Zenoh's
-    shutdown (the process never ends, after an uncaught exception too): the fleets'
-    subscribers and every event stream's go first."""
+    shutdown (the process never ends, after an uncaught exception too): every tracked
+    subscriber goes first."""
     with _lock:
-        subscribers: list[Any] = [fleet.subscriber for fleet in _fleets.values()]
-        subscribers += _callback_subscribers.values()
         _fleets.clear()
+    with _subscribers_lock:
+        subscribers = list(_callback_subscribers.values())
         _callback_subscribers.clear()
     for subscriber in subscribers:
         with contextlib.suppress(Exception):

@@ -12,7 +12,7 @@ from typing import Any
 import zenoh
 
 from . import protocol
-from .connection import Connection, declare_callback_subscriber, undeclare_callback_subscriber
+from .connection import Connection, track_callback_subscriber, undeclare_callback_subscriber
 from .errors import EventsMissed, RequestTimeout
 
 
@@ -44,7 +44,9 @@ class EventStream:
         self._overflowed = False
         self._last_seq: int | None = None
         self._closed = False
-        self._subscriber = declare_callback_subscriber(connection.session, self.key, self._on_sample)
+        self._subscriber = track_callback_subscriber(
+            connection.session.declare_subscriber(self.key, self._on_sample)
+        )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
