@@ -71,15 +71,15 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=1500)
     args = p.parse_args()
     rng = np.random.default_rng(0)
-    cap = gats_client.Connection(args.endpoint).server_info["max_sessions_per_client"]
+    local = FrameStackObservation(AtariPreprocessing(gym.make("ALE/Pong-v5", frameskip=1), noop_max=30), 4)
+    local.reset(seed=0)
+    remote = gats_client.RealPongEnv(endpoint=args.endpoint)
+    cap = remote.conn.server_info["max_sessions_per_client"]
     if cap < SESSIONS:
         raise SystemExit(
             f"this bench holds {SESSIONS} sessions at once and the server allows a client {cap}: "
             f"start it with --max-sessions {SESSIONS} --max-sessions-per-client {SESSIONS} (or use bench/run)"
         )
-    local = FrameStackObservation(AtariPreprocessing(gym.make("ALE/Pong-v5", frameskip=1), noop_max=30), 4)
-    local.reset(seed=0)
-    remote = gats_client.RealPongEnv(endpoint=args.endpoint)
     remote.reset(seed=0)
     vecs = {n: gats_client.RealPongVectorEnv(n, endpoint=args.endpoint) for n in (8, 16)}
     for v in vecs.values():
