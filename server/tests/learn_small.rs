@@ -4,6 +4,7 @@
 
 use clap::Parser;
 use gats_schemas::EnvOptions;
+use gats_server::ckpt::tensors_of;
 use gats_server::env::{AtariEnv, Rom};
 use gats_server::learn::nets::{Agent, Chains, FRAMES, NET_NAMES, SIDE};
 use gats_server::learn::replay::{Replay, Taken};
@@ -470,12 +471,9 @@ fn the_chain_weight_scales_the_chains_part_of_the_gdm_loss() {
         // The GDM's weights, by name (one Adam step moves them by ±lr: too little to
         // change a u8 frame of a fresh residual GDM, whose last layer starts at zero).
         let gdm = &agent.vars[NET_NAMES.iter().position(|&n| n == "gdm").unwrap()];
-        let mut weights: Vec<(String, Vec<f32>)> = gdm
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(name, v)| (name.clone(), v.flatten_all().unwrap().to_vec1().unwrap()))
+        let mut weights: Vec<(String, Vec<f32>)> = tensors_of(gdm)
+            .into_iter()
+            .map(|(name, t)| (name, t.flatten_all().unwrap().to_vec1().unwrap()))
             .collect();
         weights.sort_by(|a, b| a.0.cmp(&b.0));
         weights
