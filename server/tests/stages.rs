@@ -316,3 +316,64 @@ fn stages_chain_from_an_export() {
         let _ = std::fs::remove_dir_all(d);
     }
 }
+
+/// `--gdm-serve-latent`: the model stage measures the prior on its dataset, keeps it
+/// through an export (the served nets then draw the bit), and the flag is refused where
+/// no dataset is there to measure it on.
+#[test]
+fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
+    let rom = rom();
+    let opts = EnvOptions {
+        repeat_action_probability: 0.0,
+        ..EnvOptions::default()
+    };
+    // Random play from a reset: the first serve comes 14 steps in, then points.
+    let data = tmp("latent-data");
+    stages::collect(&rom, None, opts, 400, 4, &data, true).unwrap();
+    let (replay, _) = stages::load_dataset(&data).unwrap();
+    let (want, hidden) = gats_server::nets::latent::hazard(replay.transitions()).unwrap();
+    assert!(
+        want > 0.0 && want < 1.0 && hidden > 10,
+        "{want} over {hidden}"
+    );
+
+    let latent = |cfg: Config| Config {
+        gdm_serve_latent: true,
+        ..cfg
+    };
+    let out = tmp("latent-model");
+    let inputs = StageInputs {
+        data: &data,
+        init_from: None,
+        q_from: None,
+        updates: 2,
+    };
+    let mut stage = ModelStage::new(latent(tiny()), inputs, &out).unwrap();
+    assert_eq!(stage.cfg.gdm_serve_hazard, want);
+    stage.run(1, 2, true).unwrap();
+    drop(stage);
+    assert_eq!(
+        ModelStage::resume(&out, None).unwrap().cfg.gdm_serve_hazard,
+        want,
+        "a resumed stage keeps its prior"
+    );
+    let served = tmp("latent-served");
+    gats_train(&[
+        "export",
+        "--model",
+        out.to_str().unwrap(),
+        "--out",
+        served.to_str().unwrap(),
+    ]);
+    let (nets, meta) = gats_server::nets::Nets::load(&served).unwrap();
+    assert_eq!(meta.config.nets.gdm_serve_hazard, want);
+    assert!(nets.has_serve_latent());
+
+    let err = Trainer::new(latent(tiny()), &rom, &tmp("latent-train"))
+        .err()
+        .expect("train --gdm-serve-latent accepted");
+    assert!(err.to_string().contains("model-stage flag"), "{err}");
+    for d in [data, out, served, tmp("latent-train")] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}

@@ -135,6 +135,17 @@ pub struct Config {
     #[arg(long, default_value_t = 0.0)]
     #[serde(default)]
     pub gdm_delta_shrink: f32,
+    /// Model stage: give the GDM the serve latent (`server/src/nets/latent.rs`): where no
+    /// frame of a stack shows the ball, its noise plane says whether the next frame does
+    /// (read from the data in training, drawn at the prior hazard in generation), so that
+    /// the dream serves after a point. The hazard is measured on the stage's dataset.
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    #[serde(default)]
+    pub gdm_serve_latent: bool,
+    /// The serve latent's prior hazard, set by the model stage from its dataset (0: none).
+    #[arg(skip)]
+    #[serde(default)]
+    pub gdm_serve_hazard: f32,
     /// Standard deviation of the GDM's Gaussian noise plane. At 1 it drowns the ball (a
     /// one- or two-pixel object) in the first layer. Runs saved before this flag used 1.
     #[arg(long, default_value_t = 0.1)]
@@ -263,6 +274,7 @@ impl Config {
             gdm_delta_scale: self.gdm_delta_scale,
             gdm_noise_std: self.gdm_noise_std,
             gdm_delta_shrink: self.gdm_delta_shrink,
+            gdm_serve_hazard: self.gdm_serve_hazard,
         }
     }
 

@@ -10,7 +10,7 @@ use crate::nets::critic::Critic;
 use crate::nets::q::QNet;
 use crate::nets::rp::reward_class;
 use crate::nets::sn::SN_SUFFIX;
-use crate::nets::{noise, one_hot, seeded_init, signed_frames, to_u8_frames, unit_frames};
+use crate::nets::{draw_noise, one_hot, seeded_init, signed_frames, to_u8_frames, unit_frames};
 pub use crate::nets::{Leaf, FRAMES, PIX, SIDE};
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{VarBuilder, VarMap};
@@ -443,9 +443,18 @@ impl Agent {
         let mut fake0 = None;
         let mut real0 = None;
         let mut prev = first.narrow(1, FRAMES - 1, 1)?;
+        // The stacks as bytes, for the serve latent's bits (kept only with a latent).
+        let latent = self.has_serve_latent();
+        let mut cur_bytes = if latent {
+            stacks(replay, &ts, 0)
+        } else {
+            Vec::new()
+        };
         for (k, acts) in actions.iter().enumerate() {
-            let real = signed_frames(&frames_at(replay, &ts, k as u64 + 1), n, 1, SIDE, dev)?;
-            let z = noise(rng, n, SIDE, dev)?;
+            let real_bytes = frames_at(replay, &ts, k as u64 + 1);
+            let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
+            let planes = self.posterior(&cur_bytes, &real_bytes, draw_noise(rng, n, SIDE));
+            let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
             let pred = self
                 .gdm
                 .forward(&cur, &one_hot(acts, self.num_actions, dev)?, &z)?;
@@ -461,6 +470,10 @@ impl Agent {
             } else {
                 real.clone()
             };
+            if latent {
+                let fed_bytes = to_u8_frames(&fed.detach())?;
+                cur_bytes = next_stacks(&cur_bytes, &fed_bytes);
+            }
             prev = if cfg.motion_against_fed {
                 fed.detach()
             } else {
@@ -542,13 +555,15 @@ impl Agent {
             .iter()
             .map(|&t| replay.taken(t).map_or(0, |x| x.action as usize))
             .collect();
-        let real = signed_frames(&frames_at(replay, &chains.at, 1), n, 1, SIDE, dev)?;
+        let real_bytes = frames_at(replay, &chains.at, 1);
+        let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
         let prev = if cfg.motion_against_fed {
             cur.narrow(1, FRAMES - 1, 1)?
         } else {
             signed_frames(&frames_at(replay, &chains.at, 0), n, 1, SIDE, dev)?
         };
-        let z = noise(rng, n, SIDE, dev)?;
+        let planes = self.posterior(&chains.stacks, &real_bytes, draw_noise(rng, n, SIDE));
+        let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
         let pred = self
             .gdm
             .forward(&cur, &one_hot(&acts, self.num_actions, dev)?, &z)?;

@@ -85,6 +85,19 @@ impl Replay {
         self.next == 0
     }
 
+    /// The transitions it holds, in order: each state's stack and the frame it led to
+    /// (every `t` with [`Replay::valid_sequence`] of length 1).
+    pub fn transitions(&self) -> impl Iterator<Item = (Vec<u8>, &[u8])> + '_ {
+        (self.oldest()..self.next).filter_map(move |t| {
+            if !self.valid_sequence(t, 1) {
+                return None;
+            }
+            let mut stack = Vec::with_capacity(self.frames_per_state * self.side * self.side);
+            self.write_stack(t, &mut stack);
+            Some((stack, self.frame(t + 1)))
+        })
+    }
+
     fn oldest(&self) -> u64 {
         self.next.saturating_sub(self.capacity as u64)
     }

@@ -165,6 +165,26 @@ pub fn load_dataset(dir: &Path) -> TrainResult<(Replay, DatasetInfo)> {
     Ok((replay, info))
 }
 
+/// The serve latent's prior on a dataset ([`crate::nets::latent::hazard`]), printed
+/// beside how many hidden-ball stacks it rests on; an error where the data has none or
+/// never serves.
+fn serve_hazard(replay: &Replay, dir: &Path) -> TrainResult<f32> {
+    let measured = crate::nets::latent::hazard(replay.transitions());
+    match measured {
+        Some((h, hidden)) if h > 0.0 && h < 1.0 => {
+            eprintln!(
+                "serve latent: the ball comes back after {hidden} hidden-ball stacks of {} at a hazard of {h:.4}",
+                dir.display()
+            );
+            Ok(h)
+        }
+        _ => anyhow::bail!(
+            "{}: --gdm-serve-latent needs data where a hidden ball sometimes comes back (hidden-ball stacks and hazard: {measured:?})",
+            dir.display()
+        ),
+    }
+}
+
 fn progress(len: u64, quiet: bool, unit: &str) -> indicatif::ProgressBar {
     let bar = if quiet {
         indicatif::ProgressBar::hidden()
@@ -255,10 +275,13 @@ impl ModelStage {
         cfg.validate().map_err(anyhow::Error::msg)?;
         let (replay, dinfo) = load_dataset(data)?;
         // The model models the Pong its data was played in.
-        let cfg = Config {
+        let mut cfg = Config {
             repeat_action_probability: dinfo.repeat_action_probability,
             ..cfg
         };
+        if cfg.gdm_serve_latent {
+            cfg.gdm_serve_hazard = serve_hazard(&replay, data)?;
+        }
         let dev = device(cfg.device)?;
         let mut rng = Pcg64::seed_from_u64(cfg.seed);
         let agent = Agent::new(&cfg, dinfo.num_actions, &dev, &mut rng)?;

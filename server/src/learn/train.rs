@@ -102,6 +102,11 @@ impl Trainer {
     /// A fresh run writing into `out`.
     pub fn new(cfg: Config, rom: &Rom, out: &Path) -> TrainResult<Trainer> {
         cfg.validate().map_err(anyhow::Error::msg)?;
+        if cfg.gdm_serve_latent {
+            anyhow::bail!(
+                "--gdm-serve-latent is a model-stage flag (`gats-train model`): its prior is measured on the stage's dataset"
+            );
+        }
         let dev = device(cfg.device)?;
         let mut rng = Pcg64::seed_from_u64(cfg.seed);
         let mut env = AtariEnv::new(rom, env_options(&cfg))?;

@@ -34,6 +34,11 @@ pub struct NetConfig {
     /// it (0: none, as every model before it).
     #[serde(default)]
     pub gdm_delta_shrink: f32,
+    /// The serve latent's prior ([`super::latent`]): the chance that a ball hidden from
+    /// every frame of a stack shows in the next frame, measured on the training data. 0
+    /// (every model before it): no latent.
+    #[serde(default)]
+    pub gdm_serve_hazard: f32,
 }
 
 fn one() -> f32 {
@@ -59,6 +64,13 @@ impl NetConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("{name} {v} is not a finite non-negative number"));
             }
+        }
+        if self.gdm_serve_hazard > 0.0 && !(self.gdm_serve_hazard < 1.0 && self.gdm_noise_std > 0.0)
+        {
+            return Err(format!(
+                "gdm_serve_hazard {} needs a hazard below 1 and a positive gdm_noise_std",
+                self.gdm_serve_hazard
+            ));
         }
         Ok(())
     }
@@ -123,6 +135,8 @@ pub struct Nets {
     pub gdm: Gdm,
     /// The reward predictor.
     pub rp: RewardPredictor,
+    /// The serve latent's prior (0: none).
+    serve_hazard: f32,
     vars: NetVars,
 }
 
@@ -226,6 +240,7 @@ impl Nets {
             q_prime,
             gdm,
             rp,
+            serve_hazard: cfg.gdm_serve_hazard,
             vars,
         })
     }
@@ -339,12 +354,36 @@ impl Nets {
 
     /// The GDM's next frames (`n × PIX` bytes) of `states` under `actions` with the noise
     /// planes `noise` (`n × PIX` standard normals).
+    /// With a serve latent its bit is drawn from each plane's first value.
     pub fn generate(&self, states: &[u8], actions: &[usize], noise: Vec<f32>) -> Result<Vec<u8>> {
         let n = actions.len();
         let x = signed_frames(states, n, FRAMES, SIDE, &self.dev)?;
-        let z = Tensor::from_vec(noise, (n, 1, SIDE, SIDE), &self.dev)?;
+        let z = Tensor::from_vec(self.prior(states, noise), (n, 1, SIDE, SIDE), &self.dev)?;
         let act = one_hot(actions, self.num_actions, &self.dev)?;
         to_u8_frames(&self.gdm.forward(&x, &act, &z)?)
+    }
+
+    /// The GDM has the serve latent ([`super::latent`]).
+    pub fn has_serve_latent(&self) -> bool {
+        self.serve_hazard > 0.0
+    }
+
+    /// `noise` with the serve latent's bits drawn into it (as it is without a latent).
+    fn prior(&self, states: &[u8], mut noise: Vec<f32>) -> Vec<f32> {
+        if self.has_serve_latent() {
+            let std = self.gdm.config().noise_std;
+            super::latent::draw(states, &mut noise, self.serve_hazard, std);
+        }
+        noise
+    }
+
+    /// Training: `noise` with the serve latent's bits read from the true `next` frames.
+    pub fn posterior(&self, states: &[u8], next: &[u8], mut noise: Vec<f32>) -> Vec<f32> {
+        if self.has_serve_latent() {
+            let std = self.gdm.config().noise_std;
+            super::latent::observe(states, next, &mut noise, std);
+        }
+        noise
     }
 
     /// Next stacks from the GDM (each state's last 3 frames + its generated frame), the
@@ -439,8 +478,10 @@ impl WorldModel for Nets {
     ) -> BlockResult<Vec<Transition<Vec<u8>>>> {
         let (p, k) = (parents.len(), actions.len());
         let dev = &self.dev;
-        let x = signed_frames(&parents.concat(), p, FRAMES, SIDE, dev)?;
-        let z = Tensor::from_vec(draw_noise(rng, p, SIDE), (p, 1, SIDE, SIDE), dev)?;
+        let flat = parents.concat();
+        let x = signed_frames(&flat, p, FRAMES, SIDE, dev)?;
+        let planes = self.prior(&flat, draw_noise(rng, p, SIDE));
+        let z = Tensor::from_vec(planes, (p, 1, SIDE, SIDE), dev)?;
         let encoded = self.gdm.encode(&x, &z)?.repeat_each(k)?;
         let acts: Vec<usize> = (0..p).flat_map(|_| actions.iter().copied()).collect();
         let onehot = one_hot(&acts, self.num_actions, dev)?;
@@ -475,13 +516,22 @@ impl Nets {
         gdm_delta_scale: 2.0,
         gdm_noise_std: 0.1,
         gdm_delta_shrink: 0.0,
+        gdm_serve_hazard: 0.0,
     };
 
     /// Small nets ([`Nets::SMALL`]) with weights drawn from `seed`, for tests.
     pub(crate) fn seeded_small(seed: u64) -> Nets {
+        Self::seeded_small_latent(seed, 0.0)
+    }
+
+    /// [`Nets::seeded_small`] with a serve latent of prior `hazard` (0: none).
+    pub(crate) fn seeded_small_latent(seed: u64, hazard: f32) -> Nets {
         use rand::SeedableRng;
-        let nets =
-            Nets::new(&Self::SMALL, 6, &Device::Cpu, NetVars::default()).expect("small nets");
+        let cfg = NetConfig {
+            gdm_serve_hazard: hazard,
+            ..Self::SMALL
+        };
+        let nets = Nets::new(&cfg, 6, &Device::Cpu, NetVars::default()).expect("small nets");
         let mut rng = Pcg64::seed_from_u64(seed);
         for (_, v) in nets.vars().named() {
             crate::nets::seeded_init(v, &mut rng).expect("init");
@@ -498,22 +548,30 @@ mod tests {
     /// The shared-encoder expansion is the plain one with each parent's noise plane
     /// given to all of its children: frames within one quantisation level (batched GEMMs
     /// round differently), reward predictions within 1e-4.
+    /// With a serve latent too (the third parent, an empty playfield, hides the ball):
+    /// both paths draw its bit from the same plane.
     #[test]
     fn children_share_their_parent_encoding_and_noise() {
-        let nets = Nets::seeded_small(3);
-        let parents: Vec<Vec<u8>> = (0..2)
+        for hazard in [0.0, 0.5] {
+            children_share_their_parents(&Nets::seeded_small_latent(3, hazard));
+        }
+    }
+
+    fn children_share_their_parents(nets: &Nets) {
+        let mut parents: Vec<Vec<u8>> = (0..2)
             .map(|p| {
                 (0..FRAMES * PIX)
                     .map(|i| ((i * 7 + p * 91) % 256) as u8)
                     .collect()
             })
             .collect();
+        parents.push(vec![crate::env::objects::BACKGROUND; FRAMES * PIX]);
         let actions = [0, 2, 3];
         let shared = nets
             .expand_children(&parents, &actions, &mut Pcg64::seed_from_u64(9))
             .unwrap();
         // The same noise, drawn per parent and repeated per child, through the whole net.
-        let planes = draw_noise(&mut Pcg64::seed_from_u64(9), 2, SIDE);
+        let planes = draw_noise(&mut Pcg64::seed_from_u64(9), parents.len(), SIDE);
         let mut states = Vec::new();
         let mut noise = Vec::new();
         let mut acts = Vec::new();
@@ -526,7 +584,7 @@ mod tests {
         }
         let (frames, preds) = nets.dream(&states, &acts, noise).unwrap();
         let plain = transitions(&states, &frames, preds);
-        assert_eq!(shared.len(), 6);
+        assert_eq!(shared.len(), 9);
         for (s, q) in shared.iter().zip(&plain) {
             let off = s
                 .next
@@ -539,5 +597,44 @@ mod tests {
                 assert!((x - y).abs() < 1e-4);
             }
         }
+    }
+
+    /// A latent GDM is the plain one fed the bit as an offset of the noise plane: ±1
+    /// after the plane's scaling, +1 where the plane's first value falls under the
+    /// prior's quantile; a stack that shows the ball takes none.
+    #[test]
+    fn the_served_latent_feeds_the_drawn_bit_to_the_gdm() {
+        let (latent, plain) = (
+            Nets::seeded_small_latent(5, 0.5),
+            Nets::seeded_small_latent(5, 0.0),
+        );
+        let hidden = vec![crate::env::objects::BACKGROUND; FRAMES * PIX];
+        let plane = |first: f32| {
+            let mut p = draw_noise(&mut Pcg64::seed_from_u64(2), 1, SIDE);
+            p[0] = first;
+            p
+        };
+        let shifted = |p: Vec<f32>, by: f32| p.iter().map(|x| x + by / 0.1).collect();
+        let comes = latent.generate(&hidden, &[1], plane(-3.0)).unwrap();
+        let waits = latent.generate(&hidden, &[1], plane(3.0)).unwrap();
+        assert_eq!(
+            comes,
+            plain
+                .generate(&hidden, &[1], shifted(plane(-3.0), 1.0))
+                .unwrap()
+        );
+        assert_eq!(
+            waits,
+            plain
+                .generate(&hidden, &[1], shifted(plane(3.0), -1.0))
+                .unwrap()
+        );
+        assert_ne!(comes, waits, "the bit reaches the frame");
+        let mut shown = hidden.clone();
+        shown[(FRAMES - 1) * PIX + 40 * SIDE + 40] = 236;
+        assert_eq!(
+            latent.generate(&shown, &[1], plane(-3.0)).unwrap(),
+            plain.generate(&shown, &[1], plane(-3.0)).unwrap()
+        );
     }
 }

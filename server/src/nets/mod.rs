@@ -4,6 +4,7 @@
 //! - [`gdm::Gdm`]: pix2pix-style U-Net generator of the next frame.
 //! - [`critic::Critic`]: WGAN critic with spectral normalisation.
 //! - [`rp::RewardPredictor`]: reward class {-1, 0, +1} and termination.
+//! - [`latent`]: the GDM's serve latent (whether a hidden ball comes back next frame).
 //!
 //! - [`bundle::Nets`]: the nets a served model holds (Q, Q′, GDM, RP), their loading,
 //!   and the nets as the planner's blocks.
@@ -14,6 +15,7 @@
 pub mod bundle;
 pub mod critic;
 pub mod gdm;
+pub mod latent;
 pub mod q;
 pub mod rp;
 pub mod sn;

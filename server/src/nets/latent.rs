@@ -1,0 +1,218 @@
+//! The GDM's serve latent: the one thing about Pong's next frame that its last four
+//! frames do not settle.
+//!
+//! After a point the ball is gone for 15 agent steps and comes back on the 16th (after a
+//! reset, on the 14th). From the fifth step of that wait the score's change has left the
+//! stack and every stack of the wait looks alike, so whether the next frame shows the ball
+//! is a coin with a fixed chance (about 1 in 12). A GDM trained toward L1 learns the
+//! median next frame, which has no ball: its dream never serves (`models/pong/README.md`,
+//! step 21). A GDM without a sparsity prior hedges with a faint ball instead, and its
+//! long dream fills with such leftovers.
+//!
+//! With the latent, the noise plane of a stack whose frames all show no ball carries one
+//! bit as an offset of the whole plane: +1 (the ball comes now) or −1 (not yet), in the
+//! plane's units after its scaling by the noise's standard deviation. In training the bit
+//! is read from the true next frame (the posterior); in generation it is drawn with the
+//! hazard measured on the training data (the prior), from the plane's own first value, so
+//! that the noise a seed fixes still fixes the dream. Stacks that show the ball take no
+//! offset: the GDM continues what it sees, as it always did.
+
+use super::{FRAMES, PIX};
+use crate::env::objects::Objects;
+
+/// No frame of the `FRAMES × PIX` stack shows the ball: the next frame's ball is the
+/// latent's to say.
+pub fn ball_hidden(stack: &[u8]) -> bool {
+    debug_assert_eq!(stack.len(), FRAMES * PIX);
+    stack
+        .chunks(PIX)
+        .all(|frame| Objects::detect(frame).ball.is_none())
+}
+
+/// The standard normal's CDF (Abramowitz–Stegun 7.1.26 for erfc, error below 1.5e-7).
+fn normal_cdf(x: f32) -> f32 {
+    let x = x as f64 / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+    let poly = t
+        * (0.254_829_592
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    let erfc = poly * (-x * x).exp();
+    (if x >= 0.0 {
+        1.0 - 0.5 * erfc
+    } else {
+        0.5 * erfc
+    }) as f32
+}
+
+/// Adds `bit` (±1 after the plane's scaling by `noise_std`) to one noise plane.
+fn offset(plane: &mut [f32], bit: bool, noise_std: f32) {
+    let v = if bit { 1.0 } else { -1.0 } / noise_std;
+    for x in plane {
+        *x += v;
+    }
+}
+
+/// Generation: for each stack of `states` whose ball is hidden, the ball comes with
+/// chance `hazard`, drawn from its noise plane's first value (a standard normal), and the
+/// plane carries the bit. `noise` holds one `PIX` plane per stack.
+pub fn draw(states: &[u8], noise: &mut [f32], hazard: f32, noise_std: f32) {
+    for (stack, plane) in states.chunks(FRAMES * PIX).zip(noise.chunks_mut(PIX)) {
+        if ball_hidden(stack) {
+            let comes = normal_cdf(plane[0]) < hazard;
+            offset(plane, comes, noise_std);
+        }
+    }
+}
+
+/// Training: for each stack whose ball is hidden, the plane carries whether the true
+/// next frame (`next`, one `PIX` frame per stack) shows the ball.
+pub fn observe(states: &[u8], next: &[u8], noise: &mut [f32], noise_std: f32) {
+    let per_stack = states.chunks(FRAMES * PIX).zip(next.chunks(PIX));
+    for ((stack, frame), plane) in per_stack.zip(noise.chunks_mut(PIX)) {
+        if ball_hidden(stack) {
+            offset(plane, Objects::detect(frame).ball.is_some(), noise_std);
+        }
+    }
+}
+
+/// The prior's hazard from `(stack, next frame)` pairs: the share of stacks with a
+/// hidden ball whose next frame shows it, with the count of such stacks; `None` where
+/// there are none.
+pub fn hazard<S: AsRef<[u8]>, F: AsRef<[u8]>>(
+    pairs: impl IntoIterator<Item = (S, F)>,
+) -> Option<(f32, u64)> {
+    let (mut hidden, mut comes) = (0u64, 0u64);
+    for (stack, next) in pairs {
+        if ball_hidden(stack.as_ref()) {
+            hidden += 1;
+            comes += Objects::detect(next.as_ref()).ball.is_some() as u64;
+        }
+    }
+    (hidden > 0).then(|| (comes as f32 / hidden as f32, hidden))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::objects::BACKGROUND;
+    use crate::nets::draw_noise;
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64;
+
+    const SIDE: usize = 84;
+
+    /// An empty playfield, with a 2×2 ball at `(x, y)` if given.
+    fn frame(ball: Option<(usize, usize)>) -> Vec<u8> {
+        let mut f = vec![BACKGROUND; PIX];
+        if let Some((x, y)) = ball {
+            for (r, c) in [(y, x), (y, x + 1), (y + 1, x), (y + 1, x + 1)] {
+                f[r * SIDE + c] = 236;
+            }
+        }
+        f
+    }
+
+    fn stack(balls: [Option<(usize, usize)>; FRAMES]) -> Vec<u8> {
+        balls.iter().flat_map(|&b| frame(b)).collect()
+    }
+
+    #[test]
+    fn the_ball_is_hidden_only_where_no_frame_of_the_stack_shows_it() {
+        assert!(ball_hidden(&stack([None; FRAMES])));
+        let mut balls = [None; FRAMES];
+        balls[0] = Some((40, 40));
+        assert!(!ball_hidden(&stack(balls)), "an old frame's ball counts");
+        balls = [None; FRAMES];
+        balls[FRAMES - 1] = Some((20, 60));
+        assert!(!ball_hidden(&stack(balls)));
+    }
+
+    #[test]
+    fn the_cdf_matches_known_values() {
+        for (x, p) in [
+            (0.0, 0.5),
+            (1.0, 0.841_344_7),
+            (-1.959_964, 0.025),
+            (3.0, 0.998_65),
+        ] {
+            assert!(
+                (normal_cdf(x) - p).abs() < 1e-5,
+                "Φ({x}) = {}",
+                normal_cdf(x)
+            );
+        }
+    }
+
+    #[test]
+    fn the_prior_serves_hidden_balls_at_its_hazard_and_leaves_visible_ones_alone() {
+        let n = 4000;
+        let hidden = stack([None; FRAMES]);
+        let shown = stack([Some((40, 40)); FRAMES]);
+        let states: Vec<u8> = (0..n)
+            .flat_map(|i| if i % 2 == 0 { &hidden } else { &shown }.clone())
+            .collect();
+        let raw = draw_noise(&mut Pcg64::seed_from_u64(3), n, SIDE);
+        let mut noise = raw.clone();
+        let std = 0.1;
+        draw(&states, &mut noise, 0.25, std);
+        let mut comes = 0;
+        for i in 0..n {
+            let (before, after) = (&raw[i * PIX..(i + 1) * PIX], &noise[i * PIX..(i + 1) * PIX]);
+            let shift: Vec<f32> = before.iter().zip(after).map(|(b, a)| a - b).collect();
+            if i % 2 == 1 {
+                assert!(
+                    shift.iter().all(|&d| d == 0.0),
+                    "a visible ball takes no offset"
+                );
+                continue;
+            }
+            // One offset over the whole plane: ±1 after the scaling by the noise's std.
+            let d = shift[0] * std;
+            assert!((d.abs() - 1.0).abs() < 1e-4, "offset {d}");
+            assert!(shift.iter().all(|&s| (s - shift[0]).abs() < 1e-3));
+            comes += (d > 0.0) as usize;
+        }
+        let rate = comes as f32 / (n / 2) as f32;
+        assert!(
+            (rate - 0.25).abs() < 0.03,
+            "served in {rate} of hidden stacks"
+        );
+        // The same noise draws the same bits: a seed fixes the dream.
+        let mut again = raw.clone();
+        draw(&states, &mut again, 0.25, std);
+        assert_eq!(again, noise);
+    }
+
+    #[test]
+    fn training_reads_the_bit_from_the_true_next_frame() {
+        let states = [stack([None; FRAMES]), stack([None; FRAMES])].concat();
+        let next = [frame(Some((42, 30))), frame(None)].concat();
+        let mut noise = vec![0.0; 2 * PIX];
+        observe(&states, &next, &mut noise, 0.5);
+        assert!(
+            noise[..PIX].iter().all(|&x| x == 2.0),
+            "the ball comes: +1 / 0.5"
+        );
+        assert!(noise[PIX..].iter().all(|&x| x == -2.0), "not yet: −1 / 0.5");
+    }
+
+    #[test]
+    fn the_hazard_is_the_share_of_hidden_stacks_followed_by_the_ball() {
+        let hidden = stack([None; FRAMES]);
+        let shown = stack([Some((30, 30)); FRAMES]);
+        let (ball, empty) = (frame(Some((42, 42))), frame(None));
+        let pairs = [
+            (&hidden, &empty),
+            (&hidden, &empty),
+            (&hidden, &empty),
+            (&hidden, &ball),
+            (&shown, &ball),
+            (&shown, &empty),
+        ];
+        let got = hazard(pairs);
+        assert_eq!(got, Some((0.25, 4)));
+        let none = hazard([(shown.as_slice(), ball.as_slice())]);
+        assert_eq!(none, None);
+    }
+}
