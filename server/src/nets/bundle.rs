@@ -356,9 +356,20 @@ impl Nets {
     /// planes `noise` (`n × PIX` standard normals).
     /// With a serve latent its bit is drawn from each plane's first value.
     pub fn generate(&self, states: &[u8], actions: &[usize], noise: Vec<f32>) -> Result<Vec<u8>> {
+        self.generate_planes(states, actions, self.prior(states, noise))
+    }
+
+    /// [`Nets::generate`] with the GDM's input planes as given (a serve latent's bits
+    /// already in them, or forced: what the GDM makes of each bit).
+    pub fn generate_planes(
+        &self,
+        states: &[u8],
+        actions: &[usize],
+        planes: Vec<f32>,
+    ) -> Result<Vec<u8>> {
         let n = actions.len();
         let x = signed_frames(states, n, FRAMES, SIDE, &self.dev)?;
-        let z = Tensor::from_vec(self.prior(states, noise), (n, 1, SIDE, SIDE), &self.dev)?;
+        let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), &self.dev)?;
         let act = one_hot(actions, self.num_actions, &self.dev)?;
         to_u8_frames(&self.gdm.forward(&x, &act, &z)?)
     }

@@ -38,7 +38,8 @@ pub struct GdmConfig {
     /// Residual GDM: changes smaller than this many pixel levels (of 255) are dropped and
     /// larger ones shrunk by it (soft thresholding, a sparsity prior on what moves): the
     /// background stays exactly as it was instead of taking on every step's faint
-    /// leftovers. 0 (the default, and every model before it) keeps every change.
+    /// leftovers. 0 (the default, and every model before it) keeps every change. The
+    /// gradient passes straight through it (as if no change were dropped).
     #[serde(default)]
     pub delta_shrink: f32,
 }
@@ -187,7 +188,13 @@ impl Gdm {
                 // One pixel level is 2/255 in [-1, 1].
                 let t = self.cfg.delta_shrink as f64 * 2.0 / 255.0;
                 let kept = gats_kernels::relu(&(delta.abs()? - t)?)?;
-                delta = (delta.sign()? * kept)?;
+                let shrunk = (delta.sign()? * kept)?;
+                // Straight through: the shrunk change forward, the gradient of the change
+                // itself backward. The threshold's flat middle would otherwise pass no
+                // gradient to a change still below it, and a GDM that draws nothing at a
+                // pixel could never learn to draw something there (a serve).
+                // (x − x is exactly 0: the forward value is the shrunk change, bit for bit.)
+                delta = (shrunk + (&delta - delta.detach())?)?;
             }
             x = (&enc.last + delta)?.clamp(-1f32, 1f32)?;
         }
@@ -361,5 +368,26 @@ mod tests {
             "{dropped} dropped, {shrunk} shrunk"
         );
         assert_grads_reach(&y.sqr()?.mean_all()?, &vars.all_vars())
+    }
+
+    /// The shrink passes the gradient straight through: with every change dropped the
+    /// frame is the last one, bit for bit, and the loss still reaches every weight (a
+    /// pixel the GDM leaves alone can learn to change).
+    #[test]
+    fn the_shrink_passes_gradients_to_the_changes_it_drops() -> Result<()> {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let cfg = GdmConfig {
+            delta_shrink: 600.0, // beyond any change the residual's range of 2 can make
+            ..small_residual_gdm(&dev)?.config()
+        };
+        let g = Gdm::new(cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev))?;
+        let x = Tensor::rand(-0.5f32, 0.5, (2, 4, 84, 84), &dev)?;
+        let z = Tensor::randn(0f32, 1.0, (2, 1, 84, 84), &dev)?;
+        let y = g.forward(&x, &crate::nets::one_hot(&[1, 4], 6, &dev)?, &z)?;
+        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        assert_eq!(flat(&y)?, flat(&x.narrow(1, 3, 1)?)?);
+        let target = Tensor::rand(-0.5f32, 0.5, (2, 1, 84, 84), &dev)?;
+        assert_grads_reach(&(y - target)?.sqr()?.mean_all()?, &vars.all_vars())
     }
 }
