@@ -1,61 +1,65 @@
-//! Probe: on a dataset's serve events, the GDM's next frame with the latent's bit forced.
+//! What a GDM makes of the serve latent's bit (`server/src/nets/latent.rs`): on a
+//! dataset's stacks with a hidden ball, the share of generated next frames that show the
+//! ball with the bit forced to +1 ("it comes") and to −1 ("not yet"), at the serves (the
+//! true next frame shows the ball) and in the waits before them, and how far the
+//! generated ball lies from the true one at the serves.
+//!
+//! `cargo run --release -p gats-server --example serve_probe -- MODEL_DIR DATASET_DIR [N]`
+
 use gats_server::env::objects::Objects;
 use gats_server::learn::stages::load_dataset;
-use gats_server::nets::{draw_noise, latent, Nets, FRAMES, PIX, SIDE};
+use gats_server::nets::{draw_noise, latent, Nets, SIDE};
 use rand::SeedableRng;
 use std::path::Path;
 
-fn main() {
+fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let (nets, _) = Nets::load(Path::new(&args[1])).unwrap();
-    let (replay, _) = load_dataset(Path::new(&args[2])).unwrap();
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+    let (Some(model), Some(data)) = (args.get(1), args.get(2)) else {
+        anyhow::bail!("usage: serve_probe MODEL_DIR DATASET_DIR [N]");
+    };
+    let n: usize = args.get(3).map_or(Ok(64), |s| s.parse())?;
+    let (nets, meta) = Nets::load(Path::new(model))?;
+    let (replay, _) = load_dataset(Path::new(data))?;
     let (mut serves, mut waits) = (Vec::new(), Vec::new());
-    for (t, (s, next)) in replay.transitions().enumerate() {
-        if latent::ball_hidden(&s) {
-            let comes = Objects::detect(next).ball;
-            if comes.is_some() && serves.len() < 64 {
-                serves.push((s, comes.unwrap()));
-            } else if comes.is_none() && waits.len() < 64 && t % 7 == 0 {
-                waits.push(s);
-            }
+    for (stack, next) in replay.transitions() {
+        if serves.len() >= n && waits.len() >= n {
+            break;
+        }
+        if !latent::ball_hidden(&stack) {
+            continue;
+        }
+        match Objects::detect(next).ball {
+            Some(at) if serves.len() < n => serves.push((stack, Some(at))),
+            None if waits.len() < n => waits.push((stack, None)),
+            _ => {}
         }
     }
-    let std = 0.1f32;
-    for (name, bit) in [("+1", 1.0f32), ("-1", -1.0)] {
-        let (mut shown, mut err) = (0, Vec::new());
-        for (s, at) in &serves {
-            let noise: Vec<f32> = draw_noise(&mut rng, 1, SIDE)
-                .iter()
-                .map(|x| x + bit / std)
-                .collect();
-            // Through the plain path: a hazard-0 view is not available, so feed the offset
-            // noise to a stack whose prior is off by passing it as-is.
-            let f = nets.generate_planes(s, &[0], noise).unwrap();
-            if let Some(b) = Objects::detect(&f).ball {
-                shown += 1;
-                err.push(((b.0 - at.0).powi(2) + (b.1 - at.1).powi(2)).sqrt());
+    let std = meta.config.nets.gdm_noise_std;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+    println!("{model}: serve hazard {}", meta.config.nets.gdm_serve_hazard);
+    for (events, name) in [(&serves, "serves"), (&waits, "waits")] {
+        for bit in [1.0f32, -1.0] {
+            let (mut shown, mut err) = (0, Vec::new());
+            for (stack, at) in events.iter() {
+                let planes = draw_noise(&mut rng, 1, SIDE)
+                    .iter()
+                    .map(|x| x + bit / std)
+                    .collect();
+                let frame = nets.generate_planes(stack, &[0], planes)?;
+                if let Some(b) = Objects::detect(&frame).ball {
+                    shown += 1;
+                    if let Some(a) = at {
+                        err.push(((b.0 - a.0).powi(2) + (b.1 - a.1).powi(2)).sqrt());
+                    }
+                }
             }
+            err.sort_by(f32::total_cmp);
+            let median = err.get(err.len() / 2).copied().unwrap_or(f32::NAN);
+            println!(
+                "{name} ({}): bit {bit:+}: ball shown in {shown}, median error {median:.2} px",
+                events.len()
+            );
         }
-        err.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        let med = err.get(err.len() / 2).copied().unwrap_or(f32::NAN);
-        println!(
-            "serve events {}: bit {name}: ball shown in {shown}, median error {med:.2}",
-            serves.len()
-        );
-        let mut shown_w = 0;
-        for s in &waits {
-            let noise: Vec<f32> = draw_noise(&mut rng, 1, SIDE)
-                .iter()
-                .map(|x| x + bit / std)
-                .collect();
-            let f = nets.generate_planes(s, &[0], noise).unwrap();
-            shown_w += Objects::detect(&f).ball.is_some() as usize;
-        }
-        println!(
-            "wait events {}: bit {name}: ball shown in {shown_w}",
-            waits.len()
-        );
     }
-    let _ = (FRAMES, PIX);
+    Ok(())
 }
