@@ -21,7 +21,7 @@ fn main() -> anyhow::Result<()> {
     let (nets, meta) = Nets::load(Path::new(model))?;
     let (replay, _) = load_dataset(Path::new(data))?;
     let (mut serves, mut waits) = (Vec::new(), Vec::new());
-    for (stack, next) in replay.transitions() {
+    for (_, stack, next) in replay.transitions() {
         if serves.len() >= n && waits.len() >= n {
             break;
         }
@@ -36,7 +36,10 @@ fn main() -> anyhow::Result<()> {
     }
     let std = meta.config.nets.gdm_noise_std;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
-    println!("{model}: serve hazard {}", meta.config.nets.gdm_serve_hazard);
+    println!(
+        "{model}: serve hazard {}",
+        meta.config.nets.gdm_serve_hazard
+    );
     for (events, name) in [(&serves, "serves"), (&waits, "waits")] {
         for bit in [1.0f32, -1.0] {
             let (mut shown, mut err) = (0, Vec::new());

@@ -331,7 +331,8 @@ fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
     let data = tmp("latent-data");
     stages::collect(&rom, None, opts, 400, 4, &data, true).unwrap();
     let (replay, _) = stages::load_dataset(&data).unwrap();
-    let (want, hidden) = gats_server::nets::latent::hazard(replay.transitions()).unwrap();
+    let pairs = replay.transitions().map(|(_, s, f)| (s, f));
+    let (want, hidden) = gats_server::nets::latent::hazard(pairs).unwrap();
     assert!(
         want > 0.0 && want < 1.0 && hidden > 10,
         "{want} over {hidden}"

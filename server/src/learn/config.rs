@@ -142,6 +142,13 @@ pub struct Config {
     #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
     #[serde(default)]
     pub gdm_serve_latent: bool,
+    /// Model stage with the serve latent: share of GDM rollouts drawn around a serve (a
+    /// hidden ball's return, about 1 transition in 80 of the shipped agent's data), so
+    /// that the GDM learns what the latent's "it comes" looks like. The prior is measured
+    /// on the data as it is, so this does not bias the dream's serve rate. 0: uniform.
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub gdm_serve_fraction: f64,
     /// The serve latent's prior hazard, set by the model stage from its dataset (0: none).
     #[arg(skip)]
     #[serde(default)]
@@ -306,6 +313,9 @@ impl Config {
                 "batch sizes, --ngf, --rollout-len, --chain-len, --rp-updates and --n-step must be positive"
                     .into(),
             );
+        }
+        if !(0.0..=1.0).contains(&self.gdm_serve_fraction) {
+            return Err("--gdm-serve-fraction must be in [0, 1]".into());
         }
         if !(self.chain_weight >= 0.0 && self.chain_weight.is_finite()) {
             return Err("--chain-weight must be a finite number ≥ 0".into());

@@ -396,7 +396,8 @@ impl Agent {
     }
 
     /// One update of GDM (multi-step, scheduled sampling, and the long `chains` when
-    /// `cfg.chain_batch > 0`), critic, RP and Q′.
+    /// `cfg.chain_batch > 0`), critic, RP and Q′; `cfg.gdm_serve_fraction` of the GDM's
+    /// rollouts drawn around the transitions at `serves`.
     pub fn model_update(
         &self,
         opts: &mut Optimisers,
@@ -404,6 +405,7 @@ impl Agent {
         replay: &Replay,
         cfg: &Config,
         updates: u64,
+        serves: &[u64],
         rng: &mut Pcg64,
     ) -> Result<Option<ModelStats>> {
         if cfg.q_prime_only {
@@ -421,7 +423,8 @@ impl Agent {
             }));
         }
         let l = cfg.rollout_len;
-        let Some(ts) = replay.sample(rng, cfg.gan_batch, l, 0.0) else {
+        let sampled = replay.sample_around(rng, cfg.gan_batch, l, serves, cfg.gdm_serve_fraction);
+        let Some(ts) = sampled else {
             return Ok(None);
         };
         let n = ts.len();

@@ -85,17 +85,53 @@ impl Replay {
         self.next == 0
     }
 
-    /// The transitions it holds, in order: each state's stack and the frame it led to
-    /// (every `t` with [`Replay::valid_sequence`] of length 1).
-    pub fn transitions(&self) -> impl Iterator<Item = (Vec<u8>, &[u8])> + '_ {
+    /// The transitions it holds, in order: each state's time, its stack and the frame it
+    /// led to (every `t` with [`Replay::valid_sequence`] of length 1).
+    pub fn transitions(&self) -> impl Iterator<Item = (u64, Vec<u8>, &[u8])> + '_ {
         (self.oldest()..self.next).filter_map(move |t| {
             if !self.valid_sequence(t, 1) {
                 return None;
             }
             let mut stack = Vec::with_capacity(self.frames_per_state * self.side * self.side);
             self.write_stack(t, &mut stack);
-            Some((stack, self.frame(t + 1)))
+            Some((t, stack, self.frame(t + 1)))
         })
+    }
+
+    /// [`Replay::sample`] with about `fraction` of the sequences drawn around `events`
+    /// (times of transitions): each such sequence holds one event's transition at a
+    /// uniform place among its `len`.
+    pub fn sample_around<R: Rng>(
+        &self,
+        rng: &mut R,
+        n: usize,
+        len: usize,
+        events: &[u64],
+        fraction: f64,
+    ) -> Option<Vec<u64>> {
+        if events.is_empty() || fraction <= 0.0 {
+            return self.sample(rng, n, len, 0.0);
+        }
+        let mut out = self.sample(rng, n, len, 0.0)?;
+        let mut tries = 0;
+        for slot in out.iter_mut() {
+            if !rng.gen_bool(fraction.min(1.0)) {
+                continue;
+            }
+            loop {
+                tries += 1;
+                if tries > 1000 * n {
+                    return None;
+                }
+                let e = events[rng.gen_range(0..events.len())];
+                let t = e.saturating_sub(rng.gen_range(0..len as u64));
+                if self.valid_sequence(t, len) && t + len as u64 > e {
+                    *slot = t;
+                    break;
+                }
+            }
+        }
+        Some(out)
     }
 
     fn oldest(&self) -> u64 {
@@ -399,6 +435,39 @@ mod tests {
                 terminal,
             },
             &frame(v),
+        );
+    }
+
+    /// Around events: every sequence of a fraction-1 draw holds an event, each spot of
+    /// the sequence taken; fraction 0 (or no events) is the uniform draw, RNG stream and all.
+    #[test]
+    fn sequences_drawn_around_events_hold_one_at_every_place() {
+        let mut r = Replay::new(256, 2, 4);
+        r.push_start(&frame(0));
+        for v in 1..200u8 {
+            step(&mut r, v, 0.0, false);
+        }
+        let events = [60u64, 150];
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+        let ts = r.sample_around(&mut rng, 400, 5, &events, 1.0).unwrap();
+        let mut places = [0usize; 5];
+        for &t in &ts {
+            let e = events.iter().find(|&&e| (t..t + 5).contains(&e));
+            let e = e.unwrap_or_else(|| panic!("sequence at {t} holds no event"));
+            places[(e - t) as usize] += 1;
+        }
+        assert!(places.iter().all(|&p| p > 40), "{places:?}");
+        let (mut a, mut b) = (
+            rand_pcg::Pcg64::seed_from_u64(5),
+            rand_pcg::Pcg64::seed_from_u64(5),
+        );
+        assert_eq!(
+            r.sample_around(&mut a, 50, 5, &events, 0.0),
+            r.sample(&mut b, 50, 5, 0.0)
+        );
+        assert_eq!(
+            r.sample_around(&mut a, 50, 5, &[], 0.5),
+            r.sample(&mut b, 50, 5, 0.0)
         );
     }
 

@@ -169,7 +169,7 @@ pub fn load_dataset(dir: &Path) -> TrainResult<(Replay, DatasetInfo)> {
 /// beside how many hidden-ball stacks it rests on; an error where the data has none or
 /// never serves.
 fn serve_hazard(replay: &Replay, dir: &Path) -> TrainResult<f32> {
-    let measured = crate::nets::latent::hazard(replay.transitions());
+    let measured = crate::nets::latent::hazard(replay.transitions().map(|(_, s, f)| (s, f)));
     match measured {
         Some((h, hidden)) if h > 0.0 && h < 1.0 => {
             eprintln!(
@@ -183,6 +183,19 @@ fn serve_hazard(replay: &Replay, dir: &Path) -> TrainResult<f32> {
             dir.display()
         ),
     }
+}
+
+/// The times of `replay`'s serves ([`crate::nets::latent::ball_returns`]) where
+/// `cfg.gdm_serve_fraction` asks for rollouts around them.
+fn serve_times(replay: &Replay, cfg: &Config) -> Vec<u64> {
+    if cfg.gdm_serve_fraction <= 0.0 {
+        return Vec::new();
+    }
+    replay
+        .transitions()
+        .filter(|(_, stack, next)| crate::nets::latent::ball_returns(stack, next))
+        .map(|(t, ..)| t)
+        .collect()
 }
 
 fn progress(len: u64, quiet: bool, unit: &str) -> indicatif::ProgressBar {
@@ -242,6 +255,8 @@ pub struct ModelStage {
     opts: Optimisers,
     chains: Chains,
     data: Replay,
+    /// Times of the dataset's serves, where `--gdm-serve-fraction` draws rollouts.
+    serves: Vec<u64>,
     /// What it trains on.
     pub info: StageInfo,
     rng: Pcg64,
@@ -305,6 +320,7 @@ impl ModelStage {
             updates,
         };
         Ok(ModelStage {
+            serves: serve_times(&replay, &cfg),
             cfg,
             agent,
             opts,
@@ -354,6 +370,7 @@ impl ModelStage {
         let m = &ck.meta;
         truncate_rows(&out.join("metrics.csv"), m.model_updates)?;
         Ok(ModelStage {
+            serves: serve_times(&replay, &cfg),
             cfg,
             agent,
             opts,
@@ -376,6 +393,7 @@ impl ModelStage {
             &self.data,
             &self.cfg,
             self.updates,
+            &self.serves,
             &mut self.rng,
         )?;
         if s.is_some() {

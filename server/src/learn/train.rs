@@ -320,6 +320,7 @@ impl Trainer {
                     &self.replay,
                     &self.cfg,
                     u,
+                    &[],
                     &mut self.rng,
                 )? {
                     self.model_updates += 1;

@@ -76,6 +76,11 @@ pub fn observe(states: &[u8], next: &[u8], noise: &mut [f32], noise_std: f32) {
     }
 }
 
+/// The stack hides the ball and its next frame shows it: a serve.
+pub fn ball_returns(stack: &[u8], next: &[u8]) -> bool {
+    ball_hidden(stack) && Objects::detect(next).ball.is_some()
+}
+
 /// The prior's hazard from `(stack, next frame)` pairs: the share of stacks with a
 /// hidden ball whose next frame shows it, with the count of such stacks; `None` where
 /// there are none.
@@ -86,7 +91,7 @@ pub fn hazard<S: AsRef<[u8]>, F: AsRef<[u8]>>(
     for (stack, next) in pairs {
         if ball_hidden(stack.as_ref()) {
             hidden += 1;
-            comes += Objects::detect(next.as_ref()).ball.is_some() as u64;
+            comes += ball_returns(stack.as_ref(), next.as_ref()) as u64;
         }
     }
     (hidden > 0).then(|| (comes as f32 / hidden as f32, hidden))
