@@ -169,6 +169,16 @@ fn stacks(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
     out
 }
 
+/// Mean binary cross-entropy of `logits` against `targets` in {0, 1}, in the stable form
+/// `max(x, 0) − x·t + ln(1 + e^−|x|)`. candle-nn's `binary_cross_entropy_with_logit` takes
+/// the log of the sigmoid, which is exactly 1 in f32 from a logit of about 17: its
+/// `(1 − t)·ln(1 − p)` is then 0 · −∞ = NaN, and a confident termination head turned the
+/// whole RP NaN within a few updates (model stages 11–12, `models/pong/README.md`).
+fn bce_with_logits(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    let softplus = (logits.abs()?.neg()?.exp()? + 1.0)?.log()?;
+    ((logits.relu()? - (logits * targets)?)? + softplus)?.mean_all()
+}
+
 fn frames_at(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
     ts.iter()
         .flat_map(|&t| replay.frame(t + offset).iter().copied())
@@ -626,7 +636,7 @@ impl Agent {
             n,
             dev,
         )?;
-        let bce = candle_nn::loss::binary_cross_entropy_with_logit(&done, &dt)?;
+        let bce = bce_with_logits(&done, &dt)?;
         opt.backward_step(&(ce + bce)?)?;
         let pred: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
         Ok(Some(
@@ -678,6 +688,29 @@ mod tests {
     use super::*;
     use crate::learn::replay::Taken;
     use rand::SeedableRng;
+
+    /// The termination loss stays finite, with finite gradients, for logits far past
+    /// the sigmoid's f32 saturation, and matches the textbook value where both are fine.
+    #[test]
+    fn the_termination_loss_is_finite_for_confident_logits() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::from_vec(vec![40f32, -40.0, 30.0, 0.5], 4, &dev)?;
+        let t = Tensor::from_vec(vec![1f32, 0.0, 0.0, 1.0], 4, &dev)?;
+        let loss = bce_with_logits(x.as_tensor(), &t)?;
+        let v = loss.to_scalar::<f32>()?;
+        // (0 + 0 + 30 + ln(1 + e^−0.5)) / 4
+        let want = (30.0 + (1.0 + (-0.5f32).exp()).ln()) / 4.0;
+        assert!((v - want).abs() < 1e-4, "{v} against {want}");
+        let grads = loss.backward()?;
+        let g: Vec<f32> = grads.get(x.as_tensor()).expect("grad").to_vec1()?;
+        assert!(g.iter().all(|x| x.is_finite()), "{g:?}");
+        let naive = candle_nn::loss::binary_cross_entropy_with_logit(x.as_tensor(), &t)?;
+        assert!(
+            !naive.to_scalar::<f32>()?.is_finite(),
+            "candle's form saturates here"
+        );
+        Ok(())
+    }
 
     /// Two episodes of 12 transitions; frame t is filled with the value t.
     fn replay() -> Replay {
