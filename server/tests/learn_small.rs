@@ -155,7 +155,7 @@ fn gdm_learns_the_motion_of_a_short_trajectory_and_rp_its_rewards() {
     let mut last = None;
     for u in 0..150 {
         last = agent
-            .model_update(&mut opts, &mut chains, &replay, &cfg, u, &[], &mut rng)
+            .model_update(&mut opts, &mut chains, (&replay).into(), &cfg, u, &mut rng)
             .unwrap();
     }
     let Rollout {
@@ -353,7 +353,7 @@ fn gdm_overfits_a_short_trajectory_to_a_low_8_step_error() {
     let t0 = std::time::Instant::now();
     for u in 0..200 {
         agent
-            .model_update(&mut opts, &mut chains, &replay, &cfg, u, &[], &mut rng)
+            .model_update(&mut opts, &mut chains, (&replay).into(), &cfg, u, &mut rng)
             .unwrap();
     }
     let r = rollout_errors(&agent, &replay, 8, starts(), &mut rng);
@@ -425,7 +425,7 @@ fn a_q_prime_only_stage_distils_q_onto_generated_frames() {
     let (before, gen_before) = q_prime_gap(&agent, &replay, &ts, 9);
     for u in 0..150 {
         let stats = agent
-            .model_update(&mut opts, &mut chains, &replay, &cfg, u, &[], &mut rng)
+            .model_update(&mut opts, &mut chains, (&replay).into(), &cfg, u, &mut rng)
             .unwrap()
             .expect("enough data");
         assert!(stats.qp_loss.is_finite() && stats.l1.is_nan(), "{stats:?}");
@@ -464,7 +464,7 @@ fn the_chain_weight_scales_the_chains_part_of_the_gdm_loss() {
         // One update: the chains draw from `rng` after the rollout, so a second update's
         // rollout would differ between the runs.
         agent
-            .model_update(&mut opts, &mut chains, &replay, &cfg, 0, &[], &mut rng)
+            .model_update(&mut opts, &mut chains, (&replay).into(), &cfg, 0, &mut rng)
             .unwrap()
             .expect("enough data");
         assert_eq!(chains.len(), cfg.chain_batch);

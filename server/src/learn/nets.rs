@@ -169,6 +169,25 @@ fn stacks(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
     out
 }
 
+/// What a model update draws from: the replay, and the times of its serves around which
+/// `cfg.gdm_serve_fraction` of the GDM's rollouts are drawn (none: uniform draws).
+#[derive(Debug, Clone, Copy)]
+pub struct ModelData<'a> {
+    /// The transitions.
+    pub replay: &'a Replay,
+    /// Times of the serves among them.
+    pub serves: &'a [u64],
+}
+
+impl<'a> From<&'a Replay> for ModelData<'a> {
+    fn from(replay: &'a Replay) -> Self {
+        ModelData {
+            replay,
+            serves: &[],
+        }
+    }
+}
+
 /// Mean binary cross-entropy of `logits` against `targets` in {0, 1}, in the stable form
 /// `max(x, 0) − x·t + ln(1 + e^−|x|)`. candle-nn's `binary_cross_entropy_with_logit` takes
 /// the log of the sigmoid, which is exactly 1 in f32 from a logit of about 17: its
@@ -406,18 +425,17 @@ impl Agent {
     }
 
     /// One update of GDM (multi-step, scheduled sampling, and the long `chains` when
-    /// `cfg.chain_batch > 0`), critic, RP and Q′; `cfg.gdm_serve_fraction` of the GDM's
-    /// rollouts drawn around the transitions at `serves`.
+    /// `cfg.chain_batch > 0`), critic, RP and Q′ on `data`.
     pub fn model_update(
         &self,
         opts: &mut Optimisers,
         chains: &mut Chains,
-        replay: &Replay,
+        data: ModelData<'_>,
         cfg: &Config,
         updates: u64,
-        serves: &[u64],
         rng: &mut Pcg64,
     ) -> Result<Option<ModelStats>> {
+        let ModelData { replay, serves } = data;
         if cfg.q_prime_only {
             let Some(qp_loss) = self.q_prime_update(&mut opts.q_prime, replay, cfg, rng)? else {
                 return Ok(None);

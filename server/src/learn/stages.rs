@@ -13,7 +13,9 @@
 use super::eval::{record, MixedPolicy, Shares};
 use super::meta::{Meta, RunCheckpoint};
 use super::metrics::{ModelRow, Table};
-use super::nets::{Agent, Chains, Leaf, ModelStats, Optimisers, FRAMES, NET_NAMES, SIDE};
+use super::nets::{
+    Agent, Chains, Leaf, ModelData, ModelStats, Optimisers, FRAMES, NET_NAMES, SIDE,
+};
 use super::plot;
 use super::replay::Replay;
 use super::train::{
@@ -390,10 +392,12 @@ impl ModelStage {
         let s = self.agent.model_update(
             &mut self.opts,
             &mut self.chains,
-            &self.data,
+            ModelData {
+                replay: &self.data,
+                serves: &self.serves,
+            },
             &self.cfg,
             self.updates,
-            &self.serves,
             &mut self.rng,
         )?;
         if s.is_some() {

@@ -317,10 +317,9 @@ impl Trainer {
                 if let Some(m) = self.agent.model_update(
                     &mut self.opts,
                     &mut self.chains,
-                    &self.replay,
+                    (&self.replay).into(),
                     &self.cfg,
                     u,
-                    &[],
                     &mut self.rng,
                 )? {
                     self.model_updates += 1;
