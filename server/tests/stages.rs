@@ -317,7 +317,8 @@ fn stages_chain_from_an_export() {
     }
 }
 
-/// `--gdm-serve-latent`: the model stage measures the prior on its dataset, keeps it
+/// `--gdm-serve-latent` (with `--gdm-serve-ways`): the model stage measures the prior on
+/// its dataset, keeps it
 /// through an export (the served nets then draw the bit), and the flag is refused where
 /// no dataset is there to measure it on.
 #[test]
@@ -338,8 +339,12 @@ fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
         "{want} over {hidden}"
     );
 
+    let pairs = replay.transitions().map(|(_, s, f)| (s, f));
+    let (ways, served) = gats_server::nets::latent::directions(pairs).unwrap();
+    assert!(served > 0 && (ways.iter().sum::<f32>() - 1.0).abs() < 1e-5);
     let latent = |cfg: Config| Config {
         gdm_serve_latent: true,
+        gdm_serve_ways: true,
         ..cfg
     };
     let out = tmp("latent-model");
@@ -351,6 +356,7 @@ fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
     };
     let mut stage = ModelStage::new(latent(tiny()), inputs, &out).unwrap();
     assert_eq!(stage.cfg.gdm_serve_hazard, want);
+    assert_eq!(stage.cfg.gdm_serve_directions, ways);
     stage.run(1, 2, true).unwrap();
     drop(stage);
     assert_eq!(
@@ -368,6 +374,7 @@ fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
     ]);
     let (nets, meta) = gats_server::nets::Nets::load(&served).unwrap();
     assert_eq!(meta.config.nets.gdm_serve_hazard, want);
+    assert_eq!(meta.config.nets.gdm_serve_directions, ways);
     assert!(nets.has_serve_latent());
 
     let err = Trainer::new(latent(tiny()), &rom, &tmp("latent-train"))

@@ -153,6 +153,16 @@ pub struct Config {
     #[arg(skip)]
     #[serde(default)]
     pub gdm_serve_hazard: f32,
+    /// Model stage with the serve latent: it also says which of four ways (right or
+    /// left, down or up) a just-served ball goes, the one thing left open by a stack whose
+    /// newest frame alone shows the ball; the chances are measured on the stage's dataset.
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    #[serde(default)]
+    pub gdm_serve_ways: bool,
+    /// The chances of those four ways, set by the model stage from its dataset (all 0: none).
+    #[arg(skip)]
+    #[serde(default)]
+    pub gdm_serve_directions: [f32; 4],
     /// Standard deviation of the GDM's Gaussian noise plane. At 1 it drowns the ball (a
     /// one- or two-pixel object) in the first layer. Runs saved before this flag used 1.
     #[arg(long, default_value_t = 0.1)]
@@ -282,6 +292,7 @@ impl Config {
             gdm_noise_std: self.gdm_noise_std,
             gdm_delta_shrink: self.gdm_delta_shrink,
             gdm_serve_hazard: self.gdm_serve_hazard,
+            gdm_serve_directions: self.gdm_serve_directions,
         }
     }
 
@@ -313,6 +324,9 @@ impl Config {
                 "batch sizes, --ngf, --rollout-len, --chain-len, --rp-updates and --n-step must be positive"
                     .into(),
             );
+        }
+        if self.gdm_serve_ways && !self.gdm_serve_latent {
+            return Err("--gdm-serve-ways needs --gdm-serve-latent true".into());
         }
         if !(0.0..=1.0).contains(&self.gdm_serve_fraction) {
             return Err("--gdm-serve-fraction must be in [0, 1]".into());

@@ -187,6 +187,20 @@ fn serve_hazard(replay: &Replay, dir: &Path) -> TrainResult<f32> {
     }
 }
 
+/// The serve latent's chances of the four ways a served ball goes on a dataset
+/// ([`crate::nets::latent::directions`]), printed; an error where it has no serve.
+fn serve_directions(replay: &Replay, dir: &Path) -> TrainResult<[f32; 4]> {
+    let pairs = replay.transitions().map(|(_, s, f)| (s, f));
+    let Some((ways, n)) = crate::nets::latent::directions(pairs) else {
+        anyhow::bail!("{}: --gdm-serve-ways needs data with serves", dir.display());
+    };
+    eprintln!(
+        "serve latent: after {n} serves of {} the ball went right-down, right-up, left-down, left-up {ways:?}",
+        dir.display()
+    );
+    Ok(ways)
+}
+
 /// The times of `replay`'s serves ([`crate::nets::latent::ball_returns`]) where
 /// `cfg.gdm_serve_fraction` asks for rollouts around them.
 fn serve_times(replay: &Replay, cfg: &Config) -> Vec<u64> {
@@ -298,6 +312,9 @@ impl ModelStage {
         };
         if cfg.gdm_serve_latent {
             cfg.gdm_serve_hazard = serve_hazard(&replay, data)?;
+            if cfg.gdm_serve_ways {
+                cfg.gdm_serve_directions = serve_directions(&replay, data)?;
+            }
         }
         let dev = device(cfg.device)?;
         let mut rng = Pcg64::seed_from_u64(cfg.seed);

@@ -102,7 +102,7 @@ impl Trainer {
     /// A fresh run writing into `out`.
     pub fn new(cfg: Config, rom: &Rom, out: &Path) -> TrainResult<Trainer> {
         cfg.validate().map_err(anyhow::Error::msg)?;
-        if cfg.gdm_serve_latent {
+        if cfg.gdm_serve_latent || cfg.gdm_serve_ways {
             anyhow::bail!(
                 "--gdm-serve-latent is a model-stage flag (`gats-train model`): its prior is measured on the stage's dataset"
             );

@@ -39,6 +39,10 @@ pub struct NetConfig {
     /// (every model before it): no latent.
     #[serde(default)]
     pub gdm_serve_hazard: f32,
+    /// The serve latent's chances of the four ways a just-served ball goes, measured on
+    /// the training data (all 0: the latent says only whether the ball comes).
+    #[serde(default)]
+    pub gdm_serve_directions: [f32; 4],
 }
 
 fn one() -> f32 {
@@ -64,6 +68,15 @@ impl NetConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("{name} {v} is not a finite non-negative number"));
             }
+        }
+        let ways = self.gdm_serve_directions;
+        let sum: f32 = ways.iter().sum();
+        if !(ways.iter().all(|p| p.is_finite() && *p >= 0.0)
+            && (sum == 0.0 || (sum - 1.0).abs() < 1e-3))
+        {
+            return Err(format!(
+                "gdm_serve_directions {ways:?} are not chances summing to 1 (or all 0)"
+            ));
         }
         if self.gdm_serve_hazard > 0.0 && !(self.gdm_serve_hazard < 1.0 && self.gdm_noise_std > 0.0)
         {
@@ -135,8 +148,8 @@ pub struct Nets {
     pub gdm: Gdm,
     /// The reward predictor.
     pub rp: RewardPredictor,
-    /// The serve latent's prior (0: none).
-    serve_hazard: f32,
+    /// The serve latent's prior (all 0: none).
+    serve: super::latent::Prior,
     vars: NetVars,
 }
 
@@ -240,7 +253,10 @@ impl Nets {
             q_prime,
             gdm,
             rp,
-            serve_hazard: cfg.gdm_serve_hazard,
+            serve: super::latent::Prior {
+                hazard: cfg.gdm_serve_hazard,
+                directions: cfg.gdm_serve_directions,
+            },
             vars,
         })
     }
@@ -376,14 +392,14 @@ impl Nets {
 
     /// The GDM has the serve latent ([`super::latent`]).
     pub fn has_serve_latent(&self) -> bool {
-        self.serve_hazard > 0.0
+        self.serve.is_on()
     }
 
     /// `noise` with the serve latent's bits drawn into it (as it is without a latent).
     fn prior(&self, states: &[u8], mut noise: Vec<f32>) -> Vec<f32> {
         if self.has_serve_latent() {
             let std = self.gdm.config().noise_std;
-            super::latent::draw(states, &mut noise, self.serve_hazard, std);
+            super::latent::draw(states, &mut noise, &self.serve, std);
         }
         noise
     }
@@ -392,7 +408,7 @@ impl Nets {
     pub fn posterior(&self, states: &[u8], next: &[u8], mut noise: Vec<f32>) -> Vec<f32> {
         if self.has_serve_latent() {
             let std = self.gdm.config().noise_std;
-            super::latent::observe(states, next, &mut noise, std);
+            super::latent::observe(states, next, &mut noise, &self.serve, std);
         }
         noise
     }
@@ -528,6 +544,7 @@ impl Nets {
         gdm_noise_std: 0.1,
         gdm_delta_shrink: 0.0,
         gdm_serve_hazard: 0.0,
+        gdm_serve_directions: [0.0; 4],
     };
 
     /// Small nets ([`Nets::SMALL`]) with weights drawn from `seed`, for tests.

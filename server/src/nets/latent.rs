@@ -23,10 +23,60 @@ use crate::env::objects::Objects;
 /// No frame of the `FRAMES × PIX` stack shows the ball: the next frame's ball is the
 /// latent's to say.
 pub fn ball_hidden(stack: &[u8]) -> bool {
+    matches!(case(stack), Case::Hidden)
+}
+
+/// What a stack leaves open about the ball.
+enum Case {
+    /// No frame shows it: whether it comes.
+    Hidden,
+    /// Only the newest frame shows it, here: which way it goes.
+    Served((f32, f32)),
+    /// The frames settle it.
+    Seen,
+}
+
+fn case(stack: &[u8]) -> Case {
     debug_assert_eq!(stack.len(), FRAMES * PIX);
-    stack
+    let balls: Vec<_> = stack
         .chunks(PIX)
-        .all(|frame| Objects::detect(frame).ball.is_none())
+        .map(|frame| Objects::detect(frame).ball)
+        .collect();
+    match balls.split_last() {
+        Some((None, older)) if older.iter().all(Option::is_none) => Case::Hidden,
+        Some((Some(at), older)) if older.iter().all(Option::is_none) => Case::Served(*at),
+        _ => Case::Seen,
+    }
+}
+
+/// The way the ball goes from `from` to `to`: 0 right and down, 1 right and up, 2 left
+/// and down, 3 left and up (rows grow downwards).
+fn direction(from: (f32, f32), to: (f32, f32)) -> usize {
+    2 * (to.0 < from.0) as usize + (to.1 < from.1) as usize
+}
+
+/// The plane's offsets (after its scaling) for the four ways a served ball goes.
+const DIRECTION_OFFSETS: [f32; 4] = [2.0, 3.0, -2.0, -3.0];
+
+/// The latent's prior, measured on the training data (all 0: no latent).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Prior {
+    /// Chance that a hidden ball comes in the next frame.
+    pub hazard: f32,
+    /// Chances of the four ways a just-served ball goes ([`direction`]'s order); all 0:
+    /// the latent does not say.
+    pub directions: [f32; 4],
+}
+
+impl Prior {
+    /// There is a latent.
+    pub fn is_on(&self) -> bool {
+        self.hazard > 0.0
+    }
+
+    fn has_directions(&self) -> bool {
+        self.directions.iter().sum::<f32>() > 0.0
+    }
 }
 
 /// The standard normal's CDF (Abramowitz–Stegun 7.1.26 for erfc, error below 1.5e-7).
@@ -45,35 +95,80 @@ fn normal_cdf(x: f32) -> f32 {
     }) as f32
 }
 
-/// Adds `bit` (±1 after the plane's scaling by `noise_std`) to one noise plane.
-fn offset(plane: &mut [f32], bit: bool, noise_std: f32) {
-    let v = if bit { 1.0 } else { -1.0 } / noise_std;
+/// Adds `v` (after the plane's scaling by `noise_std`) to one noise plane.
+fn offset(plane: &mut [f32], v: f32, noise_std: f32) {
+    let v = v / noise_std;
     for x in plane {
         *x += v;
     }
 }
 
-/// Generation: for each stack of `states` whose ball is hidden, the ball comes with
-/// chance `hazard`, drawn from its noise plane's first value (a standard normal), and the
-/// plane carries the bit. `noise` holds one `PIX` plane per stack.
-pub fn draw(states: &[u8], noise: &mut [f32], hazard: f32, noise_std: f32) {
+fn sign(bit: bool) -> f32 {
+    if bit {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// Generation: for each stack of `states` whose ball is hidden, the ball comes with the
+/// prior's hazard; for each whose ball was just served, it goes each way with the
+/// prior's chances. Each draw is made from the stack's noise plane's first value (a
+/// standard normal), and the plane carries what was drawn. `noise` holds one `PIX` plane
+/// per stack.
+pub fn draw(states: &[u8], noise: &mut [f32], prior: &Prior, noise_std: f32) {
     for (stack, plane) in states.chunks(FRAMES * PIX).zip(noise.chunks_mut(PIX)) {
-        if ball_hidden(stack) {
-            let comes = normal_cdf(plane[0]) < hazard;
-            offset(plane, comes, noise_std);
+        let u = normal_cdf(plane[0]);
+        match case(stack) {
+            Case::Hidden => offset(plane, sign(u < prior.hazard), noise_std),
+            Case::Served(_) if prior.has_directions() => {
+                let mut below = 0.0;
+                let way = (0..4)
+                    .find(|&k| {
+                        below += prior.directions[k];
+                        u < below
+                    })
+                    .unwrap_or(3);
+                offset(plane, DIRECTION_OFFSETS[way], noise_std);
+            }
+            _ => {}
         }
     }
 }
 
 /// Training: for each stack whose ball is hidden, the plane carries whether the true
-/// next frame (`next`, one `PIX` frame per stack) shows the ball.
-pub fn observe(states: &[u8], next: &[u8], noise: &mut [f32], noise_std: f32) {
+/// next frame (`next`, one `PIX` frame per stack) shows the ball; for each whose ball was
+/// just served (with a prior that has directions), which way the true next frame's ball
+/// went.
+pub fn observe(states: &[u8], next: &[u8], noise: &mut [f32], prior: &Prior, noise_std: f32) {
     let per_stack = states.chunks(FRAMES * PIX).zip(next.chunks(PIX));
     for ((stack, frame), plane) in per_stack.zip(noise.chunks_mut(PIX)) {
-        if ball_hidden(stack) {
-            offset(plane, Objects::detect(frame).ball.is_some(), noise_std);
+        match (case(stack), Objects::detect(frame).ball) {
+            (Case::Hidden, ball) => offset(plane, sign(ball.is_some()), noise_std),
+            (Case::Served(from), Some(to)) if prior.has_directions() => {
+                offset(plane, DIRECTION_OFFSETS[direction(from, to)], noise_std)
+            }
+            _ => {}
         }
     }
+}
+
+/// The ways the ball went after a serve, from `(stack, next frame)` pairs: the shares of
+/// [`direction`]'s four among the stacks whose newest frame alone shows the ball and
+/// whose next frame shows it too, with their count; `None` where there are none.
+pub fn directions<S: AsRef<[u8]>, F: AsRef<[u8]>>(
+    pairs: impl IntoIterator<Item = (S, F)>,
+) -> Option<([f32; 4], u64)> {
+    let mut counts = [0u64; 4];
+    for (stack, next) in pairs {
+        if let Case::Served(from) = case(stack.as_ref()) {
+            if let Some(to) = Objects::detect(next.as_ref()).ball {
+                counts[direction(from, to)] += 1;
+            }
+        }
+    }
+    let n: u64 = counts.iter().sum();
+    (n > 0).then(|| (counts.map(|c| c as f32 / n as f32), n))
 }
 
 /// The stack hides the ball and its next frame shows it: a serve.
@@ -106,6 +201,13 @@ mod tests {
     use rand_pcg::Pcg64;
 
     const SIDE: usize = 84;
+
+    fn prior(hazard: f32) -> Prior {
+        Prior {
+            hazard,
+            directions: [0.0; 4],
+        }
+    }
 
     /// An empty playfield, with a 2×2 ball at `(x, y)` if given.
     fn frame(ball: Option<(usize, usize)>) -> Vec<u8> {
@@ -160,7 +262,7 @@ mod tests {
         let raw = draw_noise(&mut Pcg64::seed_from_u64(3), n, SIDE);
         let mut noise = raw.clone();
         let std = 0.1;
-        draw(&states, &mut noise, 0.25, std);
+        draw(&states, &mut noise, &prior(0.25), std);
         let mut comes = 0;
         for i in 0..n {
             let (before, after) = (&raw[i * PIX..(i + 1) * PIX], &noise[i * PIX..(i + 1) * PIX]);
@@ -185,7 +287,7 @@ mod tests {
         );
         // The same noise draws the same bits: a seed fixes the dream.
         let mut again = raw.clone();
-        draw(&states, &mut again, 0.25, std);
+        draw(&states, &mut again, &prior(0.25), std);
         assert_eq!(again, noise);
     }
 
@@ -194,7 +296,7 @@ mod tests {
         let states = [stack([None; FRAMES]), stack([None; FRAMES])].concat();
         let next = [frame(Some((42, 30))), frame(None)].concat();
         let mut noise = vec![0.0; 2 * PIX];
-        observe(&states, &next, &mut noise, 0.5);
+        observe(&states, &next, &mut noise, &prior(0.1), 0.5);
         assert!(
             noise[..PIX].iter().all(|&x| x == 2.0),
             "the ball comes: +1 / 0.5"
@@ -219,5 +321,38 @@ mod tests {
         assert_eq!(got, Some((0.25, 4)));
         let none = hazard([(shown.as_slice(), ball.as_slice())]);
         assert_eq!(none, None);
+    }
+
+    #[test]
+    fn a_just_served_ball_takes_the_way_it_goes() {
+        let served = stack([None, None, None, Some((40, 40))]);
+        let seen = stack([None, None, Some((38, 41)), Some((40, 40))]);
+        let up_right = frame(Some((42, 38)));
+        let with_ways = Prior {
+            hazard: 0.1,
+            directions: [0.0, 0.0, 1.0, 0.0],
+        };
+        // Training: the true next frame's way (right and up: 1, offset 3).
+        let states = [served.clone(), seen.clone()].concat();
+        let next = [up_right.clone(), up_right.clone()].concat();
+        let mut noise = vec![0.0; 2 * PIX];
+        observe(&states, &next, &mut noise, &with_ways, 0.5);
+        assert!(noise[..PIX].iter().all(|&x| x == 6.0), "3 / 0.5");
+        assert!(
+            noise[PIX..].iter().all(|&x| x == 0.0),
+            "two frames settle the way"
+        );
+        // Without directions in the prior a served ball takes no offset.
+        let mut plain = vec![0.0; 2 * PIX];
+        observe(&states, &next, &mut plain, &prior(0.1), 0.5);
+        assert!(plain.iter().all(|&x| x == 0.0));
+        // Generation: the prior's only way (left and down: 2, offset −2).
+        let mut drawn = vec![0.0; 2 * PIX];
+        draw(&states, &mut drawn, &with_ways, 0.5);
+        assert!(drawn[..PIX].iter().all(|&x| x == -4.0));
+        assert!(drawn[PIX..].iter().all(|&x| x == 0.0));
+        // Measured: one served stack, gone right and up.
+        let pairs = [(&served, &up_right), (&seen, &up_right)];
+        assert_eq!(directions(pairs), Some(([0.0, 1.0, 0.0, 0.0], 1)));
     }
 }
