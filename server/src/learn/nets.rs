@@ -192,7 +192,7 @@ impl<'a> From<&'a Replay> for ModelData<'a> {
 /// `max(x, 0) − x·t + ln(1 + e^−|x|)`. candle-nn's `binary_cross_entropy_with_logit` takes
 /// the log of the sigmoid, which is exactly 1 in f32 from a logit of about 17: its
 /// `(1 − t)·ln(1 − p)` is then 0 · −∞ = NaN, and a confident termination head turned the
-/// whole RP NaN within a few updates (model stages 11–12, `models/pong/README.md`).
+/// whole RP NaN within a few updates (model stage 11, `models/pong/README.md` step 22).
 fn bce_with_logits(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
     let softplus = (logits.abs()?.neg()?.exp()? + 1.0)?.log()?;
     ((logits.relu()? - (logits * targets)?)? + softplus)?.mean_all()
