@@ -5,7 +5,7 @@
 //! - [`plan`]: the paper's blocks as traits (`Dynamics`, `RewardModel`, `ValueFn`,
 //!   `WorldModel`, `Planner`), the planners, the emulator oracle, copying.
 //! - [`nets`] and [`ckpt`]: the candle nets, their shapes, the served bundle and its
-//!   loading.
+//!   loading, the GDM's serve latent (which reads the env's object detector).
 //! - [`sim`]: what a server hosts: the `Simulator` trait, its three built-in models
 //!   (nets, emulator, copy) and the dream env over any of them.
 //! - [`serve`]: session kinds behind a trait, a thin router, Zenoh. Never uses [`learn`].

@@ -9,7 +9,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ("env", &[]),
     ("plan", &["env"]),
     ("ckpt.rs", &[]),
-    ("nets", &["plan", "ckpt"]),
+    ("nets", &["env", "plan", "ckpt"]),
     ("sim", &["env", "plan", "ckpt", "nets"]),
     ("serve", &["env", "plan", "nets", "sim"]),
     ("learn", &["env", "plan", "ckpt", "nets", "sim"]),
