@@ -87,6 +87,19 @@ fn gats_train(args: &[&str]) {
     );
 }
 
+/// `gats-train export --model model --out tmp(name)`: the export's directory.
+fn export_of(model: &Path, name: &str) -> PathBuf {
+    let out = tmp(name);
+    gats_train(&[
+        "export",
+        "--model",
+        model.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    out
+}
+
 /// A tiny trained run exported as gats-serve would load it.
 fn export() -> PathBuf {
     let run = tmp("run");
@@ -94,15 +107,7 @@ fn export() -> PathBuf {
         .unwrap()
         .run(true)
         .unwrap();
-    let out = tmp("export");
-    gats_train(&[
-        "export",
-        "--model",
-        run.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    out
+    export_of(&run, "export")
 }
 
 #[test]
@@ -291,14 +296,7 @@ fn stages_chain_from_an_export() {
         let _ = std::fs::remove_dir_all(d);
     }
     // The export of a model stage serves: export it and collect with its agent.
-    let served = tmp("served");
-    gats_train(&[
-        "export",
-        "--model",
-        m1.to_str().unwrap(),
-        "--out",
-        served.to_str().unwrap(),
-    ]);
+    let served = export_of(&m1, "served");
     let d3 = tmp("data3");
     gats_train(&[
         "collect",
@@ -364,14 +362,7 @@ fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
         want,
         "a resumed stage keeps its prior"
     );
-    let served = tmp("latent-served");
-    gats_train(&[
-        "export",
-        "--model",
-        out.to_str().unwrap(),
-        "--out",
-        served.to_str().unwrap(),
-    ]);
+    let served = export_of(&out, "latent-served");
     let (nets, meta) = gats_server::nets::Nets::load(&served).unwrap();
     assert_eq!(meta.config.nets.gdm_serve_hazard, want);
     assert_eq!(meta.config.nets.gdm_serve_directions, ways);

@@ -186,7 +186,7 @@ pub fn hazard<S: AsRef<[u8]>, F: AsRef<[u8]>>(
     for (stack, next) in pairs {
         if ball_hidden(stack.as_ref()) {
             hidden += 1;
-            comes += ball_returns(stack.as_ref(), next.as_ref()) as u64;
+            comes += Objects::detect(next.as_ref()).ball.is_some() as u64;
         }
     }
     (hidden > 0).then(|| (comes as f32 / hidden as f32, hidden))
