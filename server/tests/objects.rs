@@ -246,3 +246,67 @@ fn off_background_counts_the_ball_on_real_frames_and_speckle_on_made_up_ones() {
     assert_eq!(off_background(&f), 20);
     assert_eq!(Objects::detect(&f).ball, None);
 }
+
+#[test]
+fn absence_counts_the_frames_without_the_ball() {
+    use gats_server::env::objects::Absence;
+    let mut ball = blank();
+    ball[40 * SIDE + 30] = 236;
+    let empty = blank();
+    let at = |frames, since_reset| Absence {
+        frames,
+        since_reset,
+    };
+    let a = Absence::at_reset(&empty);
+    assert_eq!(a, at(1, true));
+    assert_eq!(a.then(&empty).then(&empty), at(3, true));
+    assert_eq!(a.then(&ball), at(0, false), "a ball ends the reset's wait");
+    assert_eq!(a.then(&ball).then(&empty), at(1, false));
+    assert_eq!(Absence::at_reset(&ball), at(0, true));
+    // A stack tells only what its frames show.
+    let stack = |frames: [&Vec<u8>; 4]| frames.map(Vec::as_slice).concat();
+    assert_eq!(
+        Absence::of_stack(&stack([&ball, &empty, &empty, &empty])),
+        Some(at(3, false))
+    );
+    assert_eq!(
+        Absence::of_stack(&stack([&empty, &empty, &empty, &ball])),
+        Some(at(0, false))
+    );
+    assert_eq!(Absence::of_stack(&stack([&empty; 4])), None);
+}
+
+/// The env keeps count of the frames without the ball since its reset, as its own
+/// frames show them, across points and through a snapshot's restore.
+#[test]
+fn the_env_counts_how_long_the_ball_has_been_gone() {
+    use gats_server::env::objects::Absence;
+    let rom = Rom::locate(None).expect("ROM: run scripts/setup");
+    let mut env = AtariEnv::new(&rom, EnvOptions::default()).expect("env");
+    assert_eq!(env.ball_absence(), None, "never reset");
+    env.reset(Some(4));
+    let mut expect = Absence::at_reset(env.newest_frame());
+    let mut rng = Pcg64::seed_from_u64(4);
+    let (mut longest, mut points) = (0, 0);
+    let mut saved = None;
+    for t in 0..1500 {
+        let s = env.step(rng.gen_range(0..6)).expect("step");
+        expect = expect.then(env.newest_frame());
+        assert_eq!(env.ball_absence(), Some(expect), "step {t}");
+        longest = longest.max(expect.frames);
+        points += (s.reward != 0.0) as u32;
+        if t == 700 {
+            saved = Some((env.snapshot(), expect));
+        }
+        if s.terminated || s.truncated {
+            break;
+        }
+    }
+    assert!(
+        points >= 3 && longest >= 15,
+        "{points} points, longest wait {longest}"
+    );
+    let (snap, then) = saved.expect("700 steps");
+    env.restore(&snap);
+    assert_eq!(env.ball_absence(), Some(then));
+}

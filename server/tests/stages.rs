@@ -330,16 +330,40 @@ fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
     let data = tmp("latent-data");
     stages::collect(&rom, None, opts, 400, 4, &data, true).unwrap();
     let (replay, _) = stages::load_dataset(&data).unwrap();
-    let pairs = replay.transitions().map(|(_, s, f)| (s, f));
-    let (want, hidden) = gats_server::nets::latent::hazard(pairs).unwrap();
+    let (survey, events) = stages::survey(&replay);
+    let (want, hidden) = survey.hazard().unwrap();
     assert!(
         want > 0.0 && want < 1.0 && hidden > 10,
         "{want} over {hidden}"
     );
-
-    let pairs = replay.transitions().map(|(_, s, f)| (s, f));
-    let (ways, served) = gats_server::nets::latent::directions(pairs).unwrap();
+    let (ways, served) = survey.directions().unwrap();
     assert!(served > 0 && (ways.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    assert!(!events.serves.is_empty() && !events.exits.is_empty());
+    let shows = |t: u64| {
+        gats_server::env::Objects::detect(replay.frame(t))
+            .ball
+            .is_some()
+    };
+    for &t in &events.exits {
+        assert!(
+            shows(t) && (t + 1..=t + 5).all(|u| !shows(u)),
+            "exit at {t}"
+        );
+    }
+    for &t in &events.serves {
+        assert!(
+            (t - 3..=t).all(|u| !shows(u)) && shows(t + 1),
+            "serve at {t}"
+        );
+    }
+    // The clock times the first serve from the reset and the later ones from each point:
+    // certain by the longest wait of each kind, never before the shortest.
+    let clock = survey.clock();
+    for table in [clock.after_point, clock.after_reset] {
+        let first = table.iter().position(|&p| p > 0.0).expect("a serve timed");
+        assert!(first >= 4, "a wait shorter than a stack: {table:?}");
+        assert!(table[first..].contains(&1.0), "{table:?}");
+    }
     let latent = |cfg: Config| Config {
         gdm_serve_latent: true,
         gdm_serve_ways: true,
@@ -355,6 +379,7 @@ fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
     let mut stage = ModelStage::new(latent(tiny()), inputs, &out).unwrap();
     assert_eq!(stage.cfg.gdm_serve_hazard, want);
     assert_eq!(stage.cfg.gdm_serve_directions, ways);
+    assert_eq!(stage.cfg.gdm_serve_clock, clock);
     stage.run(1, 2, true).unwrap();
     drop(stage);
     assert_eq!(
@@ -366,13 +391,46 @@ fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
     let (nets, meta) = gats_server::nets::Nets::load(&served).unwrap();
     assert_eq!(meta.config.nets.gdm_serve_hazard, want);
     assert_eq!(meta.config.nets.gdm_serve_directions, ways);
+    assert_eq!(meta.config.nets.gdm_serve_clock, clock);
     assert!(nets.has_serve_latent());
+
+    // A model served before the clock gets it from `gats-train serve-clock`; the rest
+    // of its meta.json stays as it was.
+    let path = served.join("meta.json");
+    let mut old: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    old["config"]
+        .as_object_mut()
+        .unwrap()
+        .remove("gdm_serve_clock");
+    std::fs::write(&path, serde_json::to_vec(&old).unwrap()).unwrap();
+    assert!(!gats_server::nets::Nets::load(&served)
+        .unwrap()
+        .1
+        .config
+        .nets
+        .gdm_serve_clock
+        .is_on());
+    assert_eq!(stages::write_serve_clock(&served, &data).unwrap(), clock);
+    let mut now: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    now["config"]
+        .as_object_mut()
+        .unwrap()
+        .remove("gdm_serve_clock");
+    assert_eq!(now, old);
+    let plain = tmp("plain-meta");
+    std::fs::create_dir_all(&plain).unwrap();
+    old["config"]["gdm_serve_hazard"] = 0.0.into();
+    std::fs::write(plain.join("meta.json"), serde_json::to_vec(&old).unwrap()).unwrap();
+    let err = stages::write_serve_clock(&plain, &data).unwrap_err();
+    assert!(err.to_string().contains("no serve latent"), "{err}");
 
     let err = Trainer::new(latent(tiny()), &rom, &tmp("latent-train"))
         .err()
         .expect("train --gdm-serve-latent accepted");
     assert!(err.to_string().contains("model-stage flag"), "{err}");
-    for d in [data, out, served, tmp("latent-train")] {
+    for d in [data, out, served, plain, tmp("latent-train")] {
         let _ = std::fs::remove_dir_all(d);
     }
 }

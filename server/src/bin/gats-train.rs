@@ -191,6 +191,18 @@ enum Cmd {
         #[arg(long)]
         f32: bool,
     },
+    /// Measures the serve latent's clock (the chance that the ball comes back, by how
+    /// long it has been gone) on a dataset and writes it into a model directory's
+    /// `meta.json`: a model trained with the serve latent before the clock existed then
+    /// serves on time. The GDM is untouched; model stages measure it themselves.
+    ServeClock {
+        /// An export directory whose GDM has the serve latent.
+        #[arg(long)]
+        model: PathBuf,
+        /// The dataset the model was trained on (`gats-train collect`).
+        #[arg(long)]
+        data: PathBuf,
+    },
 }
 
 /// The nets of `model` and the real env's options for playing them.
@@ -644,6 +656,15 @@ fn main() -> anyhow::Result<()> {
             let json = serde_json::to_string_pretty(&summary)?;
             std::fs::write(run.join(format!("{name}.json")), &json)?;
             println!("{json}");
+        }
+        Cmd::ServeClock { model, data } => {
+            let clock = stages::write_serve_clock(&model, &data)?;
+            eprintln!(
+                "{}: serve clock after a point {:?}, after a reset {:?}",
+                model.display(),
+                stages::clock_row(&clock.after_point),
+                stages::clock_row(&clock.after_reset)
+            );
         }
         Cmd::Export { model, out, f32 } => {
             use gats_server::nets::bundle::SERVED_NETS;

@@ -5,6 +5,7 @@
 //! with our own seeded RNG, exactly where ALE does them.
 
 use super::ale::{Ale, GrayScreens, Ram, ACTION_NAMES, RAM_BYTES, SCREEN_HEIGHT, SCREEN_WIDTH};
+use super::objects::{Absence, SIDE};
 use super::resize::{AreaResize, RowCachedResize};
 use super::rom::Rom;
 use gats_schemas::{EnvOptions, StepInfo};
@@ -129,6 +130,8 @@ pub struct EnvSnapshot {
     phase: Phase,
     elapsed_steps: u64,
     episode_return: f64,
+    #[serde(default)]
+    absence: Option<Absence>,
 }
 
 impl EnvSnapshot {
@@ -163,6 +166,8 @@ pub struct AtariEnv {
     phase: Phase,
     elapsed_steps: u64,
     episode_return: f64,
+    /// How long the ball has been gone (84×84 frames only: the detector's size).
+    absence: Option<Absence>,
 }
 
 impl AtariEnv {
@@ -191,6 +196,7 @@ impl AtariEnv {
             phase: Phase::NeverReset,
             elapsed_steps: 0,
             episode_return: 0.0,
+            absence: None,
             options,
         })
     }
@@ -262,6 +268,7 @@ impl AtariEnv {
         self.phase = Phase::Running;
         self.elapsed_steps = 0;
         self.episode_return = 0.0;
+        self.absence = (frame.len() == SIDE * SIDE).then(|| Absence::at_reset(&frame));
     }
 
     /// One agent step: `frameskip` emulator frames of `action`.
@@ -296,6 +303,7 @@ impl AtariEnv {
         let frame = self.pooled_frame();
         self.stack[self.head].copy_from_slice(&frame);
         self.head = (self.head + 1) % self.stack.len();
+        self.absence = self.absence.map(|a| a.then(&frame));
         self.elapsed_steps += 1;
         self.episode_return += reward;
         if self
@@ -367,6 +375,7 @@ impl AtariEnv {
             phase: self.phase,
             elapsed_steps: self.elapsed_steps,
             episode_return: self.episode_return,
+            absence: self.absence,
         }
     }
 
@@ -380,6 +389,7 @@ impl AtariEnv {
         self.phase = s.phase;
         self.elapsed_steps = s.elapsed_steps;
         self.episode_return = s.episode_return;
+        self.absence = s.absence;
     }
 
     /// The whole env state, RNG included, as bytes (for training checkpoints): a
@@ -410,6 +420,12 @@ impl AtariEnv {
     pub fn newest_frame(&self) -> &[u8] {
         let k = self.stack.len();
         &self.stack[(self.head + k - 1) % k]
+    }
+
+    /// How long the ball has been gone from the frames since the reset (84×84 frames
+    /// only; `None` before the first reset).
+    pub fn ball_absence(&self) -> Option<Absence> {
+        self.absence
     }
 
     /// Whether the env has been reset at least once (its frames mean something).

@@ -113,6 +113,51 @@ impl Objects {
     }
 }
 
+/// How long the ball has been gone, as a stepper of frames knows it (four frames do not:
+/// the serve latent's clock reads it, `crate::nets::latent`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Absence {
+    /// Frames in a row without the ball, the newest counted (0: the newest shows it).
+    pub frames: u16,
+    /// The episode began within them: no ball has shown since the reset.
+    pub since_reset: bool,
+}
+
+impl Absence {
+    /// At a reset whose first frame is `frame`.
+    pub fn at_reset(frame: &[u8]) -> Absence {
+        Absence {
+            frames: Objects::detect(frame).ball.is_none() as u16,
+            since_reset: true,
+        }
+    }
+
+    /// Once `frame` follows.
+    pub fn then(self, frame: &[u8]) -> Absence {
+        match Objects::detect(frame).ball {
+            Some(_) => Absence::default(),
+            None => Absence {
+                frames: self.frames.saturating_add(1),
+                ..self
+            },
+        }
+    }
+
+    /// What a stack of frames (oldest first) says by itself: the count where one of its
+    /// frames shows the ball, `None` where none does (the ball may have been gone for
+    /// any time).
+    pub fn of_stack(stack: &[u8]) -> Option<Absence> {
+        let newest_shown = stack
+            .chunks(SIDE * SIDE)
+            .rev()
+            .position(|f| Objects::detect(f).ball.is_some())?;
+        Some(Absence {
+            frames: newest_shown as u16,
+            since_reset: false,
+        })
+    }
+}
+
 /// RAM[49] to a column: 160 screen columns onto 84 (0.525 px per unit).
 fn ball_x(ram: f32) -> f32 {
     0.525 * ram - 25.69

@@ -149,6 +149,12 @@ pub struct Config {
     #[arg(long, default_value_t = 0.0)]
     #[serde(default)]
     pub gdm_serve_fraction: f64,
+    /// Model stage: share of GDM rollouts drawn around the ball's exits (it leaves the
+    /// playfield for a point, about 1 transition in 80), so that the GDM learns to let a
+    /// missed ball go rather than hold it on the playfield. 0: uniform.
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub gdm_exit_fraction: f64,
     /// The serve latent's prior hazard, set by the model stage from its dataset (0: none).
     #[arg(skip)]
     #[serde(default)]
@@ -163,6 +169,10 @@ pub struct Config {
     #[arg(skip)]
     #[serde(default)]
     pub gdm_serve_directions: [f32; 4],
+    /// The serve latent's clock, set by the model stage from its dataset (all 0: none).
+    #[arg(skip)]
+    #[serde(default)]
+    pub gdm_serve_clock: crate::nets::latent::Clock,
     /// Standard deviation of the GDM's Gaussian noise plane. At 1 it drowns the ball (a
     /// one- or two-pixel object) in the first layer. Runs saved before this flag used 1.
     #[arg(long, default_value_t = 0.1)]
@@ -293,6 +303,7 @@ impl Config {
             gdm_delta_shrink: self.gdm_delta_shrink,
             gdm_serve_hazard: self.gdm_serve_hazard,
             gdm_serve_directions: self.gdm_serve_directions,
+            gdm_serve_clock: self.gdm_serve_clock,
         }
     }
 
@@ -328,8 +339,12 @@ impl Config {
         if self.gdm_serve_ways && !self.gdm_serve_latent {
             return Err("--gdm-serve-ways needs --gdm-serve-latent true".into());
         }
-        if !(0.0..=1.0).contains(&self.gdm_serve_fraction) {
-            return Err("--gdm-serve-fraction must be in [0, 1]".into());
+        let (serve, exit) = (self.gdm_serve_fraction, self.gdm_exit_fraction);
+        if !((0.0..=1.0).contains(&serve) && (0.0..=1.0).contains(&exit) && serve + exit <= 1.0) {
+            return Err(
+                "--gdm-serve-fraction and --gdm-exit-fraction must be in [0, 1], their sum too"
+                    .into(),
+            );
         }
         if !(self.chain_weight >= 0.0 && self.chain_weight.is_finite()) {
             return Err("--chain-weight must be a finite number ≥ 0".into());

@@ -12,6 +12,7 @@ use super::plot::Strip;
 use super::replay::{Replay, Taken};
 use crate::env::objects::{changed_pixel_l1, off_background, track, ObjectErrors};
 use crate::env::{AtariEnv, Objects, Rom};
+use crate::nets::latent::Absence;
 use crate::nets::rp::{reward_class, REWARD_CLASSES};
 use crate::nets::{one_hot, signed_frames};
 use crate::nets::{Leaf, Nets, FRAMES, SIDE};
@@ -410,15 +411,18 @@ fn rollouts(
     for &t in starts {
         replay.write_stack(t, &mut states);
     }
+    // The dream knows how long the ball has been gone, as a paired session does.
+    let mut absences: Vec<Option<Absence>> = starts.iter().map(|&t| replay.absence(t)).collect();
     let mut out = vec![Vec::new(); starts.len()];
     for k in 0..horizon {
         let acts: Vec<usize> = starts
             .iter()
             .map(|&t| replay.taken(t + k as u64).map_or(0, |x| x.action as usize))
             .collect();
-        states = nets.generate_stacks(&states, &acts, rng)?;
-        for (i, o) in out.iter_mut().enumerate() {
+        states = nets.generate_stacks_timed(&states, &absences, &acts, rng)?;
+        for ((i, o), a) in out.iter_mut().enumerate().zip(&mut absences) {
             let st = &states[(i + 1) * FRAMES * PIX - PIX..(i + 1) * FRAMES * PIX];
+            *a = a.map(|a| a.then(st));
             o.push(st.to_vec());
         }
     }

@@ -169,14 +169,17 @@ fn stacks(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
     out
 }
 
-/// What a model update draws from: the replay, and the times of its serves around which
-/// `cfg.gdm_serve_fraction` of the GDM's rollouts are drawn (none: uniform draws).
+/// What a model update draws from: the replay, and the times of its serves and of the
+/// ball's exits around which `cfg.gdm_serve_fraction` and `cfg.gdm_exit_fraction` of the
+/// GDM's rollouts are drawn (none: uniform draws).
 #[derive(Debug, Clone, Copy)]
 pub struct ModelData<'a> {
     /// The transitions.
     pub replay: &'a Replay,
     /// Times of the serves among them.
     pub serves: &'a [u64],
+    /// Times of the ball's exits (it leaves the playfield for a point).
+    pub exits: &'a [u64],
 }
 
 impl<'a> From<&'a Replay> for ModelData<'a> {
@@ -184,6 +187,7 @@ impl<'a> From<&'a Replay> for ModelData<'a> {
         ModelData {
             replay,
             serves: &[],
+            exits: &[],
         }
     }
 }
@@ -435,7 +439,11 @@ impl Agent {
         updates: u64,
         rng: &mut Pcg64,
     ) -> Result<Option<ModelStats>> {
-        let ModelData { replay, serves } = data;
+        let ModelData {
+            replay,
+            serves,
+            exits,
+        } = data;
         if cfg.q_prime_only {
             let Some(qp_loss) = self.q_prime_update(&mut opts.q_prime, replay, cfg, rng)? else {
                 return Ok(None);
@@ -451,7 +459,11 @@ impl Agent {
             }));
         }
         let l = cfg.rollout_len;
-        let sampled = replay.sample_around(rng, cfg.gan_batch, l, serves, cfg.gdm_serve_fraction);
+        let groups = [
+            (serves, cfg.gdm_serve_fraction),
+            (exits, cfg.gdm_exit_fraction),
+        ];
+        let sampled = replay.sample_around(rng, cfg.gan_batch, l, &groups);
         let Some(ts) = sampled else {
             return Ok(None);
         };

@@ -5,6 +5,8 @@
 //! `frames` newest frames up to `t`, padded at an episode start with the start frame
 //! (as Gymnasium's `FrameStackObservation`). A transition at `t` goes to frame `t + 1`.
 
+use crate::env::objects::Objects;
+use crate::nets::latent::{Absence, CLOCK_LEN};
 use crate::nets::rp::{reward_class, REWARD_CLASSES};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -98,26 +100,36 @@ impl Replay {
         })
     }
 
-    /// [`Replay::sample`] with about `fraction` of the sequences drawn around `events`
-    /// (times of transitions): each such sequence holds one event's transition at a
-    /// uniform place among its `len`.
+    /// [`Replay::sample`] with about `fraction` of the sequences drawn around each group's
+    /// `events` (times of transitions; the fractions sum to at most 1): each such
+    /// sequence holds one of its group's events at a uniform place among its `len`.
     pub fn sample_around<R: Rng>(
         &self,
         rng: &mut R,
         n: usize,
         len: usize,
-        events: &[u64],
-        fraction: f64,
+        groups: &[(&[u64], f64)],
     ) -> Option<Vec<u64>> {
-        if events.is_empty() || fraction <= 0.0 {
+        let groups: Vec<(&[u64], f64)> = groups
+            .iter()
+            .filter(|(events, f)| !events.is_empty() && *f > 0.0)
+            .copied()
+            .collect();
+        if groups.is_empty() {
             return self.sample(rng, n, len, 0.0);
         }
         let mut out = self.sample(rng, n, len, 0.0)?;
         let mut tries = 0;
         for slot in out.iter_mut() {
-            if !rng.gen_bool(fraction.min(1.0)) {
+            // Group by group, each at its share of what the groups before it left.
+            let mut left = 1.0;
+            let Some(events) = groups.iter().find_map(|&(events, f)| {
+                let p = (f / left).min(1.0);
+                left -= f;
+                rng.gen_bool(p).then_some(events)
+            }) else {
                 continue;
-            }
+            };
             loop {
                 tries += 1;
                 if tries > 1000 * n {
@@ -177,6 +189,45 @@ impl Replay {
                 .retain(|&x| x >= oldest + self.frames_per_state as u64);
         }
         t
+    }
+
+    /// How long the ball has been gone from the frames at `t` (counted back to the
+    /// episode's start, at most [`CLOCK_LEN`] frames back); `None` where the frames
+    /// before it were overwritten, or are not the detector's 84×84.
+    pub fn absence(&self, t: u64) -> Option<Absence> {
+        if self.side != crate::env::objects::SIDE {
+            return None;
+        }
+        let mut back = 0u16;
+        let mut cur = t;
+        loop {
+            let frame = self.frame(cur);
+            if Objects::detect(frame).ball.is_some() {
+                return Some(Absence {
+                    frames: back,
+                    since_reset: false,
+                });
+            }
+            back += 1;
+            if self.is_start(cur) {
+                return Some(Absence {
+                    frames: back,
+                    since_reset: true,
+                });
+            }
+            if cur <= self.oldest() || back as usize > CLOCK_LEN {
+                return (back as usize > CLOCK_LEN).then_some(Absence {
+                    frames: back,
+                    since_reset: false,
+                });
+            }
+            cur -= 1;
+        }
+    }
+
+    /// The frame at time `t` began an episode.
+    pub fn is_start(&self, t: u64) -> bool {
+        self.slots[self.slot(t)].start
     }
 
     /// The frame at time `t`.
@@ -438,6 +489,43 @@ mod tests {
         );
     }
 
+    /// How long the ball has been gone, counted back through the frames to the
+    /// episode's start (which the count says), and unknown past overwritten frames.
+    #[test]
+    fn the_absence_counts_back_to_the_last_ball_or_the_start() {
+        use crate::env::objects::{BACKGROUND, SIDE};
+        let empty = vec![BACKGROUND; SIDE * SIDE];
+        let mut ball = empty.clone();
+        ball[40 * SIDE + 30] = 236;
+        let taken = Taken {
+            action: 0,
+            reward: 0.0,
+            terminal: false,
+        };
+        let mut r = Replay::new(8, SIDE, 4);
+        r.push_start(&empty);
+        r.push_step(taken, &empty);
+        let at = |frames, since_reset| {
+            Some(Absence {
+                frames,
+                since_reset,
+            })
+        };
+        assert_eq!(r.absence(0), at(1, true));
+        assert_eq!(r.absence(1), at(2, true));
+        r.push_step(taken, &ball);
+        assert_eq!(r.absence(2), at(0, false));
+        for _ in 0..3 {
+            r.push_step(taken, &empty);
+        }
+        assert_eq!(r.absence(5), at(3, false));
+        // Overwrite the ball: the count reaches the oldest frame and cannot go on.
+        for _ in 0..5 {
+            r.push_step(taken, &empty);
+        }
+        assert_eq!(r.absence(10), None);
+    }
+
     /// Around events: every sequence of a fraction-1 draw holds an event, each spot of
     /// the sequence taken; fraction 0 (or no events) is the uniform draw, RNG stream and all.
     #[test]
@@ -449,7 +537,9 @@ mod tests {
         }
         let events = [60u64, 150];
         let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
-        let ts = r.sample_around(&mut rng, 400, 5, &events, 1.0).unwrap();
+        let ts = r
+            .sample_around(&mut rng, 400, 5, &[(&events, 1.0)])
+            .unwrap();
         let mut places = [0usize; 5];
         for &t in &ts {
             let e = events.iter().find(|&&e| (t..t + 5).contains(&e));
@@ -462,12 +552,28 @@ mod tests {
             rand_pcg::Pcg64::seed_from_u64(5),
         );
         assert_eq!(
-            r.sample_around(&mut a, 50, 5, &events, 0.0),
+            r.sample_around(&mut a, 50, 5, &[(&events, 0.0)]),
             r.sample(&mut b, 50, 5, 0.0)
         );
         assert_eq!(
-            r.sample_around(&mut a, 50, 5, &[], 0.5),
+            r.sample_around(&mut a, 50, 5, &[(&[], 0.5)]),
             r.sample(&mut b, 50, 5, 0.0)
+        );
+        // Two groups at 0.25 and 0.5: each draws its share of the sequences.
+        let others = [100u64];
+        let ts = r
+            .sample_around(&mut rng, 2000, 5, &[(&events, 0.25), (&others, 0.5)])
+            .unwrap();
+        let near = |e: &[u64]| {
+            ts.iter()
+                .filter(|&&t| e.iter().any(|&e| (t..t + 5).contains(&e)))
+                .count()
+        };
+        let (first, second) = (near(&events) as f64 / 2000.0, near(&others) as f64 / 2000.0);
+        // Uniform draws land near an event about 5 in 196 times.
+        assert!(
+            (first - 0.25).abs() < 0.05 && (second - 0.5).abs() < 0.05,
+            "{first} {second}"
         );
     }
 

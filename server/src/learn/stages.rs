@@ -25,6 +25,7 @@ use super::train::{
 use super::Config;
 use crate::ckpt::{self, Checkpoint};
 use crate::env::{AtariEnv, Rom};
+use crate::nets::latent::{Absence, Clock, Survey};
 use crate::nets::Nets;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -167,51 +168,126 @@ pub fn load_dataset(dir: &Path) -> TrainResult<(Replay, DatasetInfo)> {
     Ok((replay, info))
 }
 
-/// The serve latent's prior on a dataset ([`crate::nets::latent::hazard`]), printed
-/// beside how many hidden-ball stacks it rests on; an error where the data has none or
-/// never serves.
-fn serve_hazard(replay: &Replay, dir: &Path) -> TrainResult<f32> {
-    let measured = crate::nets::latent::hazard(replay.transitions().map(|(_, s, f)| (s, f)));
-    match measured {
-        Some((h, hidden)) if h > 0.0 && h < 1.0 => {
-            eprintln!(
-                "serve latent: the ball comes back after {hidden} hidden-ball stacks of {} at a hazard of {h:.4}",
-                dir.display()
-            );
-            Ok(h)
-        }
-        _ => anyhow::bail!(
-            "{}: --gdm-serve-latent needs data where a hidden ball sometimes comes back (hidden-ball stacks and hazard: {measured:?})",
-            dir.display()
-        ),
-    }
+/// Times of a dataset's ball events, around which model stages draw rollouts.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BallEvents {
+    /// Serves: the stack hides the ball, the next frame shows it.
+    pub serves: Vec<u64>,
+    /// Exits: the newest frame shows the ball and the next five do not (it left the
+    /// playfield for a point; a ball lost for a frame or two behind a paddle is none).
+    pub exits: Vec<u64>,
 }
 
-/// The serve latent's chances of the four ways a served ball goes on a dataset
-/// ([`crate::nets::latent::directions`]), printed; an error where it has no serve.
-fn serve_directions(replay: &Replay, dir: &Path) -> TrainResult<[f32; 4]> {
-    let pairs = replay.transitions().map(|(_, s, f)| (s, f));
-    let Some((ways, n)) = crate::nets::latent::directions(pairs) else {
-        anyhow::bail!("{}: --gdm-serve-ways needs data with serves", dir.display());
+/// One pass over a dataset for the serve latent ([`crate::nets::latent::Survey`]): each
+/// transition with how long the ball had been gone, counted from the episode's start
+/// (the replay keeps whole episodes), and the times of the serves and exits.
+pub fn survey(replay: &Replay) -> (Survey, BallEvents) {
+    let mut survey = Survey::default();
+    let mut events = BallEvents::default();
+    let mut last: Option<(u64, Absence)> = None;
+    for (t, stack, next) in replay.transitions() {
+        let absence = if replay.is_start(t) {
+            Some(Absence::at_reset(replay.frame(t)))
+        } else {
+            match last {
+                Some((p, a)) if p + 1 == t => Some(a.then(replay.frame(t))),
+                _ => Absence::of_stack(&stack),
+            }
+        };
+        if survey.add(&stack, next, absence) {
+            events.serves.push(t);
+        }
+        if absence.is_some_and(|a| a.frames == FRAMES as u16 + 1 && !a.since_reset) {
+            // Counted on from the frame at t − 5, the last to show the ball.
+            events.exits.push(t - FRAMES as u64 - 1);
+        }
+        last = absence.map(|a| (t, a));
+    }
+    (survey, events)
+}
+
+/// The serve latent's prior from a dataset's [`survey`] into `cfg` (hazard, clock, and
+/// the ways with `--gdm-serve-ways`), printed beside what it rests on; an error where the
+/// data never hides the ball, never serves, or (for the ways) has no serve.
+fn serve_prior(cfg: &mut Config, survey: &Survey, dir: &Path) -> TrainResult<()> {
+    let Some((h, hidden)) = survey.hazard().filter(|(h, _)| *h > 0.0 && *h < 1.0) else {
+        anyhow::bail!(
+            "{}: --gdm-serve-latent needs data where a hidden ball sometimes comes back (hidden-ball stacks and hazard: {:?})",
+            dir.display(),
+            survey.hazard()
+        );
     };
     eprintln!(
-        "serve latent: after {n} serves of {} the ball went right-down, right-up, left-down, left-up {ways:?}",
+        "serve latent: the ball comes back after {hidden} hidden-ball stacks of {} at a hazard of {h:.4}",
         dir.display()
     );
-    Ok(ways)
+    cfg.gdm_serve_hazard = h;
+    cfg.gdm_serve_clock = survey.clock();
+    eprintln!(
+        "serve latent: by frames gone, after a point {:?}, after a reset {:?}",
+        clock_row(&cfg.gdm_serve_clock.after_point),
+        clock_row(&cfg.gdm_serve_clock.after_reset)
+    );
+    if cfg.gdm_serve_ways {
+        let Some((ways, n)) = survey.directions() else {
+            anyhow::bail!("{}: --gdm-serve-ways needs data with serves", dir.display());
+        };
+        eprintln!(
+            "serve latent: after {n} serves of {} the ball went right-down, right-up, left-down, left-up {ways:?}",
+            dir.display()
+        );
+        cfg.gdm_serve_directions = ways;
+    }
+    Ok(())
 }
 
-/// The times of `replay`'s serves ([`crate::nets::latent::ball_returns`]) where
-/// `cfg.gdm_serve_fraction` asks for rollouts around them.
-fn serve_times(replay: &Replay, cfg: &Config) -> Vec<u64> {
-    if cfg.gdm_serve_fraction <= 0.0 {
-        return Vec::new();
-    }
-    replay
-        .transitions()
-        .filter(|(_, stack, next)| crate::nets::latent::ball_returns(stack, next))
-        .map(|(t, ..)| t)
+/// `gats-train serve-clock`: the clock measured on the dataset in `data` written into
+/// the `meta.json` of the model directory `model`, whose GDM has the serve latent; the
+/// rest of the file is kept as it was. The clock, or why not.
+pub fn write_serve_clock(model: &Path, data: &Path) -> TrainResult<Clock> {
+    let path = model.join("meta.json");
+    let mut meta: serde_json::Value = serde_json::from_slice(&std::fs::read(&path)?)?;
+    let hazard = meta["config"]["gdm_serve_hazard"].as_f64().unwrap_or(0.0);
+    anyhow::ensure!(
+        hazard > 0.0,
+        "{}: the GDM has no serve latent (gdm_serve_hazard {hazard})",
+        path.display()
+    );
+    let (replay, _) = load_dataset(data)?;
+    let clock = survey(&replay).0.clock();
+    anyhow::ensure!(
+        clock.is_on(),
+        "{}: no hidden ball of known absence to time",
+        data.display()
+    );
+    meta["config"]["gdm_serve_clock"] = serde_json::to_value(clock)?;
+    // Checked as the server will load it, before anything is written.
+    let parsed: crate::nets::ServedMeta = serde_json::from_value(meta.clone())?;
+    parsed.config.nets.validate().map_err(anyhow::Error::msg)?;
+    std::fs::write(&path, serde_json::to_string_pretty(&meta)? + "\n")?;
+    Ok(clock)
+}
+
+/// A clock's chances from the first nonzero one to the first certain one, as
+/// `frames: chance`, for the log.
+pub fn clock_row(table: &[f32]) -> Vec<String> {
+    let first = table.iter().position(|&p| p > 0.0).unwrap_or(table.len());
+    let last = table
+        .iter()
+        .position(|&p| p >= 1.0)
+        .unwrap_or(table.len() - 1);
+    (first..=last.max(first).min(table.len() - 1))
+        .map(|n| format!("{n}: {:.3}", table[n]))
         .collect()
+}
+
+/// The events that `cfg` draws rollouts around (none where it draws none).
+fn drawn_events(events: BallEvents, cfg: &Config) -> BallEvents {
+    let keep = |times: Vec<u64>, fraction: f64| if fraction > 0.0 { times } else { Vec::new() };
+    BallEvents {
+        serves: keep(events.serves, cfg.gdm_serve_fraction),
+        exits: keep(events.exits, cfg.gdm_exit_fraction),
+    }
 }
 
 fn progress(len: u64, quiet: bool, unit: &str) -> indicatif::ProgressBar {
@@ -271,8 +347,9 @@ pub struct ModelStage {
     opts: Optimisers,
     chains: Chains,
     data: Replay,
-    /// Times of the dataset's serves, where `--gdm-serve-fraction` draws rollouts.
-    serves: Vec<u64>,
+    /// Times of the dataset's serves and exits, where `--gdm-serve-fraction` and
+    /// `--gdm-exit-fraction` draw rollouts.
+    events: BallEvents,
     /// What it trains on.
     pub info: StageInfo,
     rng: Pcg64,
@@ -310,11 +387,9 @@ impl ModelStage {
             repeat_action_probability: dinfo.repeat_action_probability,
             ..cfg
         };
+        let (survey, events) = survey(&replay);
         if cfg.gdm_serve_latent {
-            cfg.gdm_serve_hazard = serve_hazard(&replay, data)?;
-            if cfg.gdm_serve_ways {
-                cfg.gdm_serve_directions = serve_directions(&replay, data)?;
-            }
+            serve_prior(&mut cfg, &survey, data)?;
         }
         let dev = device(cfg.device)?;
         let mut rng = Pcg64::seed_from_u64(cfg.seed);
@@ -339,7 +414,7 @@ impl ModelStage {
             updates,
         };
         Ok(ModelStage {
-            serves: serve_times(&replay, &cfg),
+            events: drawn_events(events, &cfg),
             cfg,
             agent,
             opts,
@@ -376,7 +451,13 @@ impl ModelStage {
                 info.data.display()
             );
         }
-        let cfg = ck.meta.config.clone();
+        let mut cfg = ck.meta.config.clone();
+        let (survey, events) = survey(&replay);
+        if cfg.gdm_serve_latent && !cfg.gdm_serve_clock.is_on() {
+            // A stage begun before the clock: generation alone reads it, so the stage
+            // trains on exactly as it would have, and its exports carry it.
+            cfg.gdm_serve_clock = survey.clock();
+        }
         let dev = device(cfg.device)?;
         let agent = Agent::new(
             &cfg,
@@ -389,7 +470,7 @@ impl ModelStage {
         let m = &ck.meta;
         truncate_rows(&out.join("metrics.csv"), m.model_updates)?;
         Ok(ModelStage {
-            serves: serve_times(&replay, &cfg),
+            events: drawn_events(events, &cfg),
             cfg,
             agent,
             opts,
@@ -411,7 +492,8 @@ impl ModelStage {
             &mut self.chains,
             ModelData {
                 replay: &self.data,
-                serves: &self.serves,
+                serves: &self.events.serves,
+                exits: &self.events.exits,
             },
             &self.cfg,
             self.updates,

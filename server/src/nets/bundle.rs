@@ -4,6 +4,7 @@
 //! [`ValueFn`]s. The trainer's agent holds one of these beside its training-only nets.
 
 use super::gdm::{Gdm, GdmConfig};
+use super::latent::Absence;
 use super::q::QNet;
 use super::rp::RewardPredictor;
 use super::{draw_noise, one_hot, signed_frames, to_u8_frames, unit_frames, FRAMES, PIX, SIDE};
@@ -43,6 +44,10 @@ pub struct NetConfig {
     /// the training data (all 0: the latent says only whether the ball comes).
     #[serde(default)]
     pub gdm_serve_directions: [f32; 4],
+    /// The serve latent's clock ([`super::latent::Clock`]): the chance by how long the
+    /// ball has been gone, measured on the training data (all 0: the flat hazard alone).
+    #[serde(default)]
+    pub gdm_serve_clock: super::latent::Clock,
 }
 
 fn one() -> f32 {
@@ -78,6 +83,7 @@ impl NetConfig {
                 "gdm_serve_directions {ways:?} are not chances summing to 1 (or all 0)"
             ));
         }
+        self.gdm_serve_clock.validate()?;
         if self.gdm_serve_hazard > 0.0 && !(self.gdm_serve_hazard < 1.0 && self.gdm_noise_std > 0.0)
         {
             return Err(format!(
@@ -256,6 +262,7 @@ impl Nets {
             serve: super::latent::Prior {
                 hazard: cfg.gdm_serve_hazard,
                 directions: cfg.gdm_serve_directions,
+                clock: cfg.gdm_serve_clock,
             },
             vars,
         })
@@ -370,9 +377,22 @@ impl Nets {
 
     /// The GDM's next frames (`n × PIX` bytes) of `states` under `actions` with the noise
     /// planes `noise` (`n × PIX` standard normals).
-    /// With a serve latent its bit is drawn from each plane's first value.
+    /// With a serve latent its bit is drawn from each plane's first value, at the flat
+    /// hazard (the frames are all there is to go by).
     pub fn generate(&self, states: &[u8], actions: &[usize], noise: Vec<f32>) -> Result<Vec<u8>> {
-        self.generate_planes(states, actions, self.prior(states, noise))
+        self.generate_timed(states, &[], actions, noise)
+    }
+
+    /// [`Nets::generate`] knowing how long each state's ball has been gone (one per state,
+    /// or none): a serve latent with a clock draws its bit from it.
+    pub fn generate_timed(
+        &self,
+        states: &[u8],
+        absences: &[Option<Absence>],
+        actions: &[usize],
+        noise: Vec<f32>,
+    ) -> Result<Vec<u8>> {
+        self.generate_planes(states, actions, self.prior(states, absences, noise))
     }
 
     /// [`Nets::generate`] with the GDM's input planes as given (a serve latent's bits
@@ -396,10 +416,10 @@ impl Nets {
     }
 
     /// `noise` with the serve latent's bits drawn into it (as it is without a latent).
-    fn prior(&self, states: &[u8], mut noise: Vec<f32>) -> Vec<f32> {
+    fn prior(&self, states: &[u8], absences: &[Option<Absence>], mut noise: Vec<f32>) -> Vec<f32> {
         if self.has_serve_latent() {
             let std = self.gdm.config().noise_std;
-            super::latent::draw(states, &mut noise, &self.serve, std);
+            super::latent::draw(states, absences, &mut noise, &self.serve, std);
         }
         noise
     }
@@ -421,7 +441,19 @@ impl Nets {
         actions: &[usize],
         rng: &mut Pcg64,
     ) -> Result<Vec<u8>> {
-        let frames = self.generate(states, actions, draw_noise(rng, actions.len(), SIDE))?;
+        self.generate_stacks_timed(states, &[], actions, rng)
+    }
+
+    /// [`Nets::generate_stacks`] with `absences` as in [`Nets::generate_timed`].
+    pub fn generate_stacks_timed(
+        &self,
+        states: &[u8],
+        absences: &[Option<Absence>],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> Result<Vec<u8>> {
+        let noise = draw_noise(rng, actions.len(), SIDE);
+        let frames = self.generate_timed(states, absences, actions, noise)?;
         Ok(next_stacks(states, &frames))
     }
 
@@ -449,7 +481,18 @@ impl Nets {
         actions: &[usize],
         noise: Vec<f32>,
     ) -> Result<(Vec<u8>, Vec<RewardPrediction>)> {
-        let frames = self.generate(states, actions, noise)?;
+        self.dream_timed(states, &[], actions, noise)
+    }
+
+    /// [`Nets::dream`] with `absences` as in [`Nets::generate_timed`].
+    pub fn dream_timed(
+        &self,
+        states: &[u8],
+        absences: &[Option<Absence>],
+        actions: &[usize],
+        noise: Vec<f32>,
+    ) -> Result<(Vec<u8>, Vec<RewardPrediction>)> {
+        let frames = self.generate_timed(states, absences, actions, noise)?;
         let preds = self.predict_rewards(states, actions, &frames)?;
         Ok((frames, preds))
     }
@@ -507,7 +550,7 @@ impl WorldModel for Nets {
         let dev = &self.dev;
         let flat = parents.concat();
         let x = signed_frames(&flat, p, FRAMES, SIDE, dev)?;
-        let planes = self.prior(&flat, draw_noise(rng, p, SIDE));
+        let planes = self.prior(&flat, &[], draw_noise(rng, p, SIDE));
         let z = Tensor::from_vec(planes, (p, 1, SIDE, SIDE), dev)?;
         let encoded = self.gdm.encode(&x, &z)?.repeat_each(k)?;
         let acts: Vec<usize> = (0..p).flat_map(|_| actions.iter().copied()).collect();
@@ -545,6 +588,10 @@ impl Nets {
         gdm_delta_shrink: 0.0,
         gdm_serve_hazard: 0.0,
         gdm_serve_directions: [0.0; 4],
+        gdm_serve_clock: super::latent::Clock {
+            after_point: [0.0; super::latent::CLOCK_LEN],
+            after_reset: [0.0; super::latent::CLOCK_LEN],
+        },
     };
 
     /// Small nets ([`Nets::SMALL`]) with weights drawn from `seed`, for tests.
@@ -554,12 +601,19 @@ impl Nets {
 
     /// [`Nets::seeded_small`] with a serve latent of prior `hazard` (0: none).
     pub(crate) fn seeded_small_latent(seed: u64, hazard: f32) -> Nets {
+        Self::seeded_small_with(
+            seed,
+            &NetConfig {
+                gdm_serve_hazard: hazard,
+                ..Self::SMALL
+            },
+        )
+    }
+
+    /// Small nets of config `cfg` with weights drawn from `seed`, for tests.
+    pub(crate) fn seeded_small_with(seed: u64, cfg: &NetConfig) -> Nets {
         use rand::SeedableRng;
-        let cfg = NetConfig {
-            gdm_serve_hazard: hazard,
-            ..Self::SMALL
-        };
-        let nets = Nets::new(&cfg, 6, &Device::Cpu, NetVars::default()).expect("small nets");
+        let nets = Nets::new(cfg, 6, &Device::Cpu, NetVars::default()).expect("small nets");
         let mut rng = Pcg64::seed_from_u64(seed);
         for (_, v) in nets.vars().named() {
             crate::nets::seeded_init(v, &mut rng).expect("init");

@@ -16,8 +16,16 @@
 //! hazard measured on the training data (the prior), from the plane's own first value, so
 //! that the noise a seed fixes still fixes the dream. Stacks that show the ball take no
 //! offset: the GDM continues what it sees, as it always did.
+//!
+//! The wait is not memoryless, though: the ball comes back 17 to 20 frames after it left
+//! (after a reset, 7 to 14 frames in, by the no-op start). A stepper that knows how long
+//! the ball has been gone ([`Absence`]: dream and paired sessions, eval's rollouts) draws
+//! the bit from the **clock** instead, the chance that the ball comes after that many
+//! frames, measured on the same data; where only the stack is known (a plan from a
+//! client's frames), the flat hazard stays.
 
 use super::{FRAMES, PIX};
+pub use crate::env::objects::Absence;
 use crate::env::objects::Objects;
 
 /// No frame of the `FRAMES × PIX` stack shows the ball: the next frame's ball is the
@@ -58,14 +66,61 @@ fn direction(from: (f32, f32), to: (f32, f32)) -> usize {
 /// The plane's offsets (after its scaling) for the four ways a served ball goes.
 const DIRECTION_OFFSETS: [f32; 4] = [2.0, 3.0, -2.0, -3.0];
 
+/// The longest wait a [`Clock`] tells apart, in frames; a ball gone longer comes at once.
+pub const CLOCK_LEN: usize = 32;
+
+/// The chance that a hidden ball comes in the next frame, by how long it has been gone
+/// ([`Absence::frames`]), after a point and after a reset (all 0: no clock).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Clock {
+    /// After a point (the ball left the playfield).
+    pub after_point: [f32; CLOCK_LEN],
+    /// Since a reset, before the first serve.
+    pub after_reset: [f32; CLOCK_LEN],
+}
+
+impl Clock {
+    /// There is a clock.
+    pub fn is_on(&self) -> bool {
+        self.after_point
+            .iter()
+            .chain(&self.after_reset)
+            .any(|&p| p > 0.0)
+    }
+
+    /// The chance that a ball gone as `absence` says comes in the next frame.
+    pub fn chance(&self, absence: Absence) -> f32 {
+        let table = if absence.since_reset {
+            &self.after_reset
+        } else {
+            &self.after_point
+        };
+        table.get(absence.frames as usize).copied().unwrap_or(1.0)
+    }
+
+    /// Chances in `[0, 1]`.
+    pub fn validate(&self) -> Result<(), String> {
+        let all = self.after_point.iter().chain(&self.after_reset);
+        if all.clone().all(|p| (0.0..=1.0).contains(p)) {
+            Ok(())
+        } else {
+            Err(format!(
+                "gdm_serve_clock holds a chance outside [0, 1]: {self:?}"
+            ))
+        }
+    }
+}
+
 /// The latent's prior, measured on the training data (all 0: no latent).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Prior {
-    /// Chance that a hidden ball comes in the next frame.
+    /// Chance that a hidden ball comes in the next frame, however long it has been gone.
     pub hazard: f32,
     /// Chances of the four ways a just-served ball goes ([`direction`]'s order); all 0:
     /// the latent does not say.
     pub directions: [f32; 4],
+    /// The chance by how long it has been gone, where that is known.
+    pub clock: Clock,
 }
 
 impl Prior {
@@ -112,15 +167,29 @@ fn sign(bit: bool) -> f32 {
 }
 
 /// Generation: for each stack of `states` whose ball is hidden, the ball comes with the
-/// prior's hazard; for each whose ball was just served, it goes each way with the
-/// prior's chances. Each draw is made from the stack's noise plane's first value (a
-/// standard normal), and the plane carries what was drawn. `noise` holds one `PIX` plane
-/// per stack.
-pub fn draw(states: &[u8], noise: &mut [f32], prior: &Prior, noise_std: f32) {
-    for (stack, plane) in states.chunks(FRAMES * PIX).zip(noise.chunks_mut(PIX)) {
+/// prior's clock where `absences` says how long it has been gone (one per stack, or
+/// none at all), else with its hazard; for each whose ball was just served, it goes each
+/// way with the prior's chances. Each draw is made from the stack's noise plane's first
+/// value (a standard normal), and the plane carries what was drawn. `noise` holds one
+/// `PIX` plane per stack.
+pub fn draw(
+    states: &[u8],
+    absences: &[Option<Absence>],
+    noise: &mut [f32],
+    prior: &Prior,
+    noise_std: f32,
+) {
+    let stacks = states.chunks(FRAMES * PIX).zip(noise.chunks_mut(PIX));
+    for (i, (stack, plane)) in stacks.enumerate() {
         let u = normal_cdf(plane[0]);
         match case(stack) {
-            Case::Hidden => offset(plane, sign(u < prior.hazard), noise_std),
+            Case::Hidden => {
+                let chance = match absences.get(i).copied().flatten() {
+                    Some(a) if prior.clock.is_on() => prior.clock.chance(a),
+                    _ => prior.hazard,
+                };
+                offset(plane, sign(u < chance), noise_std)
+            }
             Case::Served(_) if prior.has_directions() => {
                 let mut below = 0.0;
                 let way = (0..4)
@@ -153,43 +222,86 @@ pub fn observe(states: &[u8], next: &[u8], noise: &mut [f32], prior: &Prior, noi
     }
 }
 
-/// The ways the ball went after a serve, from `(stack, next frame)` pairs: the shares of
-/// [`direction`]'s four among the stacks whose newest frame alone shows the ball and
-/// whose next frame shows it too, with their count; `None` where there are none.
-pub fn directions<S: AsRef<[u8]>, F: AsRef<[u8]>>(
-    pairs: impl IntoIterator<Item = (S, F)>,
-) -> Option<([f32; 4], u64)> {
-    let mut counts = [0u64; 4];
-    for (stack, next) in pairs {
-        if let Case::Served(from) = case(stack.as_ref()) {
-            if let Some(to) = Objects::detect(next.as_ref()).ball {
-                counts[direction(from, to)] += 1;
+/// What the latent's prior is measured from: one pass over a dataset's transitions
+/// ([`Survey::add`]), each stack with its next frame and, where known, how long the ball
+/// had been gone.
+#[derive(Debug, Clone, Default)]
+pub struct Survey {
+    /// Stacks with a hidden ball, and those whose next frame shows it.
+    hidden: u64,
+    comes: u64,
+    /// Just-served balls by the way they went ([`direction`]'s order).
+    ways: [u64; 4],
+    /// Hidden-ball stacks of known absence by its frames (after a point, after a reset),
+    /// and those whose next frame shows the ball.
+    waits: [[u64; CLOCK_LEN]; 2],
+    returns: [[u64; CLOCK_LEN]; 2],
+}
+
+impl Survey {
+    /// Counts one transition; true where it is a serve (the stack hides the ball, the
+    /// next frame shows it).
+    pub fn add(&mut self, stack: &[u8], next: &[u8], absence: Option<Absence>) -> bool {
+        let ball = Objects::detect(next).ball;
+        match case(stack) {
+            Case::Hidden => {
+                self.hidden += 1;
+                self.comes += ball.is_some() as u64;
+                if let Some(a) = absence.filter(|a| (a.frames as usize) < CLOCK_LEN) {
+                    let (kind, n) = (a.since_reset as usize, a.frames as usize);
+                    self.waits[kind][n] += 1;
+                    self.returns[kind][n] += ball.is_some() as u64;
+                }
+                ball.is_some()
             }
+            Case::Served(from) => {
+                if let Some(to) = ball {
+                    self.ways[direction(from, to)] += 1;
+                }
+                false
+            }
+            Case::Seen => false,
         }
     }
-    let n: u64 = counts.iter().sum();
-    (n > 0).then(|| (counts.map(|c| c as f32 / n as f32), n))
-}
 
-/// The stack hides the ball and its next frame shows it: a serve.
-pub fn ball_returns(stack: &[u8], next: &[u8]) -> bool {
-    ball_hidden(stack) && Objects::detect(next).ball.is_some()
-}
+    /// The share of hidden-ball stacks whose next frame shows it, with their count;
+    /// `None` where there are none.
+    pub fn hazard(&self) -> Option<(f32, u64)> {
+        (self.hidden > 0).then(|| (self.comes as f32 / self.hidden as f32, self.hidden))
+    }
 
-/// The prior's hazard from `(stack, next frame)` pairs: the share of stacks with a
-/// hidden ball whose next frame shows it, with the count of such stacks; `None` where
-/// there are none.
-pub fn hazard<S: AsRef<[u8]>, F: AsRef<[u8]>>(
-    pairs: impl IntoIterator<Item = (S, F)>,
-) -> Option<(f32, u64)> {
-    let (mut hidden, mut comes) = (0u64, 0u64);
-    for (stack, next) in pairs {
-        if ball_hidden(stack.as_ref()) {
-            hidden += 1;
-            comes += Objects::detect(next.as_ref()).ball.is_some() as u64;
+    /// The shares of the four ways a just-served ball went, with their count; `None`
+    /// where there was no serve.
+    pub fn directions(&self) -> Option<([f32; 4], u64)> {
+        let n: u64 = self.ways.iter().sum();
+        (n > 0).then(|| (self.ways.map(|c| c as f32 / n as f32), n))
+    }
+
+    /// The clock: per absence, the share of its waits that ended in the next frame. A
+    /// wait longer than any seen ends at once (chance 1); one shorter than any seen never
+    /// happens (0). All 0 where no absence was known.
+    pub fn clock(&self) -> Clock {
+        let table = |kind: usize| {
+            let (waits, returns) = (&self.waits[kind], &self.returns[kind]);
+            let last = waits.iter().rposition(|&w| w > 0);
+            let mut t = [0.0f32; CLOCK_LEN];
+            for (n, p) in t.iter_mut().enumerate() {
+                *p = match last {
+                    Some(l) if n > l => 1.0,
+                    Some(_) if waits[n] > 0 => returns[n] as f32 / waits[n] as f32,
+                    _ => 0.0,
+                };
+            }
+            t
+        };
+        if self.waits.iter().flatten().all(|&w| w == 0) {
+            return Clock::default();
+        }
+        Clock {
+            after_point: table(0),
+            after_reset: table(1),
         }
     }
-    (hidden > 0).then(|| (comes as f32 / hidden as f32, hidden))
 }
 
 #[cfg(test)]
@@ -205,8 +317,19 @@ mod tests {
     fn prior(hazard: f32) -> Prior {
         Prior {
             hazard,
-            directions: [0.0; 4],
+            ..Prior::default()
         }
+    }
+
+    /// A survey of `(stack, next, absence)` transitions.
+    fn survey<'a>(
+        transitions: impl IntoIterator<Item = (&'a Vec<u8>, &'a Vec<u8>, Option<Absence>)>,
+    ) -> Survey {
+        let mut s = Survey::default();
+        for (stack, next, absence) in transitions {
+            s.add(stack, next, absence);
+        }
+        s
     }
 
     /// An empty playfield, with a 2×2 ball at `(x, y)` if given.
@@ -262,7 +385,7 @@ mod tests {
         let raw = draw_noise(&mut Pcg64::seed_from_u64(3), n, SIDE);
         let mut noise = raw.clone();
         let std = 0.1;
-        draw(&states, &mut noise, &prior(0.25), std);
+        draw(&states, &[], &mut noise, &prior(0.25), std);
         let mut comes = 0;
         for i in 0..n {
             let (before, after) = (&raw[i * PIX..(i + 1) * PIX], &noise[i * PIX..(i + 1) * PIX]);
@@ -287,7 +410,7 @@ mod tests {
         );
         // The same noise draws the same bits: a seed fixes the dream.
         let mut again = raw.clone();
-        draw(&states, &mut again, &prior(0.25), std);
+        draw(&states, &[], &mut again, &prior(0.25), std);
         assert_eq!(again, noise);
     }
 
@@ -317,9 +440,9 @@ mod tests {
             (&shown, &ball),
             (&shown, &empty),
         ];
-        let got = hazard(pairs);
+        let got = survey(pairs.map(|(s, n)| (s, n, None))).hazard();
         assert_eq!(got, Some((0.25, 4)));
-        let none = hazard([(shown.as_slice(), ball.as_slice())]);
+        let none = survey([(&shown, &ball, None)]).hazard();
         assert_eq!(none, None);
     }
 
@@ -331,6 +454,7 @@ mod tests {
         let with_ways = Prior {
             hazard: 0.1,
             directions: [0.0, 0.0, 1.0, 0.0],
+            ..Prior::default()
         };
         // Training: the true next frame's way (right and up: 1, offset 3).
         let states = [served.clone(), seen.clone()].concat();
@@ -348,11 +472,106 @@ mod tests {
         assert!(plain.iter().all(|&x| x == 0.0));
         // Generation: the prior's only way (left and down: 2, offset −2).
         let mut drawn = vec![0.0; 2 * PIX];
-        draw(&states, &mut drawn, &with_ways, 0.5);
+        draw(&states, &[], &mut drawn, &with_ways, 0.5);
         assert!(drawn[..PIX].iter().all(|&x| x == -4.0));
         assert!(drawn[PIX..].iter().all(|&x| x == 0.0));
         // Measured: one served stack, gone right and up.
-        let pairs = [(&served, &up_right), (&seen, &up_right)];
-        assert_eq!(directions(pairs), Some(([0.0, 1.0, 0.0, 0.0], 1)));
+        let pairs = [(&served, &up_right, None), (&seen, &up_right, None)];
+        assert_eq!(survey(pairs).directions(), Some(([0.0, 1.0, 0.0, 0.0], 1)));
+    }
+
+    fn gone(frames: u16, since_reset: bool) -> Option<Absence> {
+        Some(Absence {
+            frames,
+            since_reset,
+        })
+    }
+
+    /// The clock is, per absence, the share of its waits that ended: a wait longer than
+    /// any seen ends at once, one shorter than any seen never does; resets apart.
+    #[test]
+    fn the_clock_is_the_share_of_waits_of_each_length_that_ended() {
+        let hidden = stack([None; FRAMES]);
+        let (ball, empty) = (frame(Some((42, 42))), frame(None));
+        let mut rows = Vec::new();
+        // After a point: two waits at 17 frames, one ended; one at 18, ended.
+        rows.extend([(17, false, &empty), (17, false, &ball), (18, false, &ball)]);
+        // After a reset: one wait at 9, not ended.
+        rows.push((9, true, &empty));
+        let s = survey(rows.iter().map(|&(n, r, next)| (&hidden, next, gone(n, r))));
+        let clock = s.clock();
+        assert_eq!(clock.chance(gone(17, false).unwrap()), 0.5);
+        assert_eq!(clock.chance(gone(18, false).unwrap()), 1.0);
+        assert_eq!(
+            clock.chance(gone(5, false).unwrap()),
+            0.0,
+            "never seen so short"
+        );
+        assert_eq!(
+            clock.chance(gone(19, false).unwrap()),
+            1.0,
+            "longer than any seen"
+        );
+        assert_eq!(clock.chance(gone(9, true).unwrap()), 0.0);
+        assert_eq!(clock.chance(gone(10, true).unwrap()), 1.0);
+        assert_eq!(
+            clock.chance(gone(500, false).unwrap()),
+            1.0,
+            "past the table"
+        );
+        // Unknown absences count toward the flat hazard only.
+        let flat = survey([(&hidden, &ball, None)]);
+        assert_eq!(flat.clock(), Clock::default());
+        assert!(!flat.clock().is_on());
+        assert_eq!(flat.hazard(), Some((1.0, 1)));
+    }
+
+    /// Where the absence is known the clock decides the bit, whatever the noise; where it
+    /// is not, the flat hazard does.
+    #[test]
+    fn a_known_absence_draws_the_bit_from_the_clock() {
+        let mut after_point = [0.0; CLOCK_LEN];
+        after_point[20..].fill(1.0);
+        let p = Prior {
+            hazard: 0.5,
+            clock: Clock {
+                after_point,
+                after_reset: [1.0; CLOCK_LEN],
+            },
+            ..Prior::default()
+        };
+        let n = 400;
+        let states: Vec<u8> = (0..n).flat_map(|_| stack([None; FRAMES])).collect();
+        let raw = draw_noise(&mut Pcg64::seed_from_u64(5), n, SIDE);
+        let bits = |absences: &[Option<Absence>]| -> Vec<bool> {
+            let mut noise = raw.clone();
+            draw(&states, absences, &mut noise, &p, 1.0);
+            (0..n).map(|i| noise[i * PIX] > raw[i * PIX]).collect()
+        };
+        assert!(
+            bits(&vec![gone(12, false); n]).iter().all(|&b| !b),
+            "too soon"
+        );
+        assert!(bits(&vec![gone(20, false); n]).iter().all(|&b| b), "due");
+        assert!(
+            bits(&vec![gone(12, true); n]).iter().all(|&b| b),
+            "a reset's clock"
+        );
+        let unknown = bits(&[]);
+        let comes = unknown.iter().filter(|&&b| b).count();
+        assert!(
+            (150..250).contains(&comes),
+            "flat hazard 0.5: {comes} of {n}"
+        );
+        // Without a clock a known absence changes nothing.
+        let flat = Prior {
+            clock: Clock::default(),
+            ..p
+        };
+        let mut a = raw.clone();
+        let mut b = raw.clone();
+        draw(&states, &vec![gone(20, false); n], &mut a, &flat, 1.0);
+        draw(&states, &[], &mut b, &flat, 1.0);
+        assert_eq!(a, b);
     }
 }

@@ -3,6 +3,7 @@
 //! clients) into shared model calls.
 
 use super::{stack_of, Simulator};
+use crate::env::objects::Absence;
 use crate::env::AtariEnv;
 use crate::nets::bundle::transitions;
 use crate::nets::{draw_noise, Leaf, Nets, ServedMeta, FRAMES, PIX, SIDE};
@@ -22,6 +23,8 @@ pub const DEFAULT_JOB_TIMEOUT: Duration = Duration::from_secs(10);
 pub struct DreamIn {
     /// `n × FRAMES × PIX` bytes.
     pub states: Vec<u8>,
+    /// How long each state's ball has been gone, where known: `n` of them, or none.
+    pub absences: Vec<Option<Absence>>,
     /// `n` actions.
     pub actions: Vec<usize>,
     /// `n × PIX` standard normals.
@@ -293,14 +296,23 @@ fn run_batch(nets: &Nets, jobs: Vec<Job>) {
     }
     if !dreams.is_empty() {
         let mut states = Vec::new();
+        let mut absences = Vec::new();
         let mut actions = Vec::new();
         let mut noise = Vec::new();
         for (d, _) in &dreams {
             states.extend_from_slice(&d.states);
+            let n = d.actions.len();
+            absences.extend(
+                d.absences
+                    .iter()
+                    .copied()
+                    .chain(std::iter::repeat(None))
+                    .take(n),
+            );
             actions.extend_from_slice(&d.actions);
             noise.extend_from_slice(&d.noise);
         }
-        match nets.dream(&states, &actions, noise) {
+        match nets.dream_timed(&states, &absences, &actions, noise) {
             Ok((frames, preds)) => {
                 let mut at = 0;
                 for (d, tx) in dreams {
@@ -342,8 +354,30 @@ fn run_batch(nets: &Nets, jobs: Vec<Job>) {
     }
 }
 
+/// A state of the nets' dream: its frames, and how long the ball has been gone where the
+/// dream knows it (from the real env it started from, then from its own frames): the
+/// serve latent's clock reads it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NetState {
+    /// `FRAMES × PIX` bytes, oldest frame first.
+    pub stack: Vec<u8>,
+    /// How long the ball has been gone.
+    pub absence: Option<Absence>,
+}
+
+impl NetState {
+    /// The state a frame stack stands for: how long the ball has been gone is known
+    /// only where one of its frames shows it.
+    pub fn of_frames(stack: Vec<u8>) -> NetState {
+        NetState {
+            absence: Absence::of_stack(&stack),
+            stack,
+        }
+    }
+}
+
 impl WorldModel for NetSim {
-    type State = Vec<u8>;
+    type State = NetState;
 
     fn num_actions(&self) -> usize {
         self.num_actions
@@ -351,21 +385,36 @@ impl WorldModel for NetSim {
 
     fn expand(
         &self,
-        states: &[Vec<u8>],
+        states: &[NetState],
         actions: &[usize],
         rng: &mut Pcg64,
-    ) -> BlockResult<Vec<Transition<Vec<u8>>>> {
+    ) -> BlockResult<Vec<Transition<NetState>>> {
         // Jobs of at most MAX_BATCH states: one huge plan level never becomes one huge
         // model call (and allocation) on the worker.
         let mut out = Vec::with_capacity(states.len());
         for (chunk, acts) in states.chunks(MAX_BATCH).zip(actions.chunks(MAX_BATCH)) {
-            let flat = chunk.concat();
+            let flat: Vec<u8> = chunk.iter().flat_map(|s| s.stack.iter().copied()).collect();
             let step = self.dream(DreamIn {
                 states: flat.clone(),
+                absences: chunk.iter().map(|s| s.absence).collect(),
                 actions: acts.to_vec(),
                 noise: draw_noise(rng, chunk.len(), SIDE),
             })?;
-            out.extend(transitions(&flat, &step.frames, step.preds));
+            let next = transitions(&flat, &step.frames, step.preds);
+            out.extend(next.into_iter().zip(chunk).map(|(t, parent)| {
+                let frame = &t.next[(FRAMES - 1) * PIX..];
+                let absence = match parent.absence {
+                    Some(a) => Some(a.then(frame)),
+                    None => Absence::of_stack(&t.next),
+                };
+                Transition {
+                    next: NetState {
+                        stack: t.next,
+                        absence,
+                    },
+                    outcome: t.outcome,
+                }
+            }));
         }
         Ok(out)
     }
@@ -398,23 +447,31 @@ impl Simulator for NetSim {
         }
     }
 
-    fn state_of(&self, env: &mut AtariEnv) -> Vec<u8> {
-        env.observation()
+    fn state_of(&self, env: &mut AtariEnv) -> NetState {
+        let stack = env.observation();
+        match env.ball_absence() {
+            Some(a) => NetState {
+                stack,
+                absence: Some(a),
+            },
+            None => NetState::of_frames(stack),
+        }
     }
 
-    fn state_from_frames(&self, frames: &[u8]) -> Result<Vec<u8>, String> {
-        stack_of(frames)
+    fn state_from_frames(&self, frames: &[u8]) -> Result<NetState, String> {
+        stack_of(frames).map(NetState::of_frames)
     }
 
-    fn frames(&self, state: &Vec<u8>) -> Vec<u8> {
-        state.clone()
+    fn frames(&self, state: &NetState) -> Vec<u8> {
+        state.stack.clone()
     }
 
     /// Q′, the paper's leaf values (trained on generated frames).
-    fn leaf_values(&self, states: &[Vec<u8>]) -> BlockResult<Vec<Vec<f32>>> {
+    fn leaf_values(&self, states: &[NetState]) -> BlockResult<Vec<Vec<f32>>> {
         let mut out = Vec::with_capacity(states.len());
         for chunk in states.chunks(MAX_BATCH) {
-            out.extend(self.values(chunk.concat(), Leaf::QPrime)?);
+            let flat = chunk.iter().flat_map(|s| s.stack.iter().copied()).collect();
+            out.extend(self.values(flat, Leaf::QPrime)?);
         }
         Ok(out)
     }
@@ -445,7 +502,10 @@ mod tests {
     use rand::SeedableRng;
 
     fn small_model() -> NetSim {
-        let nets = Nets::seeded_small(5);
+        small_model_of(Nets::seeded_small(5))
+    }
+
+    fn small_model_of(nets: Nets) -> NetSim {
         let meta = ServedMeta {
             format: crate::ckpt::FORMAT,
             gats_version: "test".into(),
@@ -468,9 +528,84 @@ mod tests {
             states: (0..FRAMES * PIX)
                 .map(|j| ((i * 31 + j * 7) % 256) as u8)
                 .collect(),
+            absences: Vec::new(),
             actions: vec![i % 6],
             noise: draw_noise(&mut rng, 1, SIDE),
         }
+    }
+
+    /// A dream state that knows how long its ball has been gone draws the serve from the
+    /// clock (here: never before 20 frames, then at once), and its child counts on; a
+    /// state from frames alone draws from the flat hazard.
+    #[test]
+    fn the_dream_serves_by_the_clock_where_it_knows_the_wait() {
+        use crate::env::objects::BACKGROUND;
+        use crate::nets::latent::{Clock, CLOCK_LEN};
+        let mut after_point = [0.0; CLOCK_LEN];
+        after_point[20..].fill(1.0);
+        let cfg = crate::nets::NetConfig {
+            gdm_serve_hazard: 0.5,
+            gdm_serve_clock: Clock {
+                after_point,
+                after_reset: after_point,
+            },
+            ..Nets::SMALL
+        };
+        let (nets, twin) = (
+            Nets::seeded_small_with(6, &cfg),
+            Nets::seeded_small_with(6, &cfg),
+        );
+        let sim = small_model_of(nets);
+        let hidden = vec![BACKGROUND; FRAMES * PIX];
+        let gone = |frames| NetState {
+            stack: hidden.clone(),
+            absence: Some(Absence {
+                frames,
+                since_reset: false,
+            }),
+        };
+        let std = cfg.gdm_noise_std;
+        for (frames, bit) in [(12u16, -1.0f32), (25, 1.0)] {
+            for seed in 0..4 {
+                let step = |s: NetState| {
+                    let mut rng = Pcg64::seed_from_u64(seed);
+                    sim.expand(&[s], &[0], &mut rng).unwrap().remove(0)
+                };
+                let got = step(gone(frames));
+                let mut rng = Pcg64::seed_from_u64(seed);
+                let forced: Vec<f32> = draw_noise(&mut rng, 1, SIDE)
+                    .iter()
+                    .map(|x| x + bit / std)
+                    .collect();
+                let want = twin.generate_planes(&hidden, &[0], forced).unwrap();
+                assert_eq!(
+                    &got.next.stack[(FRAMES - 1) * PIX..],
+                    &want[..],
+                    "{frames} frames"
+                );
+                assert_eq!(
+                    got.next.absence,
+                    Some(gone(frames).absence.unwrap().then(&want))
+                );
+            }
+        }
+        // The bit shows: the two forced frames differ.
+        let forced = |bit: f32| {
+            let noise = draw_noise(&mut Pcg64::seed_from_u64(0), 1, SIDE);
+            let planes = noise.iter().map(|x| x + bit / std).collect();
+            twin.generate_planes(&hidden, &[0], planes).unwrap()
+        };
+        assert_ne!(forced(1.0), forced(-1.0));
+        // From frames alone the wait is unknown: the flat hazard, drawn as Nets draws it.
+        let plain = NetState::of_frames(hidden.clone());
+        assert_eq!(plain.absence, None);
+        let mut rng = Pcg64::seed_from_u64(9);
+        let got = sim.expand(&[plain], &[0], &mut rng).unwrap().remove(0);
+        let mut rng = Pcg64::seed_from_u64(9);
+        let want = twin
+            .generate(&hidden, &[0], draw_noise(&mut rng, 1, SIDE))
+            .unwrap();
+        assert_eq!(&got.next.stack[(FRAMES - 1) * PIX..], &want[..]);
     }
 
     /// Concurrent requests share model calls, and sharing changes no answer: each
