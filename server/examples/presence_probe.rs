@@ -4,7 +4,9 @@
 //! left, `+` it came), and whether the real and the generated frame at k = 8 show it.
 //!
 //! `cargo run --release -p gats-server --example presence_probe -- MODEL_DIR`
-//! (`GATS_ROM` or `scripts/setup`'s ROM).
+//! (`GATS_ROM` or `scripts/setup`'s ROM). With `DUMP=DIR` it writes each rollout where the real
+//! ball left and the generated one stayed as raw bytes (9 real frames from the start, then
+//! the 8 generated ones) into DIR.
 
 use gats_server::env::{Objects, Rom};
 use gats_server::learn::eval;
@@ -32,6 +34,7 @@ fn main() -> anyhow::Result<()> {
             r.write_stack(t, &mut states);
         }
         let mut abs: Vec<Option<Absence>> = chunk.iter().map(|&t| r.absence(t)).collect();
+        let mut gens: Vec<Vec<u8>> = vec![Vec::new(); chunk.len()];
         for k in 0..h {
             let acts: Vec<usize> = chunk
                 .iter()
@@ -41,6 +44,7 @@ fn main() -> anyhow::Result<()> {
             for (i, a) in abs.iter_mut().enumerate() {
                 let st = &states[(i + 1) * FRAMES * PIX - PIX..(i + 1) * FRAMES * PIX];
                 *a = a.map(|a| a.then(st));
+                gens[i].extend_from_slice(st);
             }
         }
         for (i, &t) in chunk.iter().enumerate() {
@@ -67,6 +71,16 @@ fn main() -> anyhow::Result<()> {
                 gb.is_some() as u8
             );
             *tab.entry(key).or_default() += 1;
+            if let Ok(dir) = std::env::var("DUMP") {
+                if events == "-" && gb.is_some() {
+                    let mut bytes = Vec::new();
+                    for k in 0..=h {
+                        bytes.extend_from_slice(r.frame(t + k as u64));
+                    }
+                    bytes.extend_from_slice(&gens[i]);
+                    std::fs::write(format!("{dir}/exit_{t}.bin"), bytes)?;
+                }
+            }
         }
     }
     for (k, v) in tab {

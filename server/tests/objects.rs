@@ -310,3 +310,34 @@ fn the_env_counts_how_long_the_ball_has_been_gone() {
     env.restore(&snap);
     assert_eq!(env.ball_absence(), Some(then));
 }
+
+/// The quick presence check agrees with the detector on real frames and made-up ones.
+#[test]
+fn shows_ball_agrees_with_the_detector() {
+    let rom = Rom::locate(None).expect("ROM: run scripts/setup");
+    let mut env = AtariEnv::new(&rom, EnvOptions::default()).expect("env");
+    env.reset(Some(11));
+    let mut rng = Pcg64::seed_from_u64(11);
+    let mut frames = vec![blank()];
+    for _ in 0..600 {
+        if env.step(rng.gen_range(0..6)).expect("step").terminated {
+            break;
+        }
+        frames.push(env.newest_frame().to_vec());
+    }
+    let mut faint = blank();
+    faint[40 * SIDE + 30] = BACKGROUND + 20;
+    frames.push(faint);
+    let mut edge = blank();
+    edge[76 * SIDE + 72] = 0;
+    frames.push(edge);
+    let shown = frames.iter().filter(|f| Objects::shows_ball(f)).count();
+    assert!(
+        shown > 300 && shown < frames.len() - 20,
+        "{shown} of {}",
+        frames.len()
+    );
+    for f in &frames {
+        assert_eq!(Objects::shows_ball(f), Objects::detect(f).ball.is_some());
+    }
+}

@@ -91,6 +91,17 @@ impl Objects {
         }
     }
 
+    /// Whether the frame shows the ball ([`Objects::detect`]'s `ball.is_some()`, without
+    /// the centroid and the paddles: it stops at the first pixel of the ball).
+    pub fn shows_ball(frame: &[u8]) -> bool {
+        assert_eq!(frame.len(), SIDE * SIDE, "the detector reads 84×84 frames");
+        (ROWS.0..=ROWS.1).any(|r| {
+            frame[r * SIDE + BALL_COLS.0..=r * SIDE + BALL_COLS.1]
+                .iter()
+                .any(|v| v.abs_diff(BACKGROUND) > THRESHOLD)
+        })
+    }
+
     /// Where the objects are according to the console RAM of the two emulator frames
     /// max-pooled into an observation (the mean of the two positions, which the pooled
     /// frame shows). The ball counts as present where both frames put it inside the
@@ -127,19 +138,20 @@ impl Absence {
     /// At a reset whose first frame is `frame`.
     pub fn at_reset(frame: &[u8]) -> Absence {
         Absence {
-            frames: Objects::detect(frame).ball.is_none() as u16,
+            frames: !Objects::shows_ball(frame) as u16,
             since_reset: true,
         }
     }
 
     /// Once `frame` follows.
     pub fn then(self, frame: &[u8]) -> Absence {
-        match Objects::detect(frame).ball {
-            Some(_) => Absence::default(),
-            None => Absence {
+        if Objects::shows_ball(frame) {
+            Absence::default()
+        } else {
+            Absence {
                 frames: self.frames.saturating_add(1),
                 ..self
-            },
+            }
         }
     }
 
@@ -150,7 +162,7 @@ impl Absence {
         let newest_shown = stack
             .chunks(SIDE * SIDE)
             .rev()
-            .position(|f| Objects::detect(f).ball.is_some())?;
+            .position(Objects::shows_ball)?;
         Some(Absence {
             frames: newest_shown as u16,
             since_reset: false,
