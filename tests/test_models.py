@@ -111,5 +111,20 @@ def test_vector_dream_env_and_plans(model_server: tuple[str, dict[str, str]]) ->
         with pytest.raises(errors.InvalidArgument, match="env_id"):
             env.conn.plan(obs, depth=1)
     else:
-        assert env.conn.plan(obs, depth=1)["values"] == p["values"]
+        # A session knows how long the ball has been gone (the serve clock reads it);
+        # frames alone know it only where one of them shows the ball. Once the ball is
+        # in play, a plan from the observation is the session's plan.
+        for _ in range(60):
+            if shows_ball(obs[-1]):
+                break
+            obs, *_ = env.step(0)
+        assert shows_ball(obs[-1]), "no serve within 60 steps"
+        assert env.conn.plan(obs, depth=1)["values"] == env.plan(depth=1)["values"]
     env.close()
+
+
+def shows_ball(frame: np.ndarray) -> bool:
+    """The server's ball detector: a pixel between the paddles, below the score and
+    above the bottom wall, more than 20 levels off the background (87)."""
+    play = frame[14:77, 11:73].astype(np.int16)
+    return bool((np.abs(play - 87) > 20).any())
