@@ -1,10 +1,11 @@
 //! The GDM's serve latent: the one thing about Pong's next frame that its last four
 //! frames do not settle.
 //!
-//! After a point the ball is gone for 15 agent steps and comes back on the 16th (after a
-//! reset, on the 14th). From the fifth step of that wait the score's change has left the
-//! stack and every stack of the wait looks alike, so whether the next frame shows the ball
-//! is a coin with a fixed chance (about 1 in 12). A GDM trained toward L1 learns the
+//! After a point the ball is gone from the playfield for 17 to 20 frames (its flight off
+//! the field varies), and after a reset for 8 to 15 (the no-op start). From the fifth
+//! frame of that wait the score's change has left the stack and every stack of the wait
+//! looks alike, so to the frames whether the next one shows the ball is a coin (about 1 in
+//! 16 on the shipped agent's data). A GDM trained toward L1 learns the
 //! median next frame, which has no ball: its dream never serves (`models/pong/README.md`,
 //! step 21). A GDM without a sparsity prior hedges with a faint ball instead, and its
 //! long dream fills with such leftovers.
@@ -17,8 +18,7 @@
 //! that the noise a seed fixes still fixes the dream. Stacks that show the ball take no
 //! offset: the GDM continues what it sees, as it always did.
 //!
-//! The wait is not memoryless, though: the ball comes back 17 to 20 frames after it left
-//! (after a reset, 7 to 14 frames in, by the no-op start). A stepper that knows how long
+//! The wait is not memoryless, though, and a stepper that knows how long
 //! the ball has been gone ([`Absence`]: dream and paired sessions, eval's rollouts) draws
 //! the bit from the **clock** instead, the chance that the ball comes after that many
 //! frames, measured on the same data; where only the stack is known (a plan from a
