@@ -376,6 +376,15 @@ impl NetState {
     }
 }
 
+/// The states' frame stacks, one after another.
+fn stacks(states: &[NetState]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(states.len() * FRAMES * PIX);
+    for s in states {
+        out.extend_from_slice(&s.stack);
+    }
+    out
+}
+
 impl WorldModel for NetSim {
     type State = NetState;
 
@@ -393,7 +402,7 @@ impl WorldModel for NetSim {
         // model call (and allocation) on the worker.
         let mut out = Vec::with_capacity(states.len());
         for (chunk, acts) in states.chunks(MAX_BATCH).zip(actions.chunks(MAX_BATCH)) {
-            let flat: Vec<u8> = chunk.iter().flat_map(|s| s.stack.iter().copied()).collect();
+            let flat = stacks(chunk);
             let step = self.dream(DreamIn {
                 states: flat.clone(),
                 absences: chunk.iter().map(|s| s.absence).collect(),
@@ -470,8 +479,7 @@ impl Simulator for NetSim {
     fn leaf_values(&self, states: &[NetState]) -> BlockResult<Vec<Vec<f32>>> {
         let mut out = Vec::with_capacity(states.len());
         for chunk in states.chunks(MAX_BATCH) {
-            let flat = chunk.iter().flat_map(|s| s.stack.iter().copied()).collect();
-            out.extend(self.values(flat, Leaf::QPrime)?);
+            out.extend(self.values(stacks(chunk), Leaf::QPrime)?);
         }
         Ok(out)
     }
