@@ -124,7 +124,7 @@ impl Replay {
             // Group by group, each at its share of what the groups before it left.
             let mut left = 1.0;
             let Some(events) = groups.iter().find_map(|&(events, f)| {
-                let p = (f / left).min(1.0);
+                let p = (f / left).clamp(0.0, 1.0);
                 left -= f;
                 rng.gen_bool(p).then_some(events)
             }) else {
@@ -201,8 +201,7 @@ impl Replay {
         let mut back = 0u16;
         let mut cur = t;
         loop {
-            let frame = self.frame(cur);
-            if Objects::detect(frame).ball.is_some() {
+            if Objects::shows_ball(self.frame(cur)) {
                 return Some(Absence {
                     frames: back,
                     since_reset: false,
