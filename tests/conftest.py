@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -144,3 +145,10 @@ def server() -> Iterator[Server]:
 @pytest.fixture(scope="module")
 def env_kwargs(server: Server) -> dict[str, str]:
     return {"endpoint": server.endpoint, "namespace": server.namespace}
+
+
+def shows_ball(frame: np.ndarray) -> bool:
+    """The server's ball detector: a pixel between the paddles, below the score and
+    above the bottom wall, more than 20 levels off the background (87)."""
+    play = frame[14:77, 11:73].astype(np.int16)
+    return bool((np.abs(play - 87) > 20).any())

@@ -16,7 +16,7 @@ import zenoh
 from gymnasium.utils.env_checker import check_env
 
 import gats_client
-from conftest import ROOT, Server, server_binary
+from conftest import ROOT, Server, server_binary, shows_ball
 from gats_client import errors
 
 MODEL = ROOT / "models" / "pong"
@@ -207,7 +207,13 @@ def test_plan_answers_for_an_obs_and_for_an_env(env_kwargs: dict[str, str]) -> N
             # FIRE, RIGHTFIRE, LEFTFIRE take the values of NOOP, RIGHT, LEFT.
             assert p["expanded"] == [0, 2, 3]
             assert [p["values"][a] for a in (1, 4, 5)] == [p["values"][a] for a in (0, 2, 3)]
-    # Same state through the session, same answer (noise seeded by the request).
+    # Same state through the session, same answer (noise seeded by the request), once the
+    # ball is in play (while it is hidden the session also knows how long it has been gone).
+    for _ in range(60):
+        if shows_ball(obs[-1]):
+            break
+        obs, *_ = env.step(0)
+    assert shows_ball(obs[-1]), "no serve within 60 steps"
     a, b = env.plan(depth=1, seed=4), conn.plan(obs, depth=1, seed=4)
     assert a["values"] == b["values"] and a["action"] == b["action"]
     u = conn.plan(obs, depth=2, planner="uct", simulations=20)

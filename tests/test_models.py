@@ -13,7 +13,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import gats_client
-from conftest import ROOT, Server, start_server, stop_server
+from conftest import ROOT, Server, shows_ball, start_server, stop_server
 from gats_client import errors
 
 MODELS = {"nets": str(ROOT / "models" / "pong"), "emulator": "emulator", "copy": "copy"}
@@ -121,10 +121,3 @@ def test_vector_dream_env_and_plans(model_server: tuple[str, dict[str, str]]) ->
         assert shows_ball(obs[-1]), "no serve within 60 steps"
         assert env.conn.plan(obs, depth=1)["values"] == env.plan(depth=1)["values"]
     env.close()
-
-
-def shows_ball(frame: np.ndarray) -> bool:
-    """The server's ball detector: a pixel between the paddles, below the score and
-    above the bottom wall, more than 20 levels off the background (87)."""
-    play = frame[14:77, 11:73].astype(np.int16)
-    return bool((np.abs(play - 87) > 20).any())

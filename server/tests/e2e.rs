@@ -344,7 +344,20 @@ fn rust_client_dreams_pairs_and_plans_on_the_shipped_model() {
     assert!(p.objects.is_some(), "paired steps carry the object figures");
     client.resync(paired.env_id()).unwrap();
 
-    let obs = s.obs.clone();
+    // A session knows how long the ball has been gone (the serve clock reads it); four
+    // frames know it only where one shows the ball: play on until the ball is in play.
+    let mut obs = s.obs.clone();
+    for _ in 0..60 {
+        if gats_server::env::Objects::shows_ball(&newest(&obs.data)) {
+            break;
+        }
+        obs = paired.step(0).unwrap().obs;
+    }
+    assert!(
+        gats_server::env::Objects::shows_ball(&newest(&obs.data)),
+        "no serve within 60 steps"
+    );
+    client.resync(paired.env_id()).unwrap();
     let plan = client
         .plan(&gats_client::plan_request(Some(obs.clone()), None, 2))
         .unwrap();
