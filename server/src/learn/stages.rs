@@ -281,13 +281,21 @@ pub fn clock_row(table: &[f32]) -> Vec<String> {
         .collect()
 }
 
-/// The events that `cfg` draws rollouts around (none where it draws none).
-fn drawn_events(events: BallEvents, cfg: &Config) -> BallEvents {
-    let keep = |times: Vec<u64>, fraction: f64| if fraction > 0.0 { times } else { Vec::new() };
-    BallEvents {
-        serves: keep(events.serves, cfg.gdm_serve_fraction),
-        exits: keep(events.exits, cfg.gdm_exit_fraction),
+/// What a model stage of `cfg` needs of the [`survey`]: its latent's measures, and the
+/// events it draws rollouts around (none where it draws none). A stage that needs
+/// neither does not walk the dataset for them.
+fn stage_survey(replay: &Replay, cfg: &Config) -> (Survey, BallEvents) {
+    let (serve, exit) = (cfg.gdm_serve_fraction, cfg.gdm_exit_fraction);
+    if !(cfg.gdm_serve_latent || serve > 0.0 || exit > 0.0) {
+        return Default::default();
     }
+    let (measured, events) = survey(replay);
+    let keep = |times: Vec<u64>, fraction: f64| if fraction > 0.0 { times } else { Vec::new() };
+    let events = BallEvents {
+        serves: keep(events.serves, serve),
+        exits: keep(events.exits, exit),
+    };
+    (measured, events)
 }
 
 fn progress(len: u64, quiet: bool, unit: &str) -> indicatif::ProgressBar {
@@ -387,9 +395,9 @@ impl ModelStage {
             repeat_action_probability: dinfo.repeat_action_probability,
             ..cfg
         };
-        let (survey, events) = survey(&replay);
+        let (measured, events) = stage_survey(&replay, &cfg);
         if cfg.gdm_serve_latent {
-            serve_prior(&mut cfg, &survey, data)?;
+            serve_prior(&mut cfg, &measured, data)?;
         }
         let dev = device(cfg.device)?;
         let mut rng = Pcg64::seed_from_u64(cfg.seed);
@@ -414,7 +422,7 @@ impl ModelStage {
             updates,
         };
         Ok(ModelStage {
-            events: drawn_events(events, &cfg),
+            events,
             cfg,
             agent,
             opts,
@@ -452,11 +460,11 @@ impl ModelStage {
             );
         }
         let mut cfg = ck.meta.config.clone();
-        let (survey, events) = survey(&replay);
+        let (measured, events) = stage_survey(&replay, &cfg);
         if cfg.gdm_serve_latent && !cfg.gdm_serve_clock.is_on() {
             // A stage begun before the clock: generation alone reads it, so the stage
             // trains on exactly as it would have, and its exports carry it.
-            cfg.gdm_serve_clock = survey.clock();
+            cfg.gdm_serve_clock = measured.clock();
         }
         let dev = device(cfg.device)?;
         let agent = Agent::new(
@@ -470,7 +478,7 @@ impl ModelStage {
         let m = &ck.meta;
         truncate_rows(&out.join("metrics.csv"), m.model_updates)?;
         Ok(ModelStage {
-            events: drawn_events(events, &cfg),
+            events,
             cfg,
             agent,
             opts,

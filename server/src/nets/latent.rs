@@ -46,14 +46,14 @@ enum Case {
 
 fn case(stack: &[u8]) -> Case {
     debug_assert_eq!(stack.len(), FRAMES * PIX);
-    let balls: Vec<_> = stack
-        .chunks(PIX)
-        .map(|frame| Objects::detect(frame).ball)
-        .collect();
-    match balls.split_last() {
-        Some((None, older)) if older.iter().all(Option::is_none) => Case::Hidden,
-        Some((Some(at), older)) if older.iter().all(Option::is_none) => Case::Served(*at),
-        _ => Case::Seen,
+    let (older, newest) = stack.split_at((FRAMES - 1) * PIX);
+    // Only the newest frame's ball needs a position; the older ones, only whether.
+    if older.chunks(PIX).any(Objects::shows_ball) {
+        return Case::Seen;
+    }
+    match Objects::detect(newest).ball {
+        None => Case::Hidden,
+        Some(at) => Case::Served(at),
     }
 }
 
@@ -242,20 +242,20 @@ impl Survey {
     /// Counts one transition; true where it is a serve (the stack hides the ball, the
     /// next frame shows it).
     pub fn add(&mut self, stack: &[u8], next: &[u8], absence: Option<Absence>) -> bool {
-        let ball = Objects::detect(next).ball;
         match case(stack) {
             Case::Hidden => {
+                let comes = Objects::shows_ball(next);
                 self.hidden += 1;
-                self.comes += ball.is_some() as u64;
+                self.comes += comes as u64;
                 if let Some(a) = absence.filter(|a| (a.frames as usize) < CLOCK_LEN) {
                     let (kind, n) = (a.since_reset as usize, a.frames as usize);
                     self.waits[kind][n] += 1;
-                    self.returns[kind][n] += ball.is_some() as u64;
+                    self.returns[kind][n] += comes as u64;
                 }
-                ball.is_some()
+                comes
             }
             Case::Served(from) => {
-                if let Some(to) = ball {
+                if let Some(to) = Objects::detect(next).ball {
                     self.ways[direction(from, to)] += 1;
                 }
                 false
