@@ -295,6 +295,48 @@ fn stages_chain_from_an_export() {
     for d in [m3, learned] {
         let _ = std::fs::remove_dir_all(d);
     }
+    // prune: the export's GDM cut from ngf 4 to 2 beside the same Q, Q′ and RP, served
+    // as it is, and fine-tuned by a model stage at the new width from there.
+    let cut = tmp("pruned");
+    gats_train(&[
+        "prune",
+        "--model",
+        exported.to_str().unwrap(),
+        "--ngf",
+        "2",
+        "--out",
+        cut.to_str().unwrap(),
+    ]);
+    let (nets, meta) = gats_server::nets::Nets::load(&cut).unwrap();
+    assert_eq!((nets.gdm.config().ngf, meta.config.nets.ngf), (2, 2));
+    for name in ["q", "q_prime", "rp"] {
+        assert_eq!(net(&cut, name), net(&exported, name), "{name} kept");
+    }
+    let narrow = Config { ngf: 2, ..tiny() };
+    let m4 = tmp("model4");
+    let pruned = StageInputs {
+        init_from: Some(&cut),
+        ..inputs(2)
+    };
+    ModelStage::new(narrow, pruned, &m4)
+        .unwrap()
+        .run(1, 2, true)
+        .unwrap();
+    let trained = net(&m4, "gdm");
+    assert_ne!(trained, net(&cut, "gdm"), "the narrow GDM trained");
+    assert_eq!(trained["e0.weight"].len(), 2 * 5 * 16);
+    // A stage at the old width cannot start from the cut: the shapes are named.
+    let wrong = StageInputs {
+        init_from: Some(&cut),
+        ..inputs(2)
+    };
+    let err = ModelStage::new(tiny(), wrong, &tmp("wide-from-narrow"))
+        .err()
+        .expect("ngf 4 from an ngf 2 GDM accepted");
+    assert!(err.to_string().contains("shape"), "{err}");
+    for d in [cut, m4, tmp("wide-from-narrow")] {
+        let _ = std::fs::remove_dir_all(d);
+    }
     // The export of a model stage serves: export it and collect with its agent.
     let served = export_of(&m1, "served");
     let d3 = tmp("data3");

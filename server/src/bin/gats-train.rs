@@ -191,6 +191,21 @@ enum Cmd {
         #[arg(long)]
         f32: bool,
     },
+    /// Cuts a model directory's GDM to a narrower width (the channels the net leans on
+    /// most, group by group: `nets::prune`) and writes a model directory of it beside the
+    /// same Q, Q′ and RP, the start of a model stage (`model --init-from OUT --ngf NGF`)
+    /// that fine-tunes a faster generator. The cut GDM itself is not yet a good one.
+    Prune {
+        /// An export directory.
+        #[arg(long)]
+        model: PathBuf,
+        /// The narrower width.
+        #[arg(long)]
+        ngf: usize,
+        /// The model directory to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Measures the serve latent's clock (the chance that the ball comes back, by how
     /// long it has been gone) on a dataset and writes it into a model directory's
     /// `meta.json`: a model trained with the serve latent before the clock existed then
@@ -664,6 +679,14 @@ fn main() -> anyhow::Result<()> {
                 model.display(),
                 stages::clock_row(&clock.after_point),
                 stages::clock_row(&clock.after_reset)
+            );
+        }
+        Cmd::Prune { model, ngf, out } => {
+            let mb = stages::write_pruned(&model, ngf, &out)?;
+            println!(
+                "{}: GDM cut to ngf {ngf}, {mb:.1} MB of weights in {}",
+                model.display(),
+                out.display()
             );
         }
         Cmd::Export { model, out, f32 } => {

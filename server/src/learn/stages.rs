@@ -268,6 +268,39 @@ pub fn write_serve_clock(model: &Path, data: &Path) -> TrainResult<Clock> {
     Ok(clock)
 }
 
+/// `gats-train prune`: the model directory `out` with `model`'s GDM cut to width `ngf`
+/// ([`crate::nets::prune`]) beside its Q, Q′ and RP as they are, and its `meta.json` with the
+/// new width: what a model stage with `--init-from out --ngf ngf` fine-tunes into a faster
+/// generator (the critic starts afresh there, at the new width). Returns the megabytes of
+/// weights written.
+pub fn write_pruned(model: &Path, ngf: usize, out: &Path) -> TrainResult<f64> {
+    use crate::nets::bundle::SERVED_NETS;
+    let from = crate::nets::Nets::load(model)?.0.gdm.config();
+    let ck = RunCheckpoint::load(model, &SERVED_NETS, &[])?;
+    let mut json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(model.join("meta.json"))?)?;
+    json["config"]["ngf"] = ngf.into();
+    let parsed: crate::nets::ServedMeta = serde_json::from_value(json.clone())?;
+    parsed.config.nets.validate().map_err(anyhow::Error::msg)?;
+    std::fs::create_dir_all(out)?;
+    let mut bytes = 0;
+    for name in SERVED_NETS {
+        let tensors = if name == "gdm" {
+            crate::nets::prune::prune_gdm(&ck.tensors[name], from, ngf)?
+        } else {
+            ck.tensors[name].clone()
+        };
+        let path = out.join(format!("{name}.safetensors"));
+        candle_core::safetensors::save(&tensors, &path)?;
+        bytes += std::fs::metadata(&path)?.len();
+    }
+    std::fs::write(
+        out.join("meta.json"),
+        serde_json::to_string_pretty(&json)? + "\n",
+    )?;
+    Ok(bytes as f64 / 1e6)
+}
+
 /// A clock's chances from the first nonzero one to the first certain one, as
 /// `frames: chance`, for the log.
 pub fn clock_row(table: &[f32]) -> Vec<String> {

@@ -44,7 +44,8 @@ pub struct GdmConfig {
     pub delta_shrink: f32,
 }
 
-fn groups(channels: usize) -> usize {
+/// GroupNorm groups of a level of `channels`: the most of 8, 4, 2 and 1 that divide it.
+pub(crate) fn groups(channels: usize) -> usize {
     [8, 4, 2, 1]
         .into_iter()
         .find(|g| channels.is_multiple_of(*g))
@@ -72,7 +73,7 @@ pub struct Gdm {
 }
 
 // (out multiplier, kernel, stride, padding) of the six encoder levels; planes 42, 20, 10, 5, 5, 5.
-const ENC: [(usize, usize, usize, usize); 6] = [
+pub(crate) const ENC: [(usize, usize, usize, usize); 6] = [
     (1, 4, 2, 1),
     (2, 4, 2, 0),
     (4, 4, 2, 1),

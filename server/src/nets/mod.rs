@@ -5,6 +5,7 @@
 //! - [`critic::Critic`]: WGAN critic with spectral normalisation.
 //! - [`rp::RewardPredictor`]: reward class {-1, 0, +1} and termination.
 //! - [`latent`]: the GDM's serve latent (whether a hidden ball comes back next frame).
+//! - [`prune`]: a trained GDM cut to a narrower width, to fine-tune into a faster one.
 //!
 //! - [`bundle::Nets`]: the nets a served model holds (Q, Q′, GDM, RP), their loading,
 //!   and the nets as the planner's blocks.
@@ -16,6 +17,7 @@ pub mod bundle;
 pub mod critic;
 pub mod gdm;
 pub mod latent;
+pub mod prune;
 pub mod q;
 pub mod rp;
 pub mod sn;
