@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import threading
 import time
 from collections.abc import Iterator
 
@@ -102,3 +103,60 @@ def test_a_vector_env_spreads_plans_balance_and_a_lost_server_fails_fast(
     conn.plan(stack, depth=1)  # plans go on, on the survivor
     env.close()
     venv.close()
+
+
+def test_a_server_whose_own_keys_come_late_is_not_taken_for_gone() -> None:
+    """A made-up server whose token and fleet ``info`` are there at once and whose own
+    (scoped) ``info`` queryable comes 0.6 s later, as a just-started server's declarations
+    may reach a client: the first request to it waits for its keys instead of raising
+    ``ServerGone``; once its token is gone the same request raises it."""
+    from gats_client import protocol
+    from gats_client.connection import Connection
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = {
+        "mode": "peer",
+        "listen": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    fake = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    keys, sid = protocol.Keys("late"), "late-1"
+    info = protocol.encode(
+        {
+            "server": "gats-serve",
+            "server_id": sid,
+            "protocol_version": protocol.PROTOCOL_VERSION,
+            "namespace": "late",
+            "env_kinds": ["real"],
+            "sessions": 0,
+            "max_sessions": 4,
+        }
+    )
+    token = fake.liveliness().declare_token(f"{keys.base}/alive/{sid}")
+    answer = fake.declare_queryable(keys.fleet_info(), lambda q: q.reply(q.key_expr, info))
+    late: list[zenoh.Queryable[None]] = []
+    try:
+        t0 = time.monotonic()
+        conn = Connection(endpoint=endpoint, namespace="late")
+        assert time.monotonic() - t0 < 0.6, "connecting outlasted the late keys"
+        timer = threading.Timer(
+            0.6 - (time.monotonic() - t0),
+            lambda: late.append(
+                fake.declare_queryable(keys.server(sid).info(), lambda q: q.reply(q.key_expr, info))
+            ),
+        )
+        timer.start()
+        got = conn.request(keys.server(sid).info(), None, server=sid)
+        assert got["server_id"] == sid
+        assert time.monotonic() - t0 >= 0.6, "answered before its key existed"
+        timer.join()
+        late[0].undeclare()
+        token.undeclare()
+        t1 = time.monotonic()
+        with pytest.raises(errors.ServerGone, match=sid):
+            conn.request(keys.server(sid).info(), None, server=sid)
+        assert time.monotonic() - t1 < 5.0
+        conn.session.close()
+    finally:
+        answer.undeclare()
+        fake.close()

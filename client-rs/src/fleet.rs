@@ -96,6 +96,11 @@ impl Fleet {
         !alive.is_empty() && alive.is_subset(answered)
     }
 
+    /// Server `id`'s liveliness token is live now.
+    pub(crate) fn is_alive(&self, id: &str) -> bool {
+        lock(&self.alive).contains(id)
+    }
+
     pub(crate) fn is_gone(&self, id: &str) -> bool {
         !id.is_empty() && self.gone.borrow().contains(id)
     }

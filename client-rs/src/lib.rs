@@ -26,6 +26,10 @@ pub use gats_schemas;
 
 pub use gats_schemas::DEFAULT_ENDPOINT;
 
+/// How long a request to a server whose token is live is sent again while nobody answers
+/// at its scope ([`Client::call_scoped`]; never past the client's timeout).
+pub const SCOPE_GRACE: Duration = Duration::from_secs(2);
+
 /// Everything that can go wrong in a request.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -323,13 +327,39 @@ impl Client {
             return Err(gone());
         }
         tokio::select! {
-            r = self.call(key, req) => match r {
-                // Nobody answered at the server's own scope: it has left, and the news of
-                // its token has not arrived yet.
-                Err(ClientError::Unreachable(_)) if !server.is_empty() => Err(gone()),
-                r => r,
-            },
+            r = self.call_scoped(server, key, req) => r,
             _ = self.fleet.until_gone(server) => Err(gone()),
+        }
+    }
+
+    /// [`Client::call`] at server `server`'s own scope. Nobody answering there means one of
+    /// two things: the server has left and the news of its token has not arrived yet, or
+    /// it has just come and its scoped queryables have not reached this client yet (they
+    /// are declared after its liveliness token and the fleet's `info`, and travel on their
+    /// own). While its token is live the request is sent again, backing off, for up to
+    /// [`SCOPE_GRACE`] (or the timeout, if shorter); no server took it, so sending it again does nothing twice.
+    async fn call_scoped<Req: Serialize, Rep: DeserializeOwned>(
+        &self,
+        server: &str,
+        key: &str,
+        req: Option<&Req>,
+    ) -> Result<Rep> {
+        let start = Instant::now();
+        let grace = SCOPE_GRACE.min(self.timeout);
+        let mut wait = Duration::from_millis(10);
+        loop {
+            match self.call(key, req).await {
+                Err(ClientError::Unreachable(_)) if !server.is_empty() => {
+                    if !self.fleet.is_alive(server) || start.elapsed() + wait > grace {
+                        return Err(ClientError::ServerGone {
+                            server: server.to_string(),
+                        });
+                    }
+                    tokio::time::sleep(wait).await;
+                    wait = (wait * 2).min(Duration::from_millis(200));
+                }
+                r => return r,
+            }
         }
     }
 

@@ -222,3 +222,101 @@ async fn a_fleet_behind_a_router_places_balances_and_survives_a_lost_server() {
         .await
         .unwrap();
 }
+
+/// A made-up server on the router: its liveliness token and its answer to the fleet's
+/// `info` are there at once, its own (scoped) `info` queryable only `late` later, as the
+/// declarations of a server that has just started may reach a client.
+async fn late_server(router: &str, id: &str, late: Duration) -> zenoh::Session {
+    use gats_client::gats_schemas::{encode, Keys, PROTOCOL_VERSION};
+    let mut config = zenoh::Config::default();
+    config.insert_json5("mode", "\"client\"").unwrap();
+    config
+        .insert_json5("connect/endpoints", &format!("[{router:?}]"))
+        .unwrap();
+    let fake = zenoh::open(config).await.unwrap();
+    let keys = Keys::new("late");
+    let info = InfoReply {
+        server: "gats-serve".into(),
+        server_id: id.into(),
+        server_version: String::new(),
+        protocol_version: PROTOCOL_VERSION,
+        namespace: "late".into(),
+        env_kinds: vec![EnvKind::Real],
+        sessions: 0,
+        max_sessions: 4,
+        model_queue: 0,
+        plans_served: 0,
+        max_sessions_per_client: 4,
+        idle_timeout_s: 60.0,
+        max_payload_bytes: 1 << 20,
+        model: None,
+    };
+    let bytes = encode(&info).unwrap();
+    let answer = |key: String, bytes: Vec<u8>, after: Duration, fake: zenoh::Session| async move {
+        tokio::time::sleep(after).await;
+        let q = fake.declare_queryable(key).await.unwrap();
+        tokio::spawn(async move {
+            while let Ok(query) = q.recv_async().await {
+                let _ = query.reply(query.key_expr().clone(), bytes.clone()).await;
+            }
+        });
+    };
+    let token = fake
+        .liveliness()
+        .declare_token(keys.alive(id))
+        .await
+        .unwrap();
+    std::mem::forget(token); // lives as long as the session
+    answer(
+        keys.fleet_info(),
+        bytes.clone(),
+        Duration::ZERO,
+        fake.clone(),
+    )
+    .await;
+    tokio::spawn(answer(keys.server(id).info(), bytes, late, fake.clone()));
+    fake
+}
+
+/// A client's first request to a server whose scoped keys have not reached it yet waits
+/// for them (the server's token is live) instead of failing with `ServerGone`; one whose
+/// token is gone fails at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_whose_own_keys_come_late_is_not_taken_for_gone() {
+    let (_router, endpoint) = router().await;
+    let late = Duration::from_millis(600);
+    let fake = late_server(&endpoint, "late-1", late).await;
+    let t0 = Instant::now();
+    let c = Client::connect(ConnectOptions {
+        endpoint: endpoint.clone(),
+        namespace: "late".into(),
+        timeout: Duration::from_secs(10),
+        zenoh_config: None,
+    })
+    .await
+    .unwrap();
+    assert!(
+        t0.elapsed() < late,
+        "connecting took {:?}: the scoped keys came first",
+        t0.elapsed()
+    );
+    let info = c.info().await.expect("the late server's own info");
+    assert_eq!(info.server_id, "late-1");
+    assert!(t0.elapsed() >= late, "answered before its key existed");
+    // Gone for good: its token dropped with its session, the same call fails typed.
+    fake.close().await.unwrap();
+    let t1 = Instant::now();
+    loop {
+        match c.info().await {
+            Err(ClientError::ServerGone { server }) => {
+                assert_eq!(server, "late-1");
+                break;
+            }
+            r => assert!(
+                t1.elapsed() < Duration::from_secs(10),
+                "a closed server still answers: {r:?}"
+            ),
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}

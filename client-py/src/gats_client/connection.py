@@ -197,6 +197,16 @@ def _gone(server: str, why: str = "its liveliness token was dropped") -> ServerG
     return ServerGone(f"server {server} is gone ({why})")
 
 
+SCOPE_GRACE_S = 2.0
+"""How long a request to a server whose liveliness token is live is sent again while
+nobody answers at its own keys (``Connection.request_raw``; never past the timeout)."""
+
+
+class _NobodyAtScope(ServerGone):
+    """Nobody answered at a server's own keys: it has left and the news of its token has
+    not arrived yet, or it has just come and its keys have not reached this client yet."""
+
+
 def _foreign_error(key: str, raw: bytes, timed_out: bool, timeout: float) -> GatsError:
     """A non-gats error reply: Zenoh's own when the timeout ran out (its text says so, or
     ``timed_out``), else someone else's answer."""
@@ -313,8 +323,23 @@ class Connection:
 
     def request_raw(self, key: str, payload: bytes | None, server: str = "") -> Any:
         """Sends raw bytes, returns the decoded reply or raises the typed error; a request
-        to ``server`` raises ``ServerGone`` as soon as that server leaves."""
-        return self._receive(self._send(key, payload, server))
+        to ``server`` raises ``ServerGone`` as soon as that server leaves. Where nobody
+        answers at the keys of a server whose token is live (it has just come, and its own
+        queryables travel after its token and its ``info``), the request is sent again,
+        backing off, for up to ``SCOPE_GRACE_S``: no server took it, so nothing is done twice."""
+        start = time.monotonic()
+        grace = min(SCOPE_GRACE_S, self.timeout)
+        wait = 0.01
+        while True:
+            try:
+                return self._receive(self._send(key, payload, server))
+            except _NobodyAtScope:
+                with self._fleet.lock:
+                    alive = server in self._fleet.alive
+                if not alive or time.monotonic() - start + wait > grace:
+                    raise
+                time.sleep(wait)
+                wait = min(2 * wait, 0.2)
 
     def _send(self, key: str, payload: bytes | None, server: str) -> _Pending:
         token = zenoh.CancellationToken()
@@ -361,7 +386,7 @@ class Connection:
         if p.server and time.monotonic() - p.start < 0.9 * self.timeout:
             # Nobody answered at the server's own scope: it has left, and the news of its
             # token has not arrived yet.
-            raise _gone(p.server, "nobody answers at its keys")
+            raise _NobodyAtScope(f"server {p.server} is gone (nobody answers at its keys)")
         waited = time.monotonic() - p.start
         if waited >= 0.9 * self.timeout:
             raise RequestTimeout(f"no reply on {p.key} within {self.timeout:.1f} s")
@@ -377,20 +402,18 @@ class Connection:
         groups: dict[str, list[int]] = {}
         for i, op in enumerate(ops):
             groups.setdefault(self.owner(op["env_id"]), []).append(i)
-        pending = [
-            (
-                at,
-                self._send(
-                    self.keys.server(server).batch(), protocol.encode({"ops": [ops[i] for i in at]}), server
-                ),
-            )
-            for server, at in groups.items()
-        ]
+        sent = []
+        for server, at in groups.items():
+            key, payload = self.keys.server(server).batch(), protocol.encode({"ops": [ops[i] for i in at]})
+            sent.append((at, key, payload, server, self._send(key, payload, server)))
         results: list[dict[str, Any]] = [{}] * len(ops)
         failed: GatsError | None = None
-        for at, p in pending:  # every reply taken (or failed) before any error is raised
+        for at, key, payload, server, p in sent:  # every reply taken (or failed) before any error is raised
             try:
-                got = self._receive(p)["results"]
+                try:
+                    got = self._receive(p)["results"]
+                except _NobodyAtScope:  # not taken: sent again as one request is
+                    got = self.request_raw(key, payload, server)["results"]
             except GatsError as e:
                 failed = failed or e
                 continue
