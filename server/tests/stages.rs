@@ -337,6 +337,53 @@ fn stages_chain_from_an_export() {
     for d in [cut, m4, tmp("wide-from-narrow")] {
         let _ = std::fs::remove_dir_all(d);
     }
+    // --gdm-teacher: a GDM taught by the GDM it starts from has nothing to learn from it
+    // (its first update's pixel losses, all against the teacher, are exactly 0, where the
+    // true frames give more); the teacher comes back with a resumed stage.
+    let taught = |weight: f32, out: &Path| {
+        let cfg = Config {
+            gdm_teacher: Some(exported.clone()),
+            gdm_teacher_weight: weight,
+            ..tiny()
+        };
+        let mut stage = ModelStage::new(cfg, inputs(1), out).unwrap();
+        assert!(stage.agent.teacher.is_some());
+        stage.run(1, 1, true).unwrap();
+        let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+        let row: Vec<f64> = csv
+            .lines()
+            .nth(1)
+            .unwrap()
+            .split(',')
+            .map(|v| v.parse().unwrap())
+            .collect();
+        (row[1], row[2])
+    };
+    let (m5, m6) = (tmp("model5"), tmp("model6"));
+    assert_eq!(taught(1.0, &m5), (0.0, 0.0), "losses against itself");
+    let (l1, l2) = taught(0.0, &m6);
+    assert!(
+        l1 > 0.0 && l2 > 0.0,
+        "losses against the true frames: {l1} {l2}"
+    );
+    let resumed = ModelStage::resume(&m5, None).unwrap();
+    assert_eq!(resumed.cfg.gdm_teacher.as_deref(), Some(exported.as_path()));
+    assert!(resumed.agent.teacher.is_some());
+    drop(resumed);
+    let err = Trainer::new(
+        Config {
+            gdm_teacher: Some(exported.clone()),
+            ..tiny()
+        },
+        &rom,
+        &tmp("teacher-train"),
+    )
+    .err()
+    .expect("train --gdm-teacher accepted");
+    assert!(err.to_string().contains("model-stage flag"), "{err}");
+    for d in [m5, m6, tmp("teacher-train")] {
+        let _ = std::fs::remove_dir_all(d);
+    }
     // The export of a model stage serves: export it and collect with its agent.
     let served = export_of(&m1, "served");
     let d3 = tmp("data3");

@@ -39,6 +39,10 @@ fn one() -> f32 {
     1.0
 }
 
+fn half() -> f32 {
+    0.5
+}
+
 fn one_usize() -> usize {
     1
 }
@@ -155,6 +159,20 @@ pub struct Config {
     #[arg(long, default_value_t = 0.0)]
     #[serde(default)]
     pub gdm_exit_fraction: f64,
+    /// Model stage: a served model directory whose GDM teaches this one (distillation):
+    /// the GDM's pixel losses are taken against the teacher's frame, made from the same
+    /// stack, action and noise plane (the serve latent's bit in it), as well as against the
+    /// true frame, `--gdm-teacher-weight` between them. For a narrower GDM cut from the
+    /// teacher (`gats-train prune`): the teacher's frames are a function its student can
+    /// follow, which the true frames (the serve's and the way's chances in them) are not.
+    #[arg(long)]
+    #[serde(default)]
+    pub gdm_teacher: Option<std::path::PathBuf>,
+    /// Model stage with `--gdm-teacher`: share of the GDM's pixel losses taken against the
+    /// teacher's frame (the rest against the true one).
+    #[arg(long, default_value_t = 0.5)]
+    #[serde(default = "half")]
+    pub gdm_teacher_weight: f32,
     /// The serve latent's prior hazard, set by the model stage from its dataset (0: none).
     #[arg(skip)]
     #[serde(default)]
@@ -338,6 +356,9 @@ impl Config {
         }
         if self.gdm_serve_ways && !self.gdm_serve_latent {
             return Err("--gdm-serve-ways needs --gdm-serve-latent true".into());
+        }
+        if !(0.0..=1.0).contains(&self.gdm_teacher_weight) {
+            return Err("--gdm-teacher-weight must be in [0, 1]".into());
         }
         let (serve, exit) = (self.gdm_serve_fraction, self.gdm_exit_fraction);
         if !((0.0..=1.0).contains(&serve) && (0.0..=1.0).contains(&exit) && serve + exit <= 1.0) {

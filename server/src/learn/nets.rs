@@ -62,6 +62,8 @@ pub struct Agent {
     pub q_target: QNet,
     /// The critic.
     pub critic: Critic,
+    /// The GDM that teaches this one (`--gdm-teacher`), frozen; set by the model stage.
+    pub teacher: Option<crate::nets::gdm::Gdm>,
 }
 
 impl std::ops::Deref for Agent {
@@ -292,6 +294,7 @@ impl Agent {
             vars,
             q_target,
             critic,
+            teacher: None,
         };
         agent.sync_target()?;
         Ok(agent)
@@ -498,10 +501,9 @@ impl Agent {
             let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
             let planes = self.posterior(&cur_bytes, &real_bytes, draw_noise(rng, n, SIDE));
             let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
-            let pred = self
-                .gdm
-                .forward(&cur, &one_hot(acts, self.num_actions, dev)?, &z)?;
-            let (e1, e2) = pixel_losses(&pred, &real, &prev, cfg.motion_weight)?;
+            let act = one_hot(acts, self.num_actions, dev)?;
+            let pred = self.gdm.forward(&cur, &act, &z)?;
+            let (e1, e2) = self.gdm_losses(&pred, &real, &prev, (&cur, &act, &z), cfg)?;
             l1 = (l1 + e1)?;
             l2 = (l2 + e2)?;
             if k == 0 {
@@ -576,6 +578,29 @@ impl Agent {
         }))
     }
 
+    /// The GDM's L1 and L2 ([`pixel_losses`]) of `pred`, made from `inputs` (stacks, one-hot
+    /// actions, noise planes), against the true frame `real`; with a teacher, against the
+    /// teacher's frame from the same inputs too, `--gdm-teacher-weight` between them.
+    fn gdm_losses(
+        &self,
+        pred: &Tensor,
+        real: &Tensor,
+        prev: &Tensor,
+        inputs: (&Tensor, &Tensor, &Tensor),
+        cfg: &Config,
+    ) -> Result<(Tensor, Tensor)> {
+        let own = pixel_losses(pred, real, prev, cfg.motion_weight)?;
+        let Some(teacher) = &self.teacher else {
+            return Ok(own);
+        };
+        let (cur, act, z) = inputs;
+        let taught = teacher.forward(&cur.detach(), act, z)?.detach();
+        let theirs = pixel_losses(pred, &taught, prev, cfg.motion_weight)?;
+        let w = cfg.gdm_teacher_weight as f64;
+        let mix = |a: Tensor, b: Tensor| (a * (1.0 - w))? + (b * w)?;
+        Ok((mix(own.0, theirs.0)?, mix(own.1, theirs.1)?))
+    }
+
     /// Advances every chain one step: the GDM's next frame from each chain's stack and
     /// the real action, its losses against the real next frame (returned, for the
     /// generator's loss), and the frame rounded to u8 and pushed onto the chain's stack
@@ -607,10 +632,9 @@ impl Agent {
         };
         let planes = self.posterior(&chains.stacks, &real_bytes, draw_noise(rng, n, SIDE));
         let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
-        let pred = self
-            .gdm
-            .forward(&cur, &one_hot(&acts, self.num_actions, dev)?, &z)?;
-        let losses = pixel_losses(&pred, &real, &prev, cfg.motion_weight)?;
+        let act = one_hot(&acts, self.num_actions, dev)?;
+        let pred = self.gdm.forward(&cur, &act, &z)?;
+        let losses = self.gdm_losses(&pred, &real, &prev, (&cur, &act, &z), cfg)?;
         let frames = to_u8_frames(&pred.detach())?;
         chains.stacks = next_stacks(&chains.stacks, &frames);
         for i in 0..n {

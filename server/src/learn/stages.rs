@@ -314,6 +314,23 @@ pub fn clock_row(table: &[f32]) -> Vec<String> {
         .collect()
 }
 
+/// The GDM of `--gdm-teacher` (a served model directory), checked against the stage's
+/// actions.
+fn teacher(cfg: &Config, num_actions: usize) -> TrainResult<Option<crate::nets::gdm::Gdm>> {
+    let Some(dir) = &cfg.gdm_teacher else {
+        return Ok(None);
+    };
+    let (nets, meta) =
+        Nets::load(dir).map_err(|e| anyhow::anyhow!("--gdm-teacher {}: {e}", dir.display()))?;
+    anyhow::ensure!(
+        meta.num_actions == num_actions,
+        "--gdm-teacher {}: {} actions, the stage's data {num_actions}",
+        dir.display(),
+        meta.num_actions
+    );
+    Ok(Some(nets.gdm))
+}
+
 /// What a model stage of `cfg` needs of the [`survey`]: its latent's measures, and the
 /// events it draws rollouts around (none where it draws none). A stage that needs
 /// neither does not walk the dataset for them.
@@ -434,7 +451,8 @@ impl ModelStage {
         }
         let dev = device(cfg.device)?;
         let mut rng = Pcg64::seed_from_u64(cfg.seed);
-        let agent = Agent::new(&cfg, dinfo.num_actions, &dev, &mut rng)?;
+        let mut agent = Agent::new(&cfg, dinfo.num_actions, &dev, &mut rng)?;
+        agent.teacher = teacher(&cfg, dinfo.num_actions)?;
         if let Some(dir) = init_from {
             warm_start(&agent, dir)?;
         }
@@ -500,12 +518,13 @@ impl ModelStage {
             cfg.gdm_serve_clock = measured.clock();
         }
         let dev = device(cfg.device)?;
-        let agent = Agent::new(
+        let mut agent = Agent::new(
             &cfg,
             ck.meta.num_actions,
             &dev,
             &mut Pcg64::seed_from_u64(0),
         )?;
+        agent.teacher = teacher(&cfg, ck.meta.num_actions)?;
         let opts = load_learning_state(&agent, &cfg, &ck)?;
         let chains = load_chains(out, &cfg)?;
         let m = &ck.meta;

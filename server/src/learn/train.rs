@@ -102,6 +102,9 @@ impl Trainer {
     /// A fresh run writing into `out`.
     pub fn new(cfg: Config, rom: &Rom, out: &Path) -> TrainResult<Trainer> {
         cfg.validate().map_err(anyhow::Error::msg)?;
+        if cfg.gdm_teacher.is_some() {
+            anyhow::bail!("--gdm-teacher is a model-stage flag (`gats-train model`)");
+        }
         if cfg.gdm_serve_latent || cfg.gdm_serve_ways {
             anyhow::bail!(
                 "--gdm-serve-latent is a model-stage flag (`gats-train model`): its prior is measured on the stage's dataset"
