@@ -316,7 +316,7 @@ mod tests {
             for p in ["e{i}.bias", "e{i}n.weight", "e{i}n.bias"] {
                 let p = p.replace("{i}", &i.to_string());
                 if let Some(t) = narrow.get(&p) {
-                    wide.insert(p, embed(t, &[out.clone()])?);
+                    wide.insert(p, embed(t, std::slice::from_ref(&out))?);
                 }
             }
         }
