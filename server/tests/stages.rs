@@ -298,6 +298,11 @@ fn stages_chain_from_an_export() {
     // prune: the export's GDM cut from ngf 4 to 2 beside the same Q, Q′ and RP, served
     // as it is, and fine-tuned by a model stage at the new width from there.
     let cut = tmp("pruned");
+    let meta_path = exported.join("meta.json");
+    let mut evaluated: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&meta_path).unwrap()).unwrap();
+    evaluated["fidelity"] = serde_json::json!({ "ball_px": [0.5] });
+    std::fs::write(&meta_path, serde_json::to_vec(&evaluated).unwrap()).unwrap();
     gats_train(&[
         "prune",
         "--model",
@@ -309,6 +314,10 @@ fn stages_chain_from_an_export() {
     ]);
     let (nets, meta) = gats_server::nets::Nets::load(&cut).unwrap();
     assert_eq!((nets.gdm.config().ngf, meta.config.nets.ngf), (2, 2));
+    assert!(
+        meta.fidelity.is_none(),
+        "the wide GDM's eval is not the cut one's"
+    );
     for name in ["q", "q_prime", "rp"] {
         assert_eq!(net(&cut, name), net(&exported, name), "{name} kept");
     }

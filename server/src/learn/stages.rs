@@ -270,7 +270,7 @@ pub fn write_serve_clock(model: &Path, data: &Path) -> TrainResult<Clock> {
 
 /// `gats-train prune`: the model directory `out` with `model`'s GDM cut to width `ngf`
 /// ([`crate::nets::prune`]) beside its Q, Q′ and RP as they are, and its `meta.json` with the
-/// new width: what a model stage with `--init-from out --ngf ngf` fine-tunes into a faster
+/// new width (and no eval figures): what a model stage with `--init-from out --ngf ngf` fine-tunes into a faster
 /// generator (the critic starts afresh there, at the new width). Returns the megabytes of
 /// weights written.
 pub fn write_pruned(model: &Path, ngf: usize, out: &Path) -> TrainResult<f64> {
@@ -280,6 +280,10 @@ pub fn write_pruned(model: &Path, ngf: usize, out: &Path) -> TrainResult<f64> {
     let mut json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(model.join("meta.json"))?)?;
     json["config"]["ngf"] = ngf.into();
+    // The wide GDM's eval is not the cut one's (gats-serve's info would serve it).
+    if let Some(m) = json.as_object_mut() {
+        m.remove("fidelity");
+    }
     let parsed: crate::nets::ServedMeta = serde_json::from_value(json.clone())?;
     parsed.config.nets.validate().map_err(anyhow::Error::msg)?;
     std::fs::create_dir_all(out)?;
