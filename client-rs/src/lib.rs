@@ -337,7 +337,8 @@ impl Client {
     /// it has just come and its scoped queryables have not reached this client yet (they
     /// are declared after its liveliness token and the fleet's `info`, and travel on their
     /// own). While its token is live the request is sent again, backing off, for up to
-    /// [`SCOPE_GRACE`] (or the timeout, if shorter); no server took it, so sending it again does nothing twice.
+    /// [`SCOPE_GRACE`] (or the timeout, if shorter); no server took it, so nothing runs
+    /// twice.
     async fn call_scoped<Req: Serialize, Rep: DeserializeOwned>(
         &self,
         server: &str,

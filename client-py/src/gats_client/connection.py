@@ -384,8 +384,8 @@ class Connection:
         if p.token.is_cancelled:
             raise _gone(p.server)
         if p.server and time.monotonic() - p.start < 0.9 * self.timeout:
-            # Nobody answered at the server's own scope: it has left, and the news of its
-            # token has not arrived yet.
+            # Nobody answered at the server's own scope: it has left and the news of its
+            # token has not arrived yet, or its keys have not reached us (request_raw).
             raise _NobodyAtScope(f"server {p.server} is gone (nobody answers at its keys)")
         waited = time.monotonic() - p.start
         if waited >= 0.9 * self.timeout:

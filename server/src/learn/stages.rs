@@ -269,10 +269,10 @@ pub fn write_serve_clock(model: &Path, data: &Path) -> TrainResult<Clock> {
 }
 
 /// `gats-train prune`: the model directory `out` with `model`'s GDM cut to width `ngf`
-/// ([`crate::nets::prune`]) beside its Q, Q′ and RP as they are, and its `meta.json` with the
-/// new width (and no eval figures): what a model stage with `--init-from out --ngf ngf` fine-tunes into a faster
-/// generator (the critic starts afresh there, at the new width). Returns the megabytes of
-/// weights written.
+/// ([`crate::nets::prune`]) beside its Q, Q′ and RP as they are, and its `meta.json` with
+/// the new width and no eval figures: what a model stage with `--init-from out --ngf ngf`
+/// fine-tunes into a faster generator (its critic starts afresh, at the new width).
+/// Returns the megabytes of weights written.
 pub fn write_pruned(model: &Path, ngf: usize, out: &Path) -> TrainResult<f64> {
     use crate::nets::bundle::SERVED_NETS;
     let from = crate::nets::Nets::load(model)?.0.gdm.config();
