@@ -275,10 +275,11 @@ pub fn write_serve_clock(model: &Path, data: &Path) -> TrainResult<Clock> {
 /// Returns the megabytes of weights written.
 pub fn write_pruned(model: &Path, ngf: usize, out: &Path) -> TrainResult<f64> {
     use crate::nets::bundle::SERVED_NETS;
-    let from = crate::nets::Nets::load(model)?.0.gdm.config();
     let ck = RunCheckpoint::load(model, &SERVED_NETS, &[])?;
     let mut json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(model.join("meta.json"))?)?;
+    let wide: crate::nets::ServedMeta = serde_json::from_value(json.clone())?;
+    let from = wide.config.nets.gdm(wide.num_actions);
     json["config"]["ngf"] = ngf.into();
     // The wide GDM's eval is not the cut one's (gats-serve's info would serve it).
     if let Some(m) = json.as_object_mut() {

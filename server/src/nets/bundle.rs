@@ -59,6 +59,19 @@ fn one() -> f32 {
 pub const MAX_NGF: usize = 128;
 
 impl NetConfig {
+    /// The GDM's sizes over `num_actions` actions.
+    pub fn gdm(&self, num_actions: usize) -> GdmConfig {
+        GdmConfig {
+            ngf: self.ngf,
+            frames: FRAMES,
+            num_actions,
+            residual: self.gdm_residual,
+            delta_scale: self.gdm_delta_scale,
+            noise_std: self.gdm_noise_std,
+            delta_shrink: self.gdm_delta_shrink,
+        }
+    }
+
     /// Refuses what no trained model has: a width of 0 or past [`MAX_NGF`] (checked before
     /// anything is allocated), non-finite or negative scales.
     pub fn validate(&self) -> std::result::Result<(), String> {
@@ -239,18 +252,7 @@ impl Nets {
         let vb = |v: &VarMap| VarBuilder::from_varmap(v, DType::F32, dev);
         let q = QNet::new(FRAMES, num_actions, vb(&vars.q))?;
         let q_prime = QNet::new(FRAMES, num_actions, vb(&vars.q_prime))?;
-        let gdm = Gdm::new(
-            GdmConfig {
-                ngf: cfg.ngf,
-                frames: FRAMES,
-                num_actions,
-                residual: cfg.gdm_residual,
-                delta_scale: cfg.gdm_delta_scale,
-                noise_std: cfg.gdm_noise_std,
-                delta_shrink: cfg.gdm_delta_shrink,
-            },
-            vb(&vars.gdm),
-        )?;
+        let gdm = Gdm::new(cfg.gdm(num_actions), vb(&vars.gdm))?;
         let rp = RewardPredictor::new(FRAMES, num_actions, vb(&vars.rp))?;
         Ok(Nets {
             dev: dev.clone(),

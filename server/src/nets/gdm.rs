@@ -237,17 +237,8 @@ mod tests {
 
     /// A small residual GDM (ngf 8) at candle's initialisation.
     fn small_residual_gdm(dev: &Device) -> Result<Gdm> {
-        let cfg = GdmConfig {
-            ngf: 8,
-            frames: 4,
-            num_actions: 6,
-            residual: true,
-            delta_scale: 2.0,
-            delta_shrink: 0.0,
-            noise_std: 0.1,
-        };
         Gdm::new(
-            cfg,
+            crate::nets::testing::residual_gdm_config(8),
             VarBuilder::from_varmap(&VarMap::new(), DType::F32, dev),
         )
     }

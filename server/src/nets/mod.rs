@@ -198,7 +198,22 @@ mod tests {
 
 #[cfg(test)]
 pub(crate) mod testing {
+    use super::gdm::GdmConfig;
     use candle_core::{Result, Tensor, Var};
+
+    /// The sizes of the tests' residual GDMs (Pong's 4 frames and 6 actions, the shipped
+    /// model's range and noise, no shrink) at width `ngf`.
+    pub fn residual_gdm_config(ngf: usize) -> GdmConfig {
+        GdmConfig {
+            ngf,
+            frames: 4,
+            num_actions: 6,
+            residual: true,
+            delta_scale: 2.0,
+            delta_shrink: 0.0,
+            noise_std: 0.1,
+        }
+    }
 
     /// The gradient of `loss` reaches every variable, with a finite, non-zero norm.
     pub fn assert_grads_reach(loss: &Tensor, vars: &[Var]) -> Result<()> {

@@ -212,17 +212,7 @@ mod tests {
     use crate::nets::gdm::Gdm;
     use candle_nn::{VarBuilder, VarMap};
 
-    fn cfg(ngf: usize) -> GdmConfig {
-        GdmConfig {
-            ngf,
-            frames: 4,
-            num_actions: 6,
-            residual: true,
-            delta_scale: 2.0,
-            delta_shrink: 0.0,
-            noise_std: 0.1,
-        }
-    }
+    use crate::nets::testing::residual_gdm_config as cfg;
 
     fn gdm_tensors(ngf: usize) -> Result<HashMap<String, Tensor>> {
         let vars = VarMap::new();
