@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import signal
 import socket
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -48,6 +50,18 @@ def free_port() -> int:
                 continue
             return port
     raise RuntimeError("no free loopback port in 20000..32000")
+
+
+def listening_session(mode: str) -> tuple[zenoh.Session, str]:
+    """A Zenoh session in ``mode`` (``router`` or ``peer``) listening on a free loopback
+    endpoint, multicast scouting off, and that endpoint."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = {
+        "mode": mode,
+        "listen": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(config))), endpoint
 
 
 @dataclass

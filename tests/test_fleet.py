@@ -3,7 +3,6 @@ package) with two gats-serve joined to it; the client knows only the router."""
 
 from __future__ import annotations
 
-import json
 import signal
 import threading
 import time
@@ -14,7 +13,7 @@ import pytest
 import zenoh
 
 import gats_client
-from conftest import Server, free_port, start_server, stop_server
+from conftest import Server, listening_session, start_server, stop_server
 from gats_client import errors
 
 NS = "pyfleet"
@@ -22,13 +21,7 @@ NS = "pyfleet"
 
 @pytest.fixture()
 def fleet() -> Iterator[tuple[str, list[Server]]]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = {
-        "mode": "router",
-        "listen": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}},
-    }
-    router = zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
+    router, endpoint = listening_session("router")
     servers: list[Server] = []
     try:
         for _ in range(2):
@@ -113,13 +106,7 @@ def test_a_server_whose_own_keys_come_late_is_not_taken_for_gone() -> None:
     from gats_client import protocol
     from gats_client.connection import Connection
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    conf = {
-        "mode": "peer",
-        "listen": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}},
-    }
-    fake = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    fake, endpoint = listening_session("peer")
     keys, sid = protocol.Keys("late"), "late-1"
     info = protocol.encode(
         {
