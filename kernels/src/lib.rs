@@ -21,6 +21,7 @@ mod mat;
 mod modules;
 mod norm;
 mod spectral;
+mod tree;
 mod update;
 
 pub use act::{leaky_relu, relu};
@@ -29,6 +30,7 @@ pub use linear::linear;
 pub use modules::{Conv2d, ConvTranspose2d, Linear};
 pub use norm::GroupNorm;
 pub use spectral::spectral_divide;
+pub use tree::children_sum;
 pub use update::update_in_place;
 
 use std::sync::atomic::{AtomicU8, Ordering};

@@ -132,6 +132,10 @@ impl ConvTranspose2d {
     pub fn bias(&self) -> Option<&Tensor> {
         self.inner.bias()
     }
+
+    pub fn config(&self) -> &ConvTranspose2dConfig {
+        self.inner.config()
+    }
 }
 
 impl From<candle_nn::ConvTranspose2d> for ConvTranspose2d {

@@ -1,7 +1,11 @@
 //! The shipped model's own speed in process, the work `bench/dream.py` times through the
 //! server: a dream step at batch 1, dream frames/s at batch 8, 16 and 32 (GDM + RP on
 //! real Pong states, noise drawn as the server draws it), and the full-tree plan over
-//! Pong's distinct actions at depth 1, 2 and 3 with Q′ leaves (the server's default).
+//! Pong's distinct actions at depth 1, 2 and 3 with Q′ leaves (the server's default);
+//! then the GDM's decoder for a tree level of 1, 3 and 9 states with 3 children each,
+//! the plain decoder on the repeated encodings against the children's decoder
+//! (`Gdm::decode_children`: skip and action shares once per state and per action),
+//! alternating call by call, with the ratio.
 //!
 //! ```text
 //! cargo bench -p gats-server --bench model_speed -- [--reps 9] [--precision f32|bf16] [--model DIR]
@@ -10,11 +14,12 @@
 //! `bench/run` can print each served figure beside this one as a ratio.
 
 mod common;
+use candle_core::Tensor;
 use clap::ValueEnum;
 use common::{arg, median};
 use gats_schemas::EnvOptions;
 use gats_server::env::{AtariEnv, Rom};
-use gats_server::nets::{draw_noise, Leaf, Nets, Precision, FRAMES, PIX, SIDE};
+use gats_server::nets::{draw_noise, one_hot, Leaf, Nets, Precision, FRAMES, PIX, SIDE};
 use gats_server::plan::{ActionClasses, FullTree, Planner, Restricted, World};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -101,6 +106,39 @@ fn main() -> anyhow::Result<()> {
             drop(plan.expect("plan"));
         });
         println!("ROW plan_depth{depth}_ms {ms:.1}");
+    }
+
+    let acts = classes.actions();
+    for p in [1, 3, 9] {
+        let x = Tensor::from_vec(
+            states[..p * FRAMES * PIX]
+                .iter()
+                .map(|&v| v as f32 / 127.5 - 1.0)
+                .collect::<Vec<f32>>(),
+            (p, FRAMES, SIDE, SIDE),
+            &nets.dev,
+        )?;
+        let z = Tensor::from_vec(draw_noise(&mut rng, p, SIDE), (p, 1, SIDE, SIDE), &nets.dev)?;
+        let enc = nets.gdm.encode(&x, &z)?;
+        let every: Vec<usize> = (0..p).flat_map(|_| acts.iter().copied()).collect();
+        let onehot = one_hot(&every, nets.num_actions, &nets.dev)?;
+        let (mut plain, mut children) = (Vec::new(), Vec::new());
+        for _ in 0..reps * 3 + 1 {
+            let t = Instant::now();
+            drop(nets.gdm.decode(&enc.repeat_each(acts.len())?, &onehot)?);
+            plain.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            drop(nets.gdm.decode_children(&enc, acts)?);
+            children.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let (a, b) = (median(plain[1..].to_vec()), median(children[1..].to_vec()));
+        println!(
+            "ROW decoder_{p}x{}_plain_ms {a:.2}\nROW decoder_{p}x{}_children_ms {b:.2}\nROW decoder_{p}x{}_speedup {:.2}",
+            acts.len(),
+            acts.len(),
+            acts.len(),
+            a / b
+        );
     }
     Ok(())
 }

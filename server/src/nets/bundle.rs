@@ -541,7 +541,9 @@ impl WorldModel for Nets {
     }
 
     /// One encoder pass per parent serves all of its children (the encoder never sees
-    /// the action), with one noise plane per parent, shared by its children.
+    /// the action), with one noise plane per parent, shared by its children; from two
+    /// parents on, the decoder's shares of the skips and the actions are computed once
+    /// per parent and once per action too ([`Gdm::decode_children`]).
     fn expand_children(
         &self,
         parents: &[Vec<u8>],
@@ -554,10 +556,18 @@ impl WorldModel for Nets {
         let x = signed_frames(&flat, p, FRAMES, SIDE, dev)?;
         let planes = self.prior(&flat, &[], draw_noise(rng, p, SIDE));
         let z = Tensor::from_vec(planes, (p, 1, SIDE, SIDE), dev)?;
-        let encoded = self.gdm.encode(&x, &z)?.repeat_each(k)?;
+        let encoded = self.gdm.encode(&x, &z)?;
         let acts: Vec<usize> = (0..p).flat_map(|_| actions.iter().copied()).collect();
-        let onehot = one_hot(&acts, self.num_actions, dev)?;
-        let frames = to_u8_frames(&self.gdm.decode(&encoded, &onehot)?)?;
+        // The children's decoder pays for its split sums from a level of 2 states on
+        // (`model_speed`'s decoder rows: 0.93-1.08x at 1 state, 1.07-1.09x at 3,
+        // 1.14-1.17x at 9, 3 children each).
+        let next = if p > 1 {
+            self.gdm.decode_children(&encoded, actions)?
+        } else {
+            let onehot = one_hot(&acts, self.num_actions, dev)?;
+            self.gdm.decode(&encoded.repeat_each(k)?, &onehot)?
+        };
+        let frames = to_u8_frames(&next)?;
         let states: Vec<u8> = parents
             .iter()
             .flat_map(|s| std::iter::repeat_n(s.as_slice(), k).flatten().copied())
@@ -633,15 +643,18 @@ mod tests {
     /// given to all of its children: frames within one quantisation level (batched GEMMs
     /// round differently), reward predictions within 1e-4.
     /// With a serve latent too (the third parent, an empty playfield, hides the ball):
-    /// both paths draw its bit from the same plane.
+    /// both paths draw its bit from the same plane. With one parent (the plain decoder on
+    /// the shared encoding) and three (the children's decoder).
     #[test]
     fn children_share_their_parent_encoding_and_noise() {
         for hazard in [0.0, 0.5] {
-            children_share_their_parents(&Nets::seeded_small_latent(3, hazard));
+            for n in [1, 3] {
+                children_share_their_parents(&Nets::seeded_small_latent(3, hazard), n);
+            }
         }
     }
 
-    fn children_share_their_parents(nets: &Nets) {
+    fn children_share_their_parents(nets: &Nets, n: usize) {
         let mut parents: Vec<Vec<u8>> = (0..2)
             .map(|p| {
                 (0..FRAMES * PIX)
@@ -650,6 +663,7 @@ mod tests {
             })
             .collect();
         parents.push(vec![crate::env::objects::BACKGROUND; FRAMES * PIX]);
+        parents.truncate(n);
         let actions = [0, 2, 3];
         let shared = nets
             .expand_children(&parents, &actions, &mut Pcg64::seed_from_u64(9))
@@ -668,7 +682,7 @@ mod tests {
         }
         let (frames, preds) = nets.dream(&states, &acts, noise).unwrap();
         let plain = transitions(&states, &frames, preds);
-        assert_eq!(shared.len(), 9);
+        assert_eq!(shared.len(), 3 * n);
         for (s, q) in shared.iter().zip(&plain) {
             let off = s
                 .next

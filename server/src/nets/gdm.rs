@@ -177,12 +177,64 @@ impl Gdm {
             } else {
                 Tensor::cat(&[&x, &skips[5 - j], &act], 1)?
             };
-            x = u.conv.forward(&inp)?;
-            match &u.norm {
-                Some(n) => x = gats_kernels::relu(&n.forward(&x)?)?,
-                None => x = x.tanh()?,
-            }
+            x = u.activate(u.conv.forward(&inp)?)?;
         }
+        self.finish(x, &enc.last)
+    }
+
+    /// [`Gdm::decode`] of every one of `actions` (one-hot `(k, A)`) from each of `enc`'s
+    /// `p` states, state by state: `(p·k, 1, 84, 84)`, what `decode(&enc.repeat_each(k),
+    /// actions repeated p times)` gives up to the rounding of split sums (within 1e-5).
+    ///
+    /// Each decoder level's transposed convolution is linear in its input's channel
+    /// blocks (previous level, skip, action), so the skip block's share is computed once
+    /// per state and the action block's once per action, then added to each child's own
+    /// share of the previous level (the bottleneck's, at the first level, once per state
+    /// too). That is about half of the decoder's products that a tree's children no
+    /// longer repeat. For inference (no gradient): training keeps [`Gdm::decode`].
+    pub fn decode_children(&self, enc: &Encoded, actions: &[usize]) -> Result<Tensor> {
+        let skips = &enc.skips;
+        let (p, k) = (enc.last.dim(0)?, actions.len());
+        let dev = enc.last.device();
+        let onehot = super::one_hot(actions, self.cfg.num_actions, dev)?;
+        // The previous level's output, (p, 1, …) while it is still one per state.
+        let mut x = skips[5].unsqueeze(1)?;
+        for (j, u) in self.up.iter().enumerate() {
+            let (b, n, c, h, w) = x.dims5()?;
+            let wt = u.conv.weight();
+            let cfg = u.conv.config();
+            let part = |inp: &Tensor, from: usize, len: usize| {
+                gats_kernels::conv_transpose2d(
+                    inp,
+                    &wt.narrow(0, from, len)?,
+                    None,
+                    cfg.padding,
+                    cfg.output_padding,
+                    cfg.stride,
+                )
+            };
+            let own = part(&x.reshape((b * n, c, h, w))?, 0, c)?;
+            let mut from = c;
+            let skip = if j > 0 {
+                let skip = &skips[5 - j];
+                let sc = skip.dim(1)?;
+                from += sc;
+                Some(part(skip, c, sc)?)
+            } else {
+                None
+            };
+            let act = part(&tiled_actions(&onehot, h, w)?, from, self.cfg.num_actions)?;
+            let y = gats_kernels::children_sum(p, &own, skip.as_ref(), &act, u.conv.bias())?;
+            let (_, co, oh, ow) = y.dims4()?;
+            x = u.activate(y)?.reshape((p, k, co, oh, ow))?;
+        }
+        let (_, _, co, oh, ow) = x.dims5()?;
+        self.finish(x.reshape((p * k, co, oh, ow))?, &repeat_rows(&enc.last, k)?)
+    }
+
+    /// The decoder's last step: for a residual GDM, the change `x` (bounded by tanh)
+    /// scaled, shrunk and added to each state's last frame.
+    fn finish(&self, x: Tensor, last: &Tensor) -> Result<Tensor> {
         if self.cfg.residual {
             let mut delta = (x * self.cfg.delta_scale as f64)?;
             if self.cfg.delta_shrink > 0.0 {
@@ -197,9 +249,19 @@ impl Gdm {
                 // (x − x is exactly 0: the forward value is the shrunk change, bit for bit.)
                 delta = (shrunk + (&delta - delta.detach())?)?;
             }
-            x = (&enc.last + delta)?.clamp(-1f32, 1f32)?;
+            return (last + delta)?.clamp(-1f32, 1f32);
         }
         Ok(x)
+    }
+}
+
+impl Up {
+    /// GroupNorm and ReLU, or tanh at the output level.
+    fn activate(&self, x: Tensor) -> Result<Tensor> {
+        match &self.norm {
+            Some(n) => gats_kernels::relu(&n.forward(&x)?),
+            None => x.tanh(),
+        }
     }
 }
 
@@ -215,17 +277,24 @@ impl Encoded {
     /// Each state's encoding `k` times in a row (state 0 k times, then state 1, …): the
     /// encodings of a batch of parents for their `k` children each.
     pub fn repeat_each(&self, k: usize) -> Result<Encoded> {
-        let b = self.last.dim(0)?;
-        let idx: Vec<u32> = (0..b as u32)
-            .flat_map(|i| std::iter::repeat_n(i, k))
-            .collect();
-        let idx = Tensor::from_vec(idx, b * k, self.last.device())?;
-        let pick = |t: &Tensor| t.index_select(&idx, 0);
         Ok(Encoded {
-            skips: self.skips.iter().map(pick).collect::<Result<_>>()?,
-            last: pick(&self.last)?,
+            skips: self
+                .skips
+                .iter()
+                .map(|t| repeat_rows(t, k))
+                .collect::<Result<_>>()?,
+            last: repeat_rows(&self.last, k)?,
         })
     }
+}
+
+/// Each row of `t` (along dim 0) `k` times in a row.
+fn repeat_rows(t: &Tensor, k: usize) -> Result<Tensor> {
+    let b = t.dim(0)?;
+    let idx: Vec<u32> = (0..b as u32)
+        .flat_map(|i| std::iter::repeat_n(i, k))
+        .collect();
+    t.index_select(&Tensor::from_vec(idx, b * k, t.device())?, 0)
 }
 
 #[cfg(test)]
@@ -300,6 +369,43 @@ mod tests {
         let shared = g.decode(&g.encode(&x, &z)?.repeat_each(k)?, &acts)?;
         let tol = 1e-5;
         assert!(gap(&whole, &shared)? < tol, "{}", gap(&whole, &shared)?);
+        Ok(())
+    }
+
+    /// The children's decoder (skip and action shares computed once per state and once
+    /// per action) gives each child what the plain decoder gives it, within the split
+    /// sums' rounding; with its biases nonzero, so that a bias added once per block
+    /// instead of once per output would show; with the shrink on, as shipped.
+    #[test]
+    fn children_decode_to_the_plain_decoders_outputs() -> Result<()> {
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let cfg = GdmConfig {
+            delta_shrink: 0.5,
+            ..crate::nets::testing::residual_gdm_config(8)
+        };
+        let g = Gdm::new(cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev))?;
+        for (name, v) in vars.data().lock().expect("vars").iter() {
+            if name.ends_with("bias") && name.starts_with('d') {
+                v.set(&Tensor::rand(-0.5f32, 0.5, v.shape(), &dev)?)?;
+            }
+        }
+        let x = Tensor::rand(-1f32, 1.0, (2, 4, 84, 84), &dev)?;
+        let z = Tensor::randn(0f32, 1.0, (2, 1, 84, 84), &dev)?;
+        let enc = g.encode(&x, &z)?;
+        let actions = [0, 2, 3];
+        let onehot = crate::nets::one_hot(&[0, 2, 3, 0, 2, 3], 6, &dev)?;
+        let plain = g.decode(&enc.repeat_each(actions.len())?, &onehot)?;
+        let children = g.decode_children(&enc, &actions)?;
+        assert_eq!(children.dims(), [6, 1, 84, 84]);
+        let gap = (&plain - &children)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(gap < 1e-5, "children's decoder off by {gap}");
+        // The children differ by action (the test would pass on a net that ignored it).
+        let spread = (plain.get(0)? - plain.get(1)?)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        assert!(spread > 1e-3, "actions change nothing: {spread}");
         Ok(())
     }
 
