@@ -5,7 +5,8 @@
 //! then the GDM's decoder for a tree level of 1, 3 and 9 states with 3 children each,
 //! the plain decoder on the repeated encodings against the children's decoder
 //! (`Gdm::decode_children`: skip and action shares once per state and per action),
-//! alternating call by call, with the ratio.
+//! alternating call by call, with the ratio, and the rest of such a level (the encoder
+//! of its states, the RP and Q′ of their children).
 //!
 //! ```text
 //! cargo bench -p gats-server --bench model_speed -- [--reps 9] [--precision f32|bf16] [--model DIR]
@@ -132,13 +133,22 @@ fn main() -> anyhow::Result<()> {
             children.push(t.elapsed().as_secs_f64() * 1e3);
         }
         let (a, b) = (median(plain[1..].to_vec()), median(children[1..].to_vec()));
-        println!(
-            "ROW decoder_{p}x{}_plain_ms {a:.2}\nROW decoder_{p}x{}_children_ms {b:.2}\nROW decoder_{p}x{}_speedup {:.2}",
-            acts.len(),
-            acts.len(),
-            acts.len(),
-            a / b
-        );
+        let n = format!("{p}x{}", acts.len());
+        println!("ROW decoder_{n}_plain_ms {a:.2}");
+        println!("ROW decoder_{n}_children_ms {b:.2}");
+        println!("ROW decoder_{n}_speedup {:.2}", a / b);
+        // The rest of the level: the encoder, the RP on every child, Q′ on every child
+        // (at the last level the children are the leaves).
+        let enc_ms = time_ms(reps, || drop(nets.gdm.encode(&x, &z).expect("encode")));
+        let kids = states[..p * acts.len() * FRAMES * PIX].to_vec();
+        let next = vec![0u8; p * acts.len() * PIX];
+        let rp_ms = time_ms(reps, || {
+            drop(nets.predict_rewards(&kids, &every, &next).expect("rp"));
+        });
+        let q_ms = time_ms(reps, || {
+            drop(nets.q_values(Leaf::QPrime, &kids).expect("q"));
+        });
+        println!("ROW encoder_{p}_ms {enc_ms:.2}\nROW rp_{n}_ms {rp_ms:.2}\nROW q_prime_{n}_ms {q_ms:.2}");
     }
     Ok(())
 }
