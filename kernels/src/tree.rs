@@ -56,9 +56,8 @@ pub fn children_sum(
                     let mine = &o[if rows == p { i } else { n } * row..][..row];
                     let act = &a[j * row..][..row];
                     let state = (!s.is_empty()).then(|| &s[i * row..][..row]);
-                    for ch in 0..c {
+                    for (ch, &b) in bias.iter().enumerate() {
                         let r = ch * plane..(ch + 1) * plane;
-                        let b = bias[ch];
                         let (d, m, x) = (&mut dst[r.clone()], &mine[r.clone()], &act[r.clone()]);
                         match state {
                             Some(st) => {
