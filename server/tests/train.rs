@@ -181,7 +181,7 @@ fn checkpoint_loads_back_to_identical_outputs() {
 
 /// `gats-train export` then `gats-train eval` on the export (f16 weights, no target net or
 /// critic): the figures land in the export's own meta.json and eval.csv, with the RP's
-/// confusion matrix counting every held-out transition.
+/// confusion matrix counting every held-out transition of both plays.
 #[test]
 fn eval_runs_on_an_exported_model() {
     let rom = rom();
@@ -221,6 +221,8 @@ fn eval_runs_on_an_exported_model() {
         "4",
         "--play-steps",
         "40",
+        "--plays",
+        "2",
     ]);
     let csv = std::fs::read_to_string(out.join("eval.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "header + 2 steps: {csv}");
@@ -242,7 +244,9 @@ fn eval_runs_on_an_exported_model() {
     let confusion: Vec<Vec<u64>> = serde_json::from_value(f["rp_confusion"].clone()).unwrap();
     let counted: u64 = confusion.iter().flatten().sum();
     assert_eq!(counted, f["transitions"].as_u64().unwrap());
-    assert!(counted > 100, "{counted} held-out transitions");
+    assert!(counted > 200, "{counted} held-out transitions of two plays");
+    assert_eq!(f["plays"], 2);
+    assert_eq!(f["rollouts"], 8, "4 samples from each play");
     for key in [
         "ball_px",
         "copy_ball_px",

@@ -292,6 +292,15 @@ struct EvalArgs {
     /// Seed of the held-out episodes (kept apart from training seeds).
     #[arg(long, default_value_t = 1_000_003)]
     seed: u64,
+    /// Held-out plays pooled, play i from seed + i·1,000,000: `--samples` rollouts from
+    /// each, medians over all of them (one play's figures move by a third between seeds).
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..=16))]
+    plays: u64,
+}
+
+/// The seed of held-out play `i` of `gats-train eval`.
+fn play_seed(seed: u64, i: u64) -> u64 {
+    seed + i * 1_000_000
 }
 
 /// `gats-train eval`: see [`Cmd::Eval`].
@@ -306,8 +315,14 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
         opts.repeat_action_probability = p;
     }
     let agent = &nets;
-    let (held_out, eps) = eval::collect(agent, rom, opts.clone(), a.episodes, a.max_steps, a.seed)?;
-    let f = eval::fidelity(agent, &held_out, eps, a.horizon, a.samples, a.seed)?;
+    let plays = (0..a.plays)
+        .map(|i| {
+            let seed = play_seed(a.seed, i);
+            eval::collect(agent, rom, opts.clone(), a.episodes, a.max_steps, seed)
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let f = eval::fidelity(agent, &plays, a.horizon, a.samples, a.seed)?;
+    let held_out = &plays[0].0;
     let (dir, run) = model_dirs(model);
     let mut csv = String::from(
         "k,ball_px,copy_ball_px,ball_presence,copy_ball_presence,player_px,copy_player_px,\
@@ -375,7 +390,7 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
         ],
     )?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
-    if let Some(strip) = eval::rollout_strip(agent, &held_out, a.horizon, &mut rng)? {
+    if let Some(strip) = eval::rollout_strip(agent, held_out, a.horizon, &mut rng)? {
         plot::frame_strip(&run.join("eval_frames.png"), &strip, 84)?;
     }
     let mut json = serde_json::to_value(&f)?;

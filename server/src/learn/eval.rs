@@ -70,6 +70,8 @@ pub struct Fidelity {
     pub episodes: u64,
     /// Transitions used.
     pub transitions: usize,
+    /// Held-out plays pooled (each its own seed; `samples` rollouts from each).
+    pub plays: usize,
 }
 
 /// What the evaluation policy does for a stretch of steps.
@@ -515,22 +517,76 @@ fn median(v: &[f32]) -> f64 {
     }
 }
 
-/// Evaluates `agent` on the held-out transitions in `replay` (`episodes` of them).
+/// Evaluates `nets` on held-out plays, each a replay of real play with the episodes it
+/// holds: `samples` rollouts from each, every figure pooled over all of them (medians of
+/// all the rollouts' errors, RP mistakes per episode over all the episodes), so that more
+/// plays give figures less tied to one game's states.
 pub fn fidelity(
     nets: &Nets,
-    replay: &Replay,
-    episodes: u64,
+    plays: &[(Replay, u64)],
     horizon: usize,
     samples: usize,
     seed: u64,
 ) -> anyhow::Result<Fidelity> {
     let mut rng = Pcg64::seed_from_u64(seed);
-    let starts = replay
-        .sample(&mut rng, samples, horizon, 0.0)
-        .ok_or_else(|| anyhow::anyhow!("held-out set too short for {horizon}-step rollouts"))?;
     let mut at_k = vec![AtK::default(); horizon];
+    let (mut mistakes, mut gap, mut scale) = ([0usize; 2], 0.0, 0.0);
+    let mut confusion = [[0u64; 3]; 3];
+    let (mut rollouts_done, mut transitions) = (0, 0);
+    for (replay, _) in plays {
+        let starts = replay
+            .sample(&mut rng, samples, horizon, 0.0)
+            .ok_or_else(|| anyhow::anyhow!("held-out set too short for {horizon}-step rollouts"))?;
+        rollouts_done += starts.len();
+        rollout_errors(nets, replay, &starts, &mut at_k, &mut rng)?;
+        transitions += rp_and_q(
+            nets,
+            replay,
+            &mut mistakes,
+            &mut confusion,
+            (&mut gap, &mut scale),
+            &mut rng,
+        )?;
+    }
+    let episodes: u64 = plays.iter().map(|(_, e)| e).sum::<u64>().max(1);
+    let col = |f: fn(&AtK) -> f64| at_k.iter().map(f).collect::<Vec<f64>>();
+    Ok(Fidelity {
+        ball_px: col(|a| median(&a.ball[0])),
+        copy_ball_px: col(|a| median(&a.ball[1])),
+        ball_presence: col(|a| a.presence[0] as f64 / a.n[0].max(1) as f64),
+        copy_ball_presence: col(|a| a.presence[1] as f64 / a.n[1].max(1) as f64),
+        player_px: col(|a| median(&a.player[0])),
+        copy_player_px: col(|a| median(&a.player[1])),
+        opponent_px: col(|a| median(&a.opponent[0])),
+        copy_opponent_px: col(|a| median(&a.opponent[1])),
+        changed_l1: col(|a| a.changed[0].0 / a.changed[0].1.max(1) as f64),
+        copy_changed_l1: col(|a| a.changed[1].0 / a.changed[1].1.max(1) as f64),
+        psnr: col(|a| a.psnr[0] / a.n[0].max(1) as f64),
+        l1: col(|a| a.l1 / a.n[0].max(1) as f64),
+        copy_psnr: col(|a| a.psnr[1] / a.n[1].max(1) as f64),
+        rollouts: rollouts_done,
+        rp_mistakes_per_episode: mistakes[0] as f64 / episodes as f64,
+        rp_mistakes_per_episode_generated: mistakes[1] as f64 / episodes as f64,
+        rp_confusion: confusion,
+        q_gap: if scale > 0.0 { gap / scale } else { f64::NAN },
+        episodes,
+        transitions,
+        plays: plays.len(),
+    })
+}
+
+/// Each rollout step's errors of the self-fed rollouts from `starts`, model and copy,
+/// added to `at_k`.
+fn rollout_errors(
+    nets: &Nets,
+    replay: &Replay,
+    starts: &[u64],
+    at_k: &mut [AtK],
+    rng: &mut Pcg64,
+) -> anyhow::Result<()> {
+    let horizon = at_k.len();
     for chunk in starts.chunks(16) {
-        let gen = rollouts(nets, replay, chunk, horizon, &mut rng)?;
+        let gen = rollouts(nets, replay, chunk, horizon, rng)?;
         for (g, &t) in gen.iter().zip(chunk) {
             let synced = replay.frame(t);
             let copied = Objects::detect(synced);
@@ -543,14 +599,23 @@ pub fn fidelity(
             }
         }
     }
-    let col = |f: fn(&AtK) -> f64| at_k.iter().map(f).collect::<Vec<f64>>();
-    // RP mistakes and the Q gap over every stored transition.
+    Ok(())
+}
+
+/// Over every stored transition of `replay`: the RP's mistakes on the real and on the
+/// generated next frames (`mistakes`), its confusion on the real ones, and the sums of
+/// the Q gap (`|Q(ŝ′) − Q(s′)|` and `|Q(s′)|`). Returns the transitions counted.
+fn rp_and_q(
+    nets: &Nets,
+    replay: &Replay,
+    mistakes: &mut [usize; 2],
+    confusion: &mut [[u64; 3]; 3],
+    (gap, scale): (&mut f64, &mut f64),
+    rng: &mut Pcg64,
+) -> anyhow::Result<usize> {
     let all: Vec<u64> = (0..replay.len() as u64)
         .filter(|&t| replay.valid_sequence(t, 1))
         .collect();
-    // Mistakes on real and on generated next frames.
-    let (mut mistakes, mut gap, mut scale) = ([0usize; 2], 0.0, 0.0);
-    let mut confusion = [[0u64; 3]; 3];
     for chunk in all.chunks(32) {
         let mut s = Vec::new();
         let mut s_next = Vec::new();
@@ -571,7 +636,7 @@ pub fn fidelity(
             .iter()
             .flat_map(|&t| replay.frame(t + 1).iter().copied())
             .collect();
-        let gen = nets.generate_stacks(&s, &acts, &mut rng)?;
+        let gen = nets.generate_stacks(&s, &acts, rng)?;
         let gen_next: Vec<u8> = gen
             .chunks(FRAMES * PIX)
             .flat_map(|c| c[(FRAMES - 1) * PIX..].iter().copied())
@@ -595,33 +660,12 @@ pub fn fidelity(
         let q_gen = nets.q_values(Leaf::Q, &gen)?;
         for (r, g) in q_real.iter().zip(&q_gen) {
             for (a, b) in r.iter().zip(g) {
-                gap += (a - b).abs() as f64;
-                scale += a.abs() as f64;
+                *gap += (a - b).abs() as f64;
+                *scale += a.abs() as f64;
             }
         }
     }
-    Ok(Fidelity {
-        ball_px: col(|a| median(&a.ball[0])),
-        copy_ball_px: col(|a| median(&a.ball[1])),
-        ball_presence: col(|a| a.presence[0] as f64 / a.n[0].max(1) as f64),
-        copy_ball_presence: col(|a| a.presence[1] as f64 / a.n[1].max(1) as f64),
-        player_px: col(|a| median(&a.player[0])),
-        copy_player_px: col(|a| median(&a.player[1])),
-        opponent_px: col(|a| median(&a.opponent[0])),
-        copy_opponent_px: col(|a| median(&a.opponent[1])),
-        changed_l1: col(|a| a.changed[0].0 / a.changed[0].1.max(1) as f64),
-        copy_changed_l1: col(|a| a.changed[1].0 / a.changed[1].1.max(1) as f64),
-        psnr: col(|a| a.psnr[0] / a.n[0].max(1) as f64),
-        l1: col(|a| a.l1 / a.n[0].max(1) as f64),
-        copy_psnr: col(|a| a.psnr[1] / a.n[1].max(1) as f64),
-        rollouts: starts.len(),
-        rp_mistakes_per_episode: mistakes[0] as f64 / episodes as f64,
-        rp_mistakes_per_episode_generated: mistakes[1] as f64 / episodes as f64,
-        rp_confusion: confusion,
-        q_gap: if scale > 0.0 { gap / scale } else { f64::NAN },
-        episodes,
-        transitions: all.len(),
-    })
+    Ok(all.len())
 }
 
 /// One real episode played by [`play`].
@@ -752,4 +796,32 @@ pub fn play(
         });
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Pooled plays count every play's rollouts, transitions, episodes and RP confusion,
+    /// and rates stay per episode of all of them: the same play twice gives twice the
+    /// counts and the same RP mistakes per episode on its real frames (the RP's
+    /// predictions on real frames do not depend on the draws).
+    #[test]
+    fn plays_pool_their_counts_and_keep_their_rates() {
+        let rom = Rom::locate(None).expect("these tests need the ROM: run scripts/setup");
+        let nets = Nets::seeded_small(4);
+        let opts = gats_schemas::EnvOptions::default();
+        let play = collect(&nets, &rom, opts, 1, 150, 77).unwrap();
+        let one = fidelity(&nets, std::slice::from_ref(&play), 2, 8, 5).unwrap();
+        let two = fidelity(&nets, &[play.clone(), play], 2, 8, 5).unwrap();
+        assert_eq!((one.plays, two.plays), (1, 2));
+        assert_eq!(two.rollouts, 2 * one.rollouts);
+        assert_eq!(two.transitions, 2 * one.transitions);
+        assert_eq!(two.episodes, 2 * one.episodes);
+        let doubled = one.rp_confusion.map(|row| row.map(|n| 2 * n));
+        assert_eq!(two.rp_confusion, doubled);
+        assert!(one.rp_mistakes_per_episode > 0.0, "an untrained RP errs");
+        assert_eq!(two.rp_mistakes_per_episode, one.rp_mistakes_per_episode);
+        assert_eq!(two.ball_px.len(), 2);
+    }
 }
