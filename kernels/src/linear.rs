@@ -71,14 +71,16 @@ fn by_rows(
 
 /// `y (b × out) = x (b × in) · Wᵀ [+ bias]`, W `out × in`.
 ///
-/// From 8 rows up it is computed as `yᵀ = W · xᵀ`, `xᵀ` a transposed view of x (small;
+/// From 2 rows up it is computed as `yᵀ = W · xᵀ`, `xᵀ` a transposed view of x (small;
 /// gemm packs it): W is then the row-major left-hand side gemm packs fast, whereas as the
-/// transposed right-hand side of `x · Wᵀ` its packing costs as much as the product. Below
-/// 8 rows (the planner's batch 1) `x · Wᵀ` in bands of output columns is faster: the
-/// product is a matrix-vector one, bound by reading W either way.
+/// transposed right-hand side of `x · Wᵀ` its packing costs as much as the product. At
+/// one row (a dream step, a plan's root) `x · Wᵀ` in bands of output columns is faster:
+/// the product is a matrix-vector one, bound by reading W either way. (With that path up
+/// to 7 rows, the RP's 6,278 × 512 layer made the RP at a tree level's 3 children 2× as
+/// slow: 4.6–6.0 against 2.2–3.0 ms, `model_speed`.)
 fn forward(x: &[f32], w: &[f32], bias: &[f32], (b, i, o): (usize, usize, usize)) -> Vec<f32> {
     let mut y = vec![0.0f32; b * o];
-    if b < 8 {
+    if b < 2 {
         // Columns j0..j1 of Wᵀ are rows j0..j1 of W, read transposed.
         by_columns(&mut y, MatRef::new(x, b, i), (b, i, o), |j0, j1| {
             MatRef::new(&w[j0 * i..j1 * i], j1 - j0, i).t()

@@ -323,6 +323,7 @@ fn linear_matches_candle() {
         (36, 300, 3),
         (5, 513, 2),
         (32, 3136, 512),
+        (3, 6278, 512), // the RP's dense layer at a tree level's 3 children
     ] {
         let seed = cases as u64;
         let x0 = rand(&[b, i], seed + 30);
@@ -335,7 +336,7 @@ fn linear_matches_candle() {
         );
         cases += 1;
     }
-    assert_eq!(cases, 6);
+    assert_eq!(cases, 7);
     let _guard = SWITCH.lock().unwrap_or_else(|e| e.into_inner());
     gats_kernels::set_enabled(true);
     let x = rand(&[2, 4], 1);
