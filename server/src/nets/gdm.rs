@@ -182,9 +182,9 @@ impl Gdm {
         self.finish(x, &enc.last)
     }
 
-    /// [`Gdm::decode`] of every one of `actions` (one-hot `(k, A)`) from each of `enc`'s
-    /// `p` states, state by state: `(p·k, 1, 84, 84)`, what `decode(&enc.repeat_each(k),
-    /// actions repeated p times)` gives up to the rounding of split sums (within 1e-5).
+    /// [`Gdm::decode`] of each of the `k` `actions` from each of `enc`'s `p` states, state
+    /// by state: `(p·k, 1, 84, 84)`, what `decode(&enc.repeat_each(k), actions repeated p
+    /// times)` gives up to the rounding of split sums (within 1e-5).
     ///
     /// Each decoder level's transposed convolution is linear in its input's channel
     /// blocks (previous level, skip, action), so the skip block's share is computed once
