@@ -20,7 +20,9 @@ use clap::ValueEnum;
 use common::{arg, median};
 use gats_schemas::EnvOptions;
 use gats_server::env::{AtariEnv, Rom};
-use gats_server::nets::{draw_noise, one_hot, Leaf, Nets, Precision, FRAMES, PIX, SIDE};
+use gats_server::nets::{
+    draw_noise, one_hot, signed_frames, Leaf, Nets, Precision, FRAMES, PIX, SIDE,
+};
 use gats_server::plan::{ActionClasses, FullTree, Planner, Restricted, World};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -111,14 +113,7 @@ fn main() -> anyhow::Result<()> {
 
     let acts = classes.actions();
     for p in [1, 3, 9] {
-        let x = Tensor::from_vec(
-            states[..p * FRAMES * PIX]
-                .iter()
-                .map(|&v| v as f32 / 127.5 - 1.0)
-                .collect::<Vec<f32>>(),
-            (p, FRAMES, SIDE, SIDE),
-            &nets.dev,
-        )?;
+        let x = signed_frames(&states[..p * FRAMES * PIX], p, FRAMES, SIDE, &nets.dev)?;
         let z = Tensor::from_vec(draw_noise(&mut rng, p, SIDE), (p, 1, SIDE, SIDE), &nets.dev)?;
         let enc = nets.gdm.encode(&x, &z)?;
         let every: Vec<usize> = (0..p).flat_map(|_| acts.iter().copied()).collect();
