@@ -15,13 +15,12 @@
 //! `bench/run` can print each served figure beside this one as a ratio.
 
 mod common;
-use candle_core::Tensor;
 use clap::ValueEnum;
 use common::{arg, median};
 use gats_schemas::EnvOptions;
 use gats_server::env::{AtariEnv, Rom};
 use gats_server::nets::{
-    draw_noise, one_hot, signed_frames, Leaf, Nets, Precision, FRAMES, PIX, SIDE,
+    draw_noise, noise, one_hot, signed_frames, Leaf, Nets, Precision, FRAMES, PIX, SIDE,
 };
 use gats_server::plan::{ActionClasses, FullTree, Planner, Restricted, World};
 use rand::SeedableRng;
@@ -114,7 +113,7 @@ fn main() -> anyhow::Result<()> {
     let acts = classes.actions();
     for p in [1, 3, 9] {
         let x = signed_frames(&states[..p * FRAMES * PIX], p, FRAMES, SIDE, &nets.dev)?;
-        let z = Tensor::from_vec(draw_noise(&mut rng, p, SIDE), (p, 1, SIDE, SIDE), &nets.dev)?;
+        let z = noise(&mut rng, p, SIDE, &nets.dev)?;
         let enc = nets.gdm.encode(&x, &z)?;
         let every: Vec<usize> = (0..p).flat_map(|_| acts.iter().copied()).collect();
         let onehot = one_hot(&every, nets.num_actions, &nets.dev)?;

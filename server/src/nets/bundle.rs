@@ -559,8 +559,7 @@ impl WorldModel for Nets {
         let encoded = self.gdm.encode(&x, &z)?;
         let acts: Vec<usize> = (0..p).flat_map(|_| actions.iter().copied()).collect();
         // The children's decoder pays for its split sums from a level of 2 states on
-        // (`model_speed`'s decoder rows: 0.93-1.08x at 1 state, 1.07-1.09x at 3,
-        // 1.14-1.17x at 9, 3 children each).
+        // (`model_speed`'s decoder rows; server/README.md, "A tree level's work").
         let next = if p > 1 {
             self.gdm.decode_children(&encoded, actions)?
         } else {

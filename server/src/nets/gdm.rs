@@ -304,6 +304,11 @@ mod tests {
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
+    /// The largest element-wise difference of two tensors of one shape.
+    fn max_gap(a: &Tensor, b: &Tensor) -> Result<f32> {
+        (a - b)?.abs()?.max_all()?.to_scalar::<f32>()
+    }
+
     /// A small residual GDM (ngf 8) at candle's initialisation.
     fn small_residual_gdm(dev: &Device) -> Result<Gdm> {
         Gdm::new(
@@ -351,9 +356,6 @@ mod tests {
                 .map(|x| x.to_bits())
                 .collect())
         };
-        let gap = |a: &Tensor, b: &Tensor| -> Result<f32> {
-            (a - b)?.abs()?.max_all()?.to_scalar::<f32>()
-        };
         let k = 3;
         let x = Tensor::rand(-1f32, 1.0, (2, 4, 84, 84), &dev)?;
         let z = Tensor::randn(0f32, 1.0, (2, 1, 84, 84), &dev)?;
@@ -368,7 +370,11 @@ mod tests {
         let whole = g.forward(&xs, &acts, &zs)?;
         let shared = g.decode(&g.encode(&x, &z)?.repeat_each(k)?, &acts)?;
         let tol = 1e-5;
-        assert!(gap(&whole, &shared)? < tol, "{}", gap(&whole, &shared)?);
+        assert!(
+            max_gap(&whole, &shared)? < tol,
+            "{}",
+            max_gap(&whole, &shared)?
+        );
         Ok(())
     }
 
@@ -398,13 +404,10 @@ mod tests {
         let plain = g.decode(&enc.repeat_each(actions.len())?, &onehot)?;
         let children = g.decode_children(&enc, &actions)?;
         assert_eq!(children.dims(), [6, 1, 84, 84]);
-        let gap = (&plain - &children)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let gap = max_gap(&plain, &children)?;
         assert!(gap < 1e-5, "children's decoder off by {gap}");
         // The children differ by action (the test would pass on a net that ignored it).
-        let spread = (plain.get(0)? - plain.get(1)?)?
-            .abs()?
-            .max_all()?
-            .to_scalar::<f32>()?;
+        let spread = max_gap(&plain.get(0)?, &plain.get(1)?)?;
         assert!(spread > 1e-3, "actions change nothing: {spread}");
         Ok(())
     }
