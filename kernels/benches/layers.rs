@@ -4,6 +4,10 @@
 //! ```text
 //! cargo bench -p gats-kernels --bench layers -- [--batch 36] [--reps 30] [--only dqn]
 //! ```
+//! Rows `UNET` time each level of the GDM's U-Net (ngf 24) forward in f32 and, where the CPU
+//! has AVX-512 VNNI, with int8 products (`gats_kernels::Precision::Int8`), the two taking
+//! turns rep by rep so that both see the same load (`--only unet`, and `--batch 1` for
+//! planning's shapes).
 //! Compare a layer with its row in `bench/nets` (whole nets, beside PyTorch).
 
 use candle_core::{Device, Tensor, Var};
@@ -29,6 +33,76 @@ fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
         .collect();
     t.sort_by(|a, b| a.total_cmp(b));
     t[reps / 2]
+}
+
+/// `UNET` rows: each level of the GDM's U-Net at ngf 24 forward, f32 beside int8.
+fn unet_levels(b: usize, reps: usize, only: &str, dev: &Device) -> candle_core::Result<()> {
+    use gats_kernels::{set_precision, Precision};
+    let int8 = gats_kernels::vnni::available();
+    // (name, c_in, c_out, kernel, stride, padding, input side, transposed)
+    let levels = [
+        ("unet_e0", 5, 24, 4, 2, 1, 84, false),
+        ("unet_e1", 24, 48, 4, 2, 0, 42, false),
+        ("unet_e2", 48, 96, 4, 2, 1, 20, false),
+        ("unet_e3", 96, 192, 4, 2, 1, 10, false),
+        ("unet_e4", 192, 192, 3, 1, 1, 5, false),
+        ("unet_d5", 198, 192, 3, 1, 1, 5, true),
+        ("unet_d4", 390, 192, 3, 1, 1, 5, true),
+        ("unet_d3", 390, 96, 4, 2, 1, 5, true),
+        ("unet_d2", 198, 48, 4, 2, 1, 10, true),
+        ("unet_d1", 102, 24, 4, 2, 0, 20, true),
+        ("unet_d0", 54, 1, 4, 2, 1, 42, true),
+    ];
+    let (mut sum32, mut sum8) = (0.0, 0.0);
+    for (name, ci, co, k, s, p, h, transposed) in levels {
+        if !name.contains(only) {
+            continue;
+        }
+        let x = Tensor::rand(-1f32, 1.0, (b, ci, h, h), dev)?.relu()?;
+        let shape = if transposed {
+            (ci, co, k, k)
+        } else {
+            (co, ci, k, k)
+        };
+        let w = Tensor::rand(-0.1f32, 0.1, shape, dev)?;
+        let run = || {
+            drop(if transposed {
+                gats_kernels::conv_transpose2d(&x, &w, None, p, 0, s).unwrap()
+            } else {
+                gats_kernels::conv2d(&x, &w, None, p, s).unwrap()
+            })
+        };
+        let (mut t32, mut t8) = (Vec::new(), Vec::new());
+        run();
+        for _ in 0..reps {
+            for (int, t) in [(false, &mut t32), (true, &mut t8)] {
+                if int && !int8 {
+                    continue;
+                }
+                set_precision(if int { Precision::Int8 } else { Precision::F32 });
+                let st = Instant::now();
+                run();
+                t.push(st.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        set_precision(Precision::F32);
+        let median = |t: &mut Vec<f64>| {
+            t.sort_by(|a, b| a.total_cmp(b));
+            t.get(t.len() / 2).copied().unwrap_or(f64::NAN)
+        };
+        let (m32, m8) = (median(&mut t32), median(&mut t8));
+        sum32 += m32;
+        sum8 += m8;
+        println!(
+            "UNET {name} f32 {m32:.3} ms int8 {m8:.3} ms ratio {:.2}",
+            m32 / m8
+        );
+    }
+    println!(
+        "UNET sum f32 {sum32:.3} ms int8 {sum8:.3} ms ratio {:.2}",
+        sum32 / sum8
+    );
+    Ok(())
 }
 
 fn main() -> candle_core::Result<()> {
@@ -78,6 +152,7 @@ fn main() -> candle_core::Result<()> {
             rate(dw)
         );
     }
+    unet_levels(b, reps, &only, &dev)?;
     // The DQN's dense layer, and the same product through candle's matmul.
     let x = Tensor::rand(0f32, 1.0, (b, 3136), &dev)?;
     let w = Tensor::rand(0f32, 1.0, (512, 3136), &dev)?;

@@ -23,6 +23,7 @@ mod norm;
 mod spectral;
 mod tree;
 mod update;
+pub mod vnni;
 
 pub use act::{leaky_relu, relu};
 pub use conv::{conv2d, conv2d_relu, conv_transpose2d};
@@ -64,29 +65,45 @@ pub enum Precision {
     /// Operands rounded to bf16, products accumulated in f32, on AMX tiles
     /// ([`amx`]): for inference. Products too narrow to pay for packing stay f32.
     Bf16,
+    /// Operands quantised to int8 (a scale per row of the left operand, per column of
+    /// the right), products summed in i32, on AVX-512 VNNI ([`vnni`]): for inference.
+    /// Products too narrow to pay for quantising stay f32.
+    Int8,
 }
 
-/// 0: not yet read from the environment, 1: f32, 2: bf16.
+/// 0: not yet read from the environment, 1: f32, 2: bf16, 3: int8.
 static PRECISION: AtomicU8 = AtomicU8::new(0);
 
 /// The precision of every matrix product of the process from now on. `Bf16` needs AMX
-/// ([`amx::available`]); without it this returns `false` and the products stay f32.
-/// Gradients computed under `Bf16` are bf16's too: set it for inference only.
+/// ([`amx::available`]), `Int8` AVX-512 VNNI ([`vnni::available`]); without them this
+/// returns `false` and the products stay f32. Gradients computed under either are theirs
+/// too: set it for inference only.
 pub fn set_precision(p: Precision) -> bool {
-    let ok = p == Precision::F32 || amx::available();
-    PRECISION.store(1 + u8::from(ok && p == Precision::Bf16), Ordering::Relaxed);
+    let ok = match p {
+        Precision::F32 => true,
+        Precision::Bf16 => amx::available(),
+        Precision::Int8 => vnni::available(),
+    };
+    let code = match (ok, p) {
+        (true, Precision::Bf16) => 2,
+        (true, Precision::Int8) => 3,
+        _ => 1,
+    };
+    PRECISION.store(code, Ordering::Relaxed);
     ok
 }
 
-/// The precision in effect: [`set_precision`]'s, else `GATS_PRECISION` (`bf16` or `f32`,
-/// the default).
+/// The precision in effect: [`set_precision`]'s, else `GATS_PRECISION` (`bf16`, `int8`
+/// or `f32`, the default).
 pub fn precision() -> Precision {
     match PRECISION.load(Ordering::Relaxed) {
         1 => Precision::F32,
         2 => Precision::Bf16,
+        3 => Precision::Int8,
         _ => {
             let want = match std::env::var("GATS_PRECISION").as_deref() {
                 Ok("bf16") => Precision::Bf16,
+                Ok("int8") => Precision::Int8,
                 _ => Precision::F32,
             };
             set_precision(want);

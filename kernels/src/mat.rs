@@ -70,12 +70,19 @@ impl<'a> MatRef<'a> {
 }
 
 /// `dst (m × n, row-major) = [dst +] a (m × k) · b (k × n)`: in f32, or with bf16 operands
-/// on AMX tiles when the process asked for [`crate::Precision::Bf16`] and the product is
-/// wide enough ([`crate::amx::worth`]).
+/// on AMX tiles when the process asked for [`crate::Precision::Bf16`], or int8 ones on
+/// AVX-512 VNNI for [`crate::Precision::Int8`], where the product is wide enough
+/// ([`crate::amx::worth`], [`crate::vnni::worth`]).
 pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, par: Parallelism) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
-    if crate::precision() == crate::Precision::Bf16 && crate::amx::worth(m, k, n) {
-        return crate::amx::matmul(dst, a, b, accumulate, par);
+    match crate::precision() {
+        crate::Precision::Bf16 if crate::amx::worth(m, k, n) => {
+            return crate::amx::matmul(dst, a, b, accumulate, par)
+        }
+        crate::Precision::Int8 if crate::vnni::worth(a, b) => {
+            return crate::vnni::matmul(dst, a, b, accumulate, par)
+        }
+        _ => {}
     }
     assert_eq!(b.rows, k, "inner dimensions differ");
     assert_eq!(dst.len(), m * n, "destination has the wrong size");
