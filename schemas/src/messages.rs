@@ -235,8 +235,9 @@ pub struct ModelInfo {
     pub ngf: u32,
     /// Deepest `plan` the server accepts.
     pub max_plan_depth: u32,
-    /// The arithmetic of the nets' matrix products: `"f32"`, or `"bf16"` (operands rounded
-    /// to bf16, f32 accumulation, on AMX tiles: `gats-serve --precision`); `""` for kinds
+    /// The arithmetic of the nets' matrix products: `"f32"`, `"bf16"` (operands rounded
+    /// to bf16, f32 accumulation, on AMX tiles) or `"int8"` (operands quantised to int8,
+    /// i32 sums, on AVX-512 VNNI), as `gats-serve --precision` set it; `""` for kinds
     /// without nets. Servers before it were all f32.
     #[serde(default = "f32_name")]
     pub precision: String,

@@ -9,7 +9,7 @@
 //! of its states, the RP and Q′ of their children).
 //!
 //! ```text
-//! cargo bench -p gats-server --bench model_speed -- [--reps 9] [--precision f32|bf16] [--model DIR]
+//! cargo bench -p gats-server --bench model_speed -- [--reps 9] [--precision f32|bf16|int8] [--model DIR]
 //! ```
 //! Prints `ROW <name> <value>` with the same names as `bench/dream.py`'s rows, so that
 //! `bench/run` can print each served figure beside this one as a ratio.

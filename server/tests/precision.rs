@@ -1,6 +1,8 @@
-//! bf16 inference (`--precision bf16`: the nets' products on AMX tiles) against f32 on the
-//! shipped model and real Pong states. A test binary of its own: the precision is the
-//! whole process's, and no other test may run under it.
+//! Reduced-precision inference against f32 on the shipped model and real Pong states:
+//! bf16 (`--precision bf16`, the nets' products on AMX tiles) and int8 (`--precision int8`,
+//! on AVX-512 VNNI), each skipped where the CPU lacks it. A test binary of its own: the
+//! precision is the whole process's, so no other test may run under it and these two
+//! take turns ([`TURN`]).
 
 use gats_schemas::EnvOptions;
 use gats_server::env::{AtariEnv, Objects, Rom};
@@ -33,8 +35,12 @@ fn states(n: usize, seed: u64) -> (Vec<u8>, Vec<usize>) {
     (obs, actions)
 }
 
+/// Held by the test that has set the process's precision.
+static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn bf16_inference_stays_close_to_f32_on_the_shipped_model() {
+    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
     if !gats_kernels::amx::available() {
         eprintln!("this CPU has no AMX-BF16 tiles: skipped");
         assert!(
@@ -43,6 +49,54 @@ fn bf16_inference_stays_close_to_f32_on_the_shipped_model() {
         );
         return;
     }
+    stays_close_to_f32(
+        Precision::Bf16,
+        Bounds {
+            flips: 0,
+            ball: 0.5,
+            q: 0.01,
+        },
+    );
+}
+
+#[test]
+fn int8_inference_stays_close_to_f32_on_the_shipped_model() {
+    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
+    if !gats_kernels::vnni::available() {
+        eprintln!("this CPU has no AVX-512 VNNI: skipped");
+        assert!(
+            Precision::Int8.apply().is_err(),
+            "int8 must be refused without VNNI"
+        );
+        return;
+    }
+    // int8 moves a faint pixel by a few levels more often than bf16 does, and one at the
+    // detector's threshold (87 + 20) makes or drops a ball, or shifts a centroid further
+    // (seen: 1 frame of 84 with a pixel at 106 against 108, the ball's worst shift 0.70 px).
+    // Its largest Q error over the 84 × 6 values was 4 % of their range (0.033 of 0.84),
+    // the greedy action the same in 81 of 84 states.
+    stays_close_to_f32(
+        Precision::Int8,
+        Bounds {
+            flips: 2,
+            ball: 1.0,
+            q: 0.05,
+        },
+    );
+}
+
+/// How far a reduced precision may move the objects from where f32 puts them.
+struct Bounds {
+    /// Frames (of about 84) whose ball is there in one and not in the other.
+    flips: usize,
+    /// The largest shift of the ball's centroid, in pixels.
+    ball: f32,
+    /// The largest Q error, as a share of the values' range.
+    q: f32,
+}
+
+/// The shipped model's dream frames, rewards and Q values under `p` beside f32's.
+fn stays_close_to_f32(p: Precision, bounds: Bounds) {
     let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/pong");
     let (nets, _) = Nets::load(&model).expect("the shipped model");
     let (obs, actions) = states(96, 7);
@@ -56,15 +110,16 @@ fn bf16_inference_stays_close_to_f32_on_the_shipped_model() {
         (frames, rewards, q)
     };
     let (f32_frames, f32_rewards, f32_q) = run(Precision::F32);
-    let (bf_frames, bf_rewards, bf_q) = run(Precision::Bf16);
+    let (low_frames, low_rewards, low_q) = run(p);
     Precision::F32.apply().expect("f32");
-    assert_ne!(f32_frames, bf_frames, "bf16 ran the same arithmetic as f32");
+    let p = p.name();
+    assert_ne!(f32_frames, low_frames, "{p} ran the same arithmetic as f32");
 
     // Frames: a few pixel levels at most, on a small share of the pixels; the objects
     // where they were.
     let diffs: Vec<u8> = f32_frames
         .iter()
-        .zip(&bf_frames)
+        .zip(&low_frames)
         .map(|(a, b)| a.abs_diff(*b))
         .collect();
     let changed = diffs.iter().filter(|&&d| d > 2).count() as f64 / diffs.len() as f64;
@@ -74,17 +129,22 @@ fn bf16_inference_stays_close_to_f32_on_the_shipped_model() {
         changed < 1e-3,
         "{changed} of the pixels moved by more than 2 levels"
     );
-    let (mut ball, mut paddle) = (Vec::new(), Vec::new());
-    for (a, b) in f32_frames.chunks(PIX).zip(bf_frames.chunks(PIX)) {
+    let (mut ball, mut paddle, mut flips) = (Vec::new(), Vec::new(), 0);
+    for (a, b) in f32_frames.chunks(PIX).zip(low_frames.chunks(PIX)) {
         let e = Objects::detect(b).errors(&Objects::detect(a));
-        assert!(e.ball_agree, "bf16 made or lost a ball");
+        flips += usize::from(!e.ball_agree);
         ball.extend(e.ball_px);
         paddle.extend(e.player_px);
     }
+    eprintln!("{p} made or lost a ball in {flips} of {n} frames");
+    assert!(
+        flips <= bounds.flips,
+        "{p} made or lost a ball in {flips} of {n} frames"
+    );
     // A one-level change of a faint pixel at the detector's threshold moves a centroid a
-    // little (the ball's worst seen 0.16 px, the taller paddle's 0.48); the typical object
-    // does not move at all. Each keeps its own bound.
-    for (name, mut moved, bound) in [("ball", ball, 0.5), ("player paddle", paddle, 1.0)] {
+    // little (bf16: the ball's worst seen 0.16 px, the taller paddle's 0.48); the typical
+    // object does not move at all. Each keeps its own bound.
+    for (name, mut moved, bound) in [("ball", ball, bounds.ball), ("player paddle", paddle, 1.0)] {
         moved.sort_by(f32::total_cmp);
         let (median, worst) = (moved[moved.len() / 2], moved[moved.len() - 1]);
         eprintln!(
@@ -96,27 +156,27 @@ fn bf16_inference_stays_close_to_f32_on_the_shipped_model() {
     }
 
     // Rewards: the same expected reward to a hundredth, the same episode ends.
-    for (a, b) in f32_rewards.iter().zip(&bf_rewards) {
+    for (a, b) in f32_rewards.iter().zip(&low_rewards) {
         assert!((a.expected() - b.expected()).abs() < 0.01, "{a:?} vs {b:?}");
         assert_eq!(a.terminal(), b.terminal());
     }
 
-    // Q: within 1 % of the values' range, the same greedy action nearly everywhere.
+    // Q: within its share of the values' range, the same greedy action nearly everywhere.
     let range = f32_q.iter().flatten().fold(0f32, |m, v| m.max(v.abs()));
     let err = f32_q
         .iter()
         .flatten()
-        .zip(bf_q.iter().flatten())
+        .zip(low_q.iter().flatten())
         .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
     let argmax = |v: &Vec<f32>| (0..v.len()).max_by(|&i, &j| v[i].total_cmp(&v[j]));
     let same = f32_q
         .iter()
-        .zip(&bf_q)
+        .zip(&low_q)
         .filter(|(a, b)| argmax(a) == argmax(b))
         .count();
     eprintln!("Q: largest error {err} (values up to {range}); greedy agrees {same}/{n}");
     assert!(
-        err < 0.01 * range,
+        err < bounds.q * range,
         "Q off by {err} against values up to {range}"
     );
     assert!(

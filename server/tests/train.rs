@@ -320,14 +320,15 @@ fn eval_runs_on_an_exported_model() {
     assert!((0.0..=1.0).contains(&agree), "{summary}");
 }
 
-/// `--precision` is for the commands that only infer: a training stage under bf16 would
-/// train on bf16 gradients, so it is refused before anything runs.
+/// `--precision` is for the commands that only infer: a training stage under bf16 or int8
+/// would train on their gradients, so it is refused before anything runs.
 #[test]
 fn training_refuses_a_precision_other_than_f32() {
     let out = tmp("precision-refused");
     for (precision, args) in [
         ("bf16", vec!["train", "--steps", "10", "--out"]),
         ("auto", vec!["model", "--data", "nowhere", "--out"]),
+        ("int8", vec!["collect", "--steps", "10", "--out"]),
     ] {
         let o = std::process::Command::new(env!("CARGO_BIN_EXE_gats-train"))
             .args(["--precision", precision])

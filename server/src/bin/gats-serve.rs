@@ -81,8 +81,9 @@ struct Args {
     #[arg(long, default_value_t = serve::handler::DEFAULT_MAX_PLAN_DEPTH)]
     max_plan_depth: u32,
     /// The nets' arithmetic: bf16 runs their matrix products on AMX tiles with f32
-    /// accumulation (server/README.md has its speed and fidelity beside f32's; `info`
-    /// reports it as `model.precision`); auto is bf16 where the CPU has AMX.
+    /// accumulation, int8 on AVX-512 VNNI with i32 sums (server/README.md has their speed
+    /// and fidelity beside f32's; `info` reports it as `model.precision`); auto is bf16
+    /// where the CPU has AMX, else int8 where it has VNNI, else f32.
     #[arg(long, value_enum, default_value_t = Precision::Auto)]
     precision: Precision,
 }

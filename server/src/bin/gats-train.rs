@@ -30,7 +30,8 @@ struct Args {
     #[arg(long, global = true)]
     rom: Option<PathBuf>,
     /// The nets' arithmetic in eval, play and plan-check (bf16: AMX tiles, f32
-    /// accumulation); training is always f32.
+    /// accumulation; int8: AVX-512 VNNI, i32 sums; eval plays its held-out games in f32
+    /// and rolls out under it); training is always f32.
     #[arg(long, global = true, value_enum, default_value_t = Precision::F32)]
     precision: Precision,
     #[command(subcommand)]
@@ -315,12 +316,17 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
         opts.repeat_action_probability = p;
     }
     let agent = &nets;
+    // The held-out plays are the data every precision is judged on: played in f32 (the
+    // agent's arithmetic would otherwise change the states), the rollouts in `--precision`.
+    let precision = Precision::current();
+    Precision::F32.apply()?;
     let plays = (0..a.plays)
         .map(|i| {
             let seed = play_seed(a.seed, i);
             eval::collect(agent, rom, opts.clone(), a.episodes, a.max_steps, seed)
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    precision.apply()?;
     let f = eval::fidelity(agent, &plays, a.horizon, a.samples, a.seed)?;
     let held_out = &plays[0].0;
     let (dir, run) = model_dirs(model);

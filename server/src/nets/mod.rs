@@ -38,8 +38,13 @@ pub enum Precision {
     /// Operands rounded to bf16, products accumulated in f32, on the CPU's AMX tiles
     /// (Intel Sapphire Rapids and later; `gats_kernels::amx`).
     Bf16,
-    /// bf16 where the CPU has AMX tiles, else f32.
+    /// bf16 where the CPU has AMX tiles, else int8 where it has AVX-512 VNNI, else f32.
     Auto,
+    /// Operands quantised to int8 (weights per output channel, activations per output
+    /// position), products summed in i32, on AVX-512 VNNI (Intel Cascade Lake and later,
+    /// AMD Zen 4 and later; `gats_kernels::vnni`). Its fidelity on the shipped model:
+    /// `server/README.md` "Reduced precision".
+    Int8,
 }
 
 impl Precision {
@@ -49,12 +54,20 @@ impl Precision {
             Precision::F32 => gats_kernels::Precision::F32,
             Precision::Bf16 => gats_kernels::Precision::Bf16,
             Precision::Auto if gats_kernels::amx::available() => gats_kernels::Precision::Bf16,
+            Precision::Auto if gats_kernels::vnni::available() => gats_kernels::Precision::Int8,
             Precision::Auto => gats_kernels::Precision::F32,
+            Precision::Int8 => gats_kernels::Precision::Int8,
         };
         anyhow::ensure!(
             gats_kernels::set_precision(p),
-            "--precision bf16 needs AMX-BF16 tiles (Intel Sapphire Rapids or later, Linux), \
-             which this CPU or OS does not offer"
+            "{}",
+            if p == gats_kernels::Precision::Int8 {
+                "--precision int8 needs AVX-512 VNNI (Intel Cascade Lake or later, AMD Zen 4 \
+                 or later), which this CPU does not offer"
+            } else {
+                "--precision bf16 needs AMX-BF16 tiles (Intel Sapphire Rapids or later, Linux), \
+                 which this CPU or OS does not offer"
+            }
         );
         Ok(())
     }
@@ -64,6 +77,7 @@ impl Precision {
         match gats_kernels::precision() {
             gats_kernels::Precision::F32 => Precision::F32,
             gats_kernels::Precision::Bf16 => Precision::Bf16,
+            gats_kernels::Precision::Int8 => Precision::Int8,
         }
     }
 
@@ -73,6 +87,7 @@ impl Precision {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
             Precision::Auto => "auto",
+            Precision::Int8 => "int8",
         }
     }
 }
