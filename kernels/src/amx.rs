@@ -15,7 +15,7 @@
 //! that asks (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`); [`available`] asks
 //! once and says whether it was granted and the CPU has AMX-BF16.
 
-use crate::mat::MatRef;
+use crate::mat::{MatRef, SyncPtr};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -216,10 +216,6 @@ fn products(
     }
 }
 
-struct SyncPtr(*mut f32);
-// SAFETY: tasks write disjoint columns of the destination (see `matmul`).
-unsafe impl Sync for SyncPtr {}
-
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 mod imp {
     use std::arch::asm;
@@ -274,6 +270,7 @@ mod imp {
     }
 
     use super::{MatRef, TILE, TK, TR};
+    use crate::mat::lanes;
     use std::arch::x86_64::*;
 
     /// 32 bf16, `lo`'s 16 values then `hi`'s.
@@ -291,15 +288,6 @@ mod imp {
             4, 19, 3, 18, 2, 17, 1, 16, 0,
         );
         _mm512_permutexvar_epi16(idx, bf16x32(lo, hi))
-    }
-
-    /// Lanes `0..n` of a 16-lane mask.
-    fn lanes(n: usize) -> u16 {
-        if n >= 16 {
-            u16::MAX
-        } else {
-            (1u16 << n) - 1
-        }
     }
 
     /// Up to 16 f32 from `p`, the lanes past `n` zero (and never read).

@@ -122,6 +122,23 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
     }
 }
 
+/// A destination shared by the tasks of one product, each of which writes only its own
+/// block of it (the reduced-precision kernels' column and row blocks).
+pub(crate) struct SyncPtr(pub(crate) *mut f32);
+// SAFETY: the kernels' tasks write disjoint blocks of the destination (see `amx::matmul`,
+// `vnni::matmul`).
+unsafe impl Sync for SyncPtr {}
+
+/// Lanes `0..n` of a 16-lane mask.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+pub(crate) fn lanes(n: usize) -> u16 {
+    if n >= 16 {
+        u16::MAX
+    } else {
+        (1u16 << n) - 1
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -23,7 +23,7 @@
 //! products per instruction lane, which is why [`worth`] leaves narrow products to the
 //! f32 GEMM.
 
-use crate::mat::MatRef;
+use crate::mat::{MatRef, SyncPtr};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -156,6 +156,20 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
     PACKED.with_borrow_mut(|kept| *kept = pa);
 }
 
+/// `imp::block`'s arguments: a's packing and its padded rows, the panel and its column
+/// scales, rows `(i0, h)`, columns `(j0, w)`, the output and its row stride, whether to
+/// add into it.
+type Block<'a> = (
+    &'a PackedA,
+    usize,
+    &'a [u32],
+    &'a PanelScales,
+    (usize, usize),
+    (usize, usize),
+    (*mut f32, usize),
+    bool,
+);
+
 /// A `b` panel's column scales, and which columns are stored offset by 128 (those with a
 /// negative value; the others use the 256 levels from 0).
 struct PanelScales {
@@ -165,28 +179,16 @@ struct PanelScales {
     signed: [u16; 3],
 }
 
-struct SyncPtr(*mut f32);
-// SAFETY: tasks write disjoint columns of the destination (see `matmul`).
-unsafe impl Sync for SyncPtr {}
-
 #[cfg(target_arch = "x86_64")]
 mod imp {
-    use super::{MatRef, PackedA, PanelScales, MR, NC};
+    use super::{Block, MatRef, PackedA, PanelScales, MR, NC};
+    use crate::mat::lanes;
     use std::arch::x86_64::*;
 
     pub fn detect() -> bool {
         is_x86_feature_detected!("avx512f")
             && is_x86_feature_detected!("avx512bw")
             && is_x86_feature_detected!("avx512vnni")
-    }
-
-    /// Lanes `0..n` of a 16-lane mask.
-    fn lanes(n: usize) -> u16 {
-        if n >= 16 {
-            u16::MAX
-        } else {
-            (1u16 << n) - 1
-        }
     }
 
     /// `levels / max` where `max > 0`, else 0 (an all-zero row or column quantises to
@@ -365,20 +367,6 @@ mod imp {
         }
     }
 
-    /// [`block`]'s arguments: a's packing and its padded rows, the panel and its column
-    /// scales, rows `(i0, h)`, columns `(j0, w)`, the output and its row stride, whether
-    /// to add into it.
-    pub type Block<'a> = (
-        &'a PackedA,
-        usize,
-        &'a [u32],
-        &'a PanelScales,
-        (usize, usize),
-        (usize, usize),
-        (*mut f32, usize),
-        bool,
-    );
-
     /// Rows `i0..i0 + h` (`h ≤ MR`) by the panel's columns `j0..j0 + w` of `dst`, from
     /// `R` registers of 16 columns (`w ≤ 16·R`: the panel's columns past them are not
     /// computed).
@@ -437,7 +425,7 @@ mod imp {
 
 #[cfg(not(target_arch = "x86_64"))]
 mod imp {
-    use super::{MatRef, PackedA, PanelScales};
+    use super::{Block, MatRef, PackedA, PanelScales};
 
     pub fn detect() -> bool {
         false
@@ -450,17 +438,6 @@ mod imp {
     pub unsafe fn pack_b(_: MatRef<'_>, _: usize, _: usize, _: &mut [u32], _: &mut PanelScales) {
         unreachable!("no VNNI on this architecture")
     }
-
-    pub type Block<'a> = (
-        &'a PackedA,
-        usize,
-        &'a [u32],
-        &'a PanelScales,
-        (usize, usize),
-        (usize, usize),
-        (*mut f32, usize),
-        bool,
-    );
 
     pub unsafe fn block<const R: usize>(_: Block<'_>) {
         unreachable!("no VNNI on this architecture")

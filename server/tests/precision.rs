@@ -40,49 +40,53 @@ static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 #[test]
 fn bf16_inference_stays_close_to_f32_on_the_shipped_model() {
-    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
-    if !gats_kernels::amx::available() {
-        eprintln!("this CPU has no AMX-BF16 tiles: skipped");
-        assert!(
-            Precision::Bf16.apply().is_err(),
-            "bf16 must be refused without AMX"
-        );
-        return;
-    }
-    stays_close_to_f32(
+    let bounds = Bounds {
+        flips: 0,
+        ball: 0.5,
+        q: 0.01,
+    };
+    where_available(
         Precision::Bf16,
-        Bounds {
-            flips: 0,
-            ball: 0.5,
-            q: 0.01,
-        },
+        gats_kernels::amx::available(),
+        "AMX-BF16 tiles",
+        bounds,
     );
 }
 
 #[test]
 fn int8_inference_stays_close_to_f32_on_the_shipped_model() {
-    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
-    if !gats_kernels::vnni::available() {
-        eprintln!("this CPU has no AVX-512 VNNI: skipped");
-        assert!(
-            Precision::Int8.apply().is_err(),
-            "int8 must be refused without VNNI"
-        );
-        return;
-    }
     // int8 moves a faint pixel by a few levels more often than bf16 does, and one at the
     // detector's threshold (87 + 20) makes or drops a ball, or shifts a centroid further
     // (seen: 1 frame of 84 with a pixel at 106 against 108, the ball's worst shift 0.70 px).
     // Its largest Q error over the 84 × 6 values was 4 % of their range (0.033 of 0.84),
     // the greedy action the same in 81 of 84 states.
-    stays_close_to_f32(
+    let bounds = Bounds {
+        flips: 2,
+        ball: 1.0,
+        q: 0.05,
+    };
+    where_available(
         Precision::Int8,
-        Bounds {
-            flips: 2,
-            ball: 1.0,
-            q: 0.05,
-        },
+        gats_kernels::vnni::available(),
+        "AVX-512 VNNI",
+        bounds,
     );
+}
+
+/// [`stays_close_to_f32`] in its turn where the CPU has what `p` needs (`needs`), else
+/// that `p` is refused.
+fn where_available(p: Precision, available: bool, needs: &str, bounds: Bounds) {
+    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
+    if !available {
+        eprintln!("this CPU has no {needs}: skipped");
+        assert!(
+            p.apply().is_err(),
+            "{} must be refused without {needs}",
+            p.name()
+        );
+        return;
+    }
+    stays_close_to_f32(p, bounds);
 }
 
 /// How far a reduced precision may move the objects from where f32 puts them.
