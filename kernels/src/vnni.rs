@@ -57,7 +57,8 @@ thread_local! {
 /// `a` quantised and packed.
 #[derive(Default)]
 struct PackedA {
-    /// Words of four depths, `[l / 4][i]`, `i < mp` (rows past `m` zero).
+    /// Words of four depths, `[l / 4][i]`, `i < mp` (rows past `m` stale: their sums are
+    /// never written out).
     words: Vec<u32>,
     /// `max|a[i]| / 127` per row.
     scale: Vec<f32>,
@@ -90,8 +91,12 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
     // Taken out while in use: a product that rayon runs on this thread while this one
     // waits finds none and makes its own.
     let mut pa = PACKED.with_borrow_mut(std::mem::take);
-    pa.words.clear();
-    pa.words.resize(kq * mp, 0);
+    // The packer writes every word of the rows < m; the padding rows' words may be stale,
+    // as their sums are never written out. So the buffer only grows, with no fill per
+    // product.
+    if pa.words.len() < kq * mp {
+        pa.words.resize(kq * mp, 0);
+    }
     pa.scale.clear();
     pa.scale.resize(mp, 0.0);
     pa.offset.clear();
@@ -116,8 +121,10 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
         let (j0, r0) = (p * NC, band * band_rows);
         let (w, r1) = (NC.min(n - j0), m.min(r0 + band_rows));
         let mut panel = PANEL.with_borrow_mut(std::mem::take);
-        panel.clear();
-        panel.resize(kq * NC, 0);
+        // pack_b writes every word of the panel.
+        if panel.len() < kq * NC {
+            panel.resize(kq * NC, 0);
+        }
         let mut ps = PanelScales {
             scale: [0.0; NC],
             signed: [0; 3],
@@ -126,13 +133,13 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
         // `b`, and this task alone writes rows `r0..r1`, columns `j0..j0 + w` of `dst`
         // (m × n).
         unsafe {
-            imp::pack_b(b, j0, w, &mut panel, &mut ps);
+            imp::pack_b(b, j0, w, &mut panel[..kq * NC], &mut ps);
             for i0 in (r0..r1).step_by(MR) {
                 let rows = (i0, MR.min(m - i0));
                 let args = (
                     &pa,
                     mp,
-                    &panel[..],
+                    &panel[..kq * NC],
                     &ps,
                     rows,
                     (j0, w),
@@ -214,8 +221,9 @@ mod imp {
         )
     }
 
-    /// Packs `a` into `pa` (sized by the caller: `kq · mp` zeroed words, `mp` scales and
-    /// offsets), row-contiguous or column-contiguous.
+    /// Packs `a` into `pa` (sized by the caller: at least `kq · mp` words, `mp` scales and
+    /// offsets; it writes the words, scales and offsets of rows `< m`), row-contiguous or
+    /// column-contiguous.
     ///
     /// # Safety
     /// AVX-512 F/BW available; `a.raw()`'s strides address `a`'s elements in its slice.
