@@ -22,17 +22,22 @@ fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
         .unwrap_or(default)
 }
 
+fn median(mut t: Vec<f64>) -> f64 {
+    t.sort_by(|a, b| a.total_cmp(b));
+    t.get(t.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
 fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
-    let mut t: Vec<f64> = (0..reps)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    t.sort_by(|a, b| a.total_cmp(b));
-    t[reps / 2]
+    median(
+        (0..reps)
+            .map(|_| {
+                let s = Instant::now();
+                f();
+                s.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
 }
 
 /// `UNET` rows: each level of the GDM's U-Net at ngf 24 forward, f32 beside int8.
@@ -86,11 +91,7 @@ fn unet_levels(b: usize, reps: usize, only: &str, dev: &Device) -> candle_core::
             }
         }
         set_precision(Precision::F32);
-        let median = |t: &mut Vec<f64>| {
-            t.sort_by(|a, b| a.total_cmp(b));
-            t.get(t.len() / 2).copied().unwrap_or(f64::NAN)
-        };
-        let (m32, m8) = (median(&mut t32), median(&mut t8));
+        let (m32, m8) = (median(t32), median(t8));
         sum32 += m32;
         sum8 += m8;
         println!(

@@ -221,6 +221,18 @@ mod imp {
         )
     }
 
+    /// Depths `l..l + 4` quantised (`round(x · inv)` of `load(depth)`), zero past `k`.
+    #[target_feature(enable = "avx512f")]
+    fn quantised(l: usize, k: usize, inv: __m512, load: impl Fn(usize) -> __m512) -> [__m512i; 4] {
+        std::array::from_fn(|t| {
+            if l + t < k {
+                _mm512_cvtps_epi32(_mm512_mul_ps(load(l + t), inv))
+            } else {
+                _mm512_setzero_si512()
+            }
+        })
+    }
+
     /// Packs `a` into `pa` (sized by the caller: at least `kq · mp` words, `mp` scales and
     /// offsets; it writes the words, scales and offsets of rows `< m`), row-contiguous or
     /// column-contiguous.
@@ -276,13 +288,7 @@ mod imp {
             let scale = _mm512_div_ps(max, _mm512_set1_ps(127.0));
             let mut sum = _mm512_setzero_si512();
             for l in (0..k).step_by(4) {
-                let q = std::array::from_fn(|t| {
-                    if l + t < k {
-                        _mm512_cvtps_epi32(_mm512_mul_ps(col(l + t), inv))
-                    } else {
-                        _mm512_setzero_si512()
-                    }
-                });
+                let q = quantised(l, k, inv, col);
                 sum = _mm512_add_epi32(
                     sum,
                     _mm512_add_epi32(_mm512_add_epi32(q[0], q[1]), _mm512_add_epi32(q[2], q[3])),
@@ -306,7 +312,8 @@ mod imp {
     }
 
     /// Packs columns `j0..j0 + w` (`w ≤ NC`) of the row-contiguous `b` into `panel`
-    /// (`kq · NC` words of u8) and their scales and offsets into `ps`.
+    /// (`kq · NC` words of u8) and their scales and offsets into `ps`: the first
+    /// `⌈w / 16⌉` registers of each word row (the rest stale, as `block` never reads them).
     ///
     /// # Safety
     /// AVX-512 F/BW available; `b`'s rows contiguous, `j0 + w ≤ b.cols()`, `panel` sized.
@@ -327,9 +334,11 @@ mod imp {
         let at = |l: usize, c: usize| unsafe {
             _mm512_maskz_loadu_ps(masks[c], ptr.add(l * rs + j0 + 16 * c))
         };
+        // The registers the panel's columns fill: `block::<R>` reads no other.
+        let regs = w.div_ceil(16);
         let (mut max, mut min) = ([_mm512_setzero_ps(); 3], [_mm512_setzero_ps(); 3]);
         for l in 0..k {
-            for c in 0..3 {
+            for c in 0..regs {
                 let v = at(l, c);
                 max[c] = _mm512_max_ps(max[c], _mm512_abs_ps(v));
                 min[c] = _mm512_min_ps(min[c], v);
@@ -340,7 +349,7 @@ mod imp {
         // by 128.
         let mut inv = [_mm512_setzero_ps(); 3];
         let mut offset = [_mm512_setzero_si512(); 3];
-        for c in 0..3 {
+        for c in 0..regs {
             let signed = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(min[c], _mm512_setzero_ps());
             ps.signed[c] = signed;
             let levels = _mm512_mask_blend_ps(signed, _mm512_set1_ps(255.0), _mm512_set1_ps(127.0));
@@ -355,15 +364,9 @@ mod imp {
             };
         }
         for l in (0..k).step_by(4) {
-            for c in 0..3 {
-                let q = std::array::from_fn(|t| {
-                    let v = if l + t < k {
-                        _mm512_cvtps_epi32(_mm512_mul_ps(at(l + t, c), inv[c]))
-                    } else {
-                        _mm512_setzero_si512()
-                    };
-                    _mm512_add_epi32(v, offset[c])
-                });
+            for c in 0..regs {
+                let q =
+                    quantised(l, k, inv[c], |d| at(d, c)).map(|v| _mm512_add_epi32(v, offset[c]));
                 // SAFETY: word row l / 4's 16 words of register c inside the panel.
                 unsafe {
                     _mm512_storeu_si512(
