@@ -58,7 +58,7 @@ fn unet_levels(b: usize, reps: usize, only: &str, dev: &Device) -> candle_core::
         ("unet_d1", 102, 24, 4, 2, 0, 20, true),
         ("unet_d0", 54, 1, 4, 2, 1, 42, true),
     ];
-    let (mut sum32, mut sum8) = (0.0, 0.0);
+    let mut sums = [0.0f64; 3];
     for (name, ci, co, k, s, p, h, transposed) in levels {
         if !name.contains(only) {
             continue;
@@ -77,31 +77,44 @@ fn unet_levels(b: usize, reps: usize, only: &str, dev: &Device) -> candle_core::
                 gats_kernels::conv2d(&x, &w, None, p, s).unwrap()
             })
         };
-        let (mut t32, mut t8) = (Vec::new(), Vec::new());
+        // f32; int8 packing the weights at the call (set_precision forgets kept
+        // packings); int8 with the packing kept from a call before (a served model's case).
+        let mut t: [Vec<f64>; 3] = Default::default();
         run();
         for _ in 0..reps {
-            for (int, t) in [(false, &mut t32), (true, &mut t8)] {
-                if int && !int8 {
+            for (v, t) in t.iter_mut().enumerate() {
+                if v > 0 && !int8 {
                     continue;
                 }
-                set_precision(if int { Precision::Int8 } else { Precision::F32 });
+                set_precision(if v > 0 {
+                    Precision::Int8
+                } else {
+                    Precision::F32
+                });
+                if v == 2 {
+                    run();
+                }
                 let st = Instant::now();
                 run();
                 t.push(st.elapsed().as_secs_f64() * 1e3);
             }
         }
         set_precision(Precision::F32);
-        let (m32, m8) = (median(t32), median(t8));
-        sum32 += m32;
-        sum8 += m8;
+        let [m32, m8, kept] = t.map(median);
+        sums.iter_mut()
+            .zip([m32, m8, kept])
+            .for_each(|(s, m)| *s += m);
         println!(
-            "UNET {name} f32 {m32:.3} ms int8 {m8:.3} ms ratio {:.2}",
-            m32 / m8
+            "UNET {name} f32 {m32:.3} ms int8 {m8:.3} ms kept {kept:.3} ms ratio {:.2} kept {:.2}",
+            m32 / m8,
+            m32 / kept
         );
     }
+    let [s32, s8, kept] = sums;
     println!(
-        "UNET sum f32 {sum32:.3} ms int8 {sum8:.3} ms ratio {:.2}",
-        sum32 / sum8
+        "UNET sum f32 {s32:.3} ms int8 {s8:.3} ms kept {kept:.3} ms ratio {:.2} kept {:.2}",
+        s32 / s8,
+        s32 / kept
     );
     Ok(())
 }

@@ -708,6 +708,7 @@ fn conv2d_act(
         ow: (wd + 2 * padding - kw) / stride + 1,
     };
     let bias = bias_or_zeros(bias, co, x)?;
+    crate::vnni::keep_weights(w)?;
     let op = ConvOp {
         transposed: false,
         relu,
@@ -763,6 +764,7 @@ pub fn conv_transpose2d(
         ow: wd,
     };
     let bias = bias_or_zeros(bias, co, x)?;
+    crate::vnni::keep_weights(w)?;
     let op = ConvOp {
         transposed: true,
         relu: false,

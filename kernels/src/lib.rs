@@ -90,6 +90,9 @@ pub fn set_precision(p: Precision) -> bool {
         _ => 1,
     };
     PRECISION.store(code, Ordering::Relaxed);
+    // Weights may change under another precision (training): packings kept under int8
+    // are made again.
+    vnni::forget();
     ok
 }
 

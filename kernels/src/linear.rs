@@ -78,9 +78,27 @@ fn by_rows(
 /// the product is a matrix-vector one, bound by reading W either way. (With that path up
 /// to 7 rows, the RP's 6,278 × 512 layer made the RP at a tree level's 3 children 2× as
 /// slow: 4.6–6.0 against 2.2–3.0 ms, `model_speed`.)
+///
+/// Under int8 with W's packing kept (a served model's layers), `yᵀ = W · xᵀ` is one int8
+/// product at any batch, `xᵀ` copied contiguous: it reads W as bytes, a quarter of the
+/// f32 weights that bound this product at a tree level's few rows (the RP's 6,278 × 512
+/// layer is 12.8 MB of f32).
 fn forward(x: &[f32], w: &[f32], bias: &[f32], (b, i, o): (usize, usize, usize)) -> Vec<f32> {
-    let mut y = vec![0.0f32; b * o];
+    let wm = MatRef::new(w, o, i);
+    if crate::precision() == crate::Precision::Int8 && crate::vnni::is_kept(wm) {
+        let mut xt = vec![0.0f32; i * b];
+        for (n, row) in x.chunks(i.max(1)).enumerate() {
+            for (l, &v) in row.iter().enumerate() {
+                xt[l * b + n] = v;
+            }
+        }
+        let mut yt = vec![0.0f32; o * b];
+        let par = Parallelism::Rayon(rayon::current_num_threads());
+        matmul(&mut yt, wm, MatRef::new(&xt, i, b), false, par);
+        return untransposed(&yt, bias, b, o);
+    }
     if b < 2 {
+        let mut y = vec![0.0f32; b * o];
         // Columns j0..j1 of Wᵀ are rows j0..j1 of W, read transposed.
         by_columns(&mut y, MatRef::new(x, b, i), (b, i, o), |j0, j1| {
             MatRef::new(&w[j0 * i..j1 * i], j1 - j0, i).t()
@@ -102,7 +120,13 @@ fn forward(x: &[f32], w: &[f32], bias: &[f32], (b, i, o): (usize, usize, usize))
         let wb = MatRef::new(&w[j0 * i..(j0 + r) * i], r, i);
         matmul(out, wb, xt, false, Parallelism::None);
     });
-    for (j, (col, &c)) in yt.chunks(b).zip(bias).enumerate() {
+    untransposed(&yt, bias, b, o)
+}
+
+/// `y (b × o) = ytᵀ + bias`.
+fn untransposed(yt: &[f32], bias: &[f32], b: usize, o: usize) -> Vec<f32> {
+    let mut y = vec![0.0f32; b * o];
+    for (j, (col, &c)) in yt.chunks(b.max(1)).zip(bias).enumerate() {
         for (n, &v) in col.iter().enumerate() {
             y[n * o + j] = v + c;
         }
@@ -237,6 +261,7 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
         candle_core::bail!("linear: input has {i} features, the weight expects {i_w}");
     }
     let bias = bias_or_zeros(bias, o, x)?;
+    crate::vnni::keep_weights(w)?;
     x.contiguous()?
         .apply_op3(&w.contiguous()?, &bias, LinearOp { b, i, o })
 }

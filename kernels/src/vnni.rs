@@ -22,10 +22,22 @@
 //! Quantising both operands costs `m·k + k·n` conversions against `m·k·n / 4` byte
 //! products per instruction lane, which is why [`worth`] leaves narrow products to the
 //! f32 GEMM.
+//!
+//! A layer's weights are the same matrix at every call, so their packing is **kept**: the
+//! conv layers hand their weight tensor to [`keep`] (under [`crate::Precision::Int8`]),
+//! and a product whose `a` is a kept tensor's slice, in the same layout, reuses the words,
+//! scales and offsets packed at its first call instead of quantising `a` again (in a
+//! depth-2 plan at batch 1–9 that packing was 12 % of the time, on the calling thread
+//! alone). The kept tensor is held alive beside its packing, so no other matrix can be at
+//! its address; a weight changed in place (a `Var` set, an optimiser step) would keep its
+//! stale packing, so int8 is for inference: [`crate::set_precision`] forgets every
+//! packing, and the trainer runs f32.
 
 use crate::mat::{MatRef, SyncPtr};
 use gemm::Parallelism;
 use rayon::prelude::*;
+use std::collections::HashMap;
+use std::sync::{Arc, PoisonError, RwLock};
 
 /// Rows of `a` per block of the micro-kernel.
 const MR: usize = 8;
@@ -39,12 +51,18 @@ pub fn available() -> bool {
 }
 
 /// Whether a product goes to the int8 kernel: wide and deep enough that quantising both
-/// operands is small beside the product, and laid out as the packers read (`b`'s rows
-/// contiguous, `a`'s rows or columns contiguous).
+/// operands is small beside the product (any width where `a`'s packing is kept,
+/// [`is_kept`]), and laid out as the packers read (`b`'s rows contiguous, `a`'s rows or
+/// columns contiguous).
 pub fn worth(a: MatRef<'_>, b: MatRef<'_>) -> bool {
     let (_, ars, acs) = a.raw();
     let (_, _, bcs) = b.raw();
-    a.rows() >= MR && a.cols() >= 32 && b.cols() >= 16 && bcs == 1 && (acs == 1 || ars == 1)
+    a.rows() >= MR
+        && a.cols() >= 32
+        && b.cols() >= 1
+        && bcs == 1
+        && (acs == 1 || ars == 1)
+        && (b.cols() >= 16 || is_kept(a))
 }
 
 thread_local! {
@@ -52,6 +70,124 @@ thread_local! {
     /// `b` panel of its last task, kept for the next (no allocation per product).
     static PACKED: std::cell::RefCell<PackedA> = const { std::cell::RefCell::new(PackedA::new()) };
     static PANEL: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The layout a matrix is read in: `(rows, cols, rs, cs)`.
+type Form = (usize, usize, usize, usize);
+
+/// A weight tensor whose packings are kept: the tensor (held, so that its address stays
+/// its own) and one packing per layout it was used in.
+struct Kept {
+    _tensor: candle_core::Tensor,
+    packs: Vec<(Form, Arc<PackedA>)>,
+}
+
+/// Kept weights by their slice's address and length.
+type KeptMap = HashMap<(usize, usize), Kept>;
+
+/// Most words of kept packings: past it every packing is forgotten (a process that loads
+/// model after model; one shipped model keeps about 10 M).
+const MAX_KEPT_WORDS: usize = 64 << 20;
+
+static KEPT: RwLock<Option<(KeptMap, usize)>> = RwLock::new(None);
+
+/// Keeps the packing of products whose `a` is `data`, the f32 elements of `tensor`
+/// (contiguous, as the conv layers read them): from the next such product on, `a` is
+/// quantised once per layout and reused. The weights must not change while kept (see
+/// the module).
+pub fn keep(tensor: &candle_core::Tensor, data: &[f32]) {
+    let key = (data.as_ptr() as usize, data.len());
+    if KEPT
+        .read()
+        .unwrap_or_else(PoisonError::into_inner)
+        .as_ref()
+        .is_some_and(|(map, _)| map.contains_key(&key))
+    {
+        return;
+    }
+    let mut kept = KEPT.write().unwrap_or_else(PoisonError::into_inner);
+    let (map, _) = kept.get_or_insert_with(Default::default);
+    map.entry(key).or_insert_with(|| Kept {
+        _tensor: tensor.clone(),
+        packs: Vec::new(),
+    });
+}
+
+/// Under int8, keeps the packing of a layer's weights for the products that take them
+/// ([`keep`]): a layer's weights (or a contiguous part of them) are the same at every
+/// call. Only a tensor that is already contiguous: a copy made per call would be kept per
+/// call.
+pub(crate) fn keep_weights(w: &candle_core::Tensor) -> candle_core::Result<()> {
+    if crate::precision() == crate::Precision::Int8 && w.is_contiguous() && available() {
+        crate::conv::with_slice(w, "weight", |data| {
+            keep(w, data);
+            Ok(())
+        })?;
+    }
+    Ok(())
+}
+
+/// Whether `a` is a kept tensor's slice (its packing made once, so that even a product
+/// of a few columns pays: the dense layers' at a tree level's batch).
+pub fn is_kept(a: MatRef<'_>) -> bool {
+    let (data, _, _) = a.raw();
+    KEPT.read()
+        .unwrap_or_else(PoisonError::into_inner)
+        .as_ref()
+        .is_some_and(|(map, _)| map.contains_key(&(data.as_ptr() as usize, data.len())))
+}
+
+/// Forgets every kept packing (and releases the tensors held for them).
+pub fn forget() {
+    *KEPT.write().unwrap_or_else(PoisonError::into_inner) = None;
+}
+
+/// How many tensors are kept (for tests).
+pub fn kept() -> usize {
+    KEPT.read()
+        .unwrap_or_else(PoisonError::into_inner)
+        .as_ref()
+        .map_or(0, |(map, _)| map.len())
+}
+
+/// `a`'s kept packing, packing and keeping it at the first call, if `a` is a kept
+/// tensor's slice; `None` for any other `a`.
+fn kept_packing(a: MatRef<'_>, mp: usize) -> Option<Arc<PackedA>> {
+    let (data, rs, cs) = a.raw();
+    let key = (data.as_ptr() as usize, data.len());
+    let form = (a.rows(), a.cols(), rs, cs);
+    {
+        let kept = KEPT.read().unwrap_or_else(PoisonError::into_inner);
+        let entry = kept.as_ref()?.0.get(&key)?;
+        if let Some((_, p)) = entry.packs.iter().find(|(f, _)| *f == form) {
+            return Some(p.clone());
+        }
+    }
+    let kq = a.cols().div_ceil(4);
+    let mut pa = PackedA {
+        words: vec![0; kq * mp],
+        scale: vec![0.0; mp],
+        offset: vec![0; mp],
+    };
+    // SAFETY: as in `matmul`: features checked, buffers of the packer's sizes, layout
+    // checked by `worth`.
+    unsafe { imp::pack_a(a, mp, &mut pa) };
+    let pa = Arc::new(pa);
+    let mut kept = KEPT.write().unwrap_or_else(PoisonError::into_inner);
+    let (map, words) = kept.as_mut()?;
+    if *words + pa.words.len() > MAX_KEPT_WORDS {
+        // Forget the rest; this one is still used for the product at hand.
+        *kept = None;
+        return Some(pa);
+    }
+    let entry = map.get_mut(&key)?;
+    if let Some((_, p)) = entry.packs.iter().find(|(f, _)| *f == form) {
+        // Another thread packed it meanwhile.
+        return Some(p.clone());
+    }
+    *words += pa.words.len();
+    entry.packs.push((form, pa.clone()));
+    Some(pa)
 }
 
 /// `a` quantised and packed.
@@ -88,22 +224,27 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
     assert_eq!(b.rows(), k, "inner dimensions differ");
     assert_eq!(dst.len(), m * n, "destination has the wrong size");
     let (kq, mp) = (k.div_ceil(4), m.div_ceil(MR) * MR);
-    // Taken out while in use: a product that rayon runs on this thread while this one
-    // waits finds none and makes its own.
-    let mut pa = PACKED.with_borrow_mut(std::mem::take);
-    // The packer writes every word of the rows < m; the padding rows' words may be stale,
-    // as their sums are never written out. So the buffer only grows, with no fill per
-    // product.
-    if pa.words.len() < kq * mp {
-        pa.words.resize(kq * mp, 0);
+    let kept = kept_packing(a, mp);
+    // Else this thread's buffers, taken out while in use: a product that rayon runs on
+    // this thread while this one waits finds none and makes its own.
+    let mut own = PackedA::new();
+    if kept.is_none() {
+        own = PACKED.with_borrow_mut(std::mem::take);
+        // The packer writes every word of the rows < m; the padding rows' words may be
+        // stale, as their sums are never written out. So the buffer only grows, with no
+        // fill per product.
+        if own.words.len() < kq * mp {
+            own.words.resize(kq * mp, 0);
+        }
+        own.scale.clear();
+        own.scale.resize(mp, 0.0);
+        own.offset.clear();
+        own.offset.resize(mp, 0);
+        // SAFETY: `available` checked the features; the buffers have the sizes the packer
+        // writes (`kq · mp` words, `mp` scales and offsets) and `worth` checked the layout.
+        unsafe { imp::pack_a(a, mp, &mut own) };
     }
-    pa.scale.clear();
-    pa.scale.resize(mp, 0.0);
-    pa.offset.clear();
-    pa.offset.resize(mp, 0);
-    // SAFETY: `available` checked the features; the buffers have the sizes the packer
-    // writes (`kq · mp` words, `mp` scales and offsets) and `worth` checked the layout.
-    unsafe { imp::pack_a(a, mp, &mut pa) };
+    let pa: &PackedA = kept.as_deref().unwrap_or(&own);
     let out = SyncPtr(dst.as_mut_ptr());
     let panels = n.div_ceil(NC);
     // Tasks: each panel, its rows split into bands where there are fewer panels than
@@ -137,7 +278,7 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
             for i0 in (r0..r1).step_by(MR) {
                 let rows = (i0, MR.min(m - i0));
                 let args = (
-                    &pa,
+                    pa,
                     mp,
                     &panel[..kq * NC],
                     &ps,
@@ -160,7 +301,9 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
         Parallelism::Rayon(t) if t > 1 && tasks > 1 => (0..tasks).into_par_iter().for_each(task),
         _ => (0..tasks).for_each(task),
     }
-    PACKED.with_borrow_mut(|kept| *kept = pa);
+    if kept.is_none() {
+        PACKED.with_borrow_mut(|buffers| *buffers = own);
+    }
 }
 
 /// `imp::block`'s arguments: a's packing and its padded rows, the panel and its column
@@ -550,6 +693,72 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Whether `data`'s packing in `form` is kept.
+    fn packed(data: &[f32], form: Form) -> bool {
+        KEPT.read().unwrap().as_ref().is_some_and(|(map, _)| {
+            map.get(&(data.as_ptr() as usize, data.len()))
+                .is_some_and(|e| e.packs.iter().any(|(f, _)| *f == form))
+        })
+    }
+
+    #[test]
+    fn kept_weights_are_packed_once_and_give_the_same_products() {
+        if !available() {
+            eprintln!("this CPU has no AVX-512 VNNI: skipped");
+            return;
+        }
+        let (m, k, n) = (24, 96, 441);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let a: Vec<f32> = (0..m * k).map(|_| rng.gen_range(-0.2f32..0.2)).collect();
+        let b: Vec<f32> = (0..k * n).map(|_| rng.gen_range(-1f32..2.0)).collect();
+        let t = candle_core::Tensor::from_vec(a.clone(), (m, k), &candle_core::Device::Cpu)
+            .expect("tensor");
+        crate::conv::with_slice(&t, "a", |data| {
+            // Row-major, and the same elements read as the transpose of a k × m matrix.
+            fn forms(x: &[f32], m: usize, k: usize) -> [MatRef<'_>; 2] {
+                [MatRef::new(x, m, k), MatRef::new(x, k, m).t()]
+            }
+            let product = |av: MatRef<'_>| {
+                let mut d = vec![0.0; av.rows() * n];
+                matmul(
+                    &mut d,
+                    av,
+                    MatRef::new(&b, av.cols(), n),
+                    false,
+                    Parallelism::Rayon(2),
+                );
+                d
+            };
+            // The same values at another address, never kept.
+            let want = forms(&a, m, k).map(product);
+            assert!(!packed(data, (m, k, k, 1)), "nothing is kept before `keep`");
+            keep(&t, data);
+            for round in 0..2 {
+                for (v, av) in forms(data, m, k).into_iter().enumerate() {
+                    assert_eq!(product(av), want[v], "form {v}, round {round}");
+                    let (_, rs, cs) = av.raw();
+                    assert!(
+                        packed(data, (av.rows(), av.cols(), rs, cs)),
+                        "form {v} kept"
+                    );
+                }
+            }
+            assert!(
+                !packed(&a, (m, k, k, 1)),
+                "a copy at another address is not kept"
+            );
+            forget();
+            assert!(!packed(data, (m, k, k, 1)), "forget drops every packing");
+            assert_eq!(
+                product(forms(data, m, k)[0]),
+                want[0],
+                "and products pack afresh"
+            );
+            Ok(())
+        })
+        .expect("slice");
     }
 
     #[test]
