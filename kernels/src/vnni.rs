@@ -551,7 +551,11 @@ mod imp {
                 }
             }
         }
-        for (r, row) in acc.iter().enumerate().take(h) {
+        // The epilogue reads a copy: indexing the accumulators themselves by row and
+        // register kept them in memory, zeroed by a memset per block (2.6 % of a dream
+        // step).
+        let sums = std::hint::black_box(acc);
+        for (r, row) in sums.iter().enumerate().take(h) {
             let i = i0 + r;
             let (off, sa) = (_mm512_set1_epi32(pa.offset[i]), _mm512_set1_ps(pa.scale[i]));
             for (c, &sum) in row.iter().enumerate() {
