@@ -550,11 +550,37 @@ impl WorldModel for Nets {
         actions: &[usize],
         rng: &mut Pcg64,
     ) -> BlockResult<Vec<Transition<Vec<u8>>>> {
-        let (p, k) = (parents.len(), actions.len());
-        let dev = &self.dev;
         let flat = parents.concat();
-        let x = signed_frames(&flat, p, FRAMES, SIDE, dev)?;
-        let planes = self.prior(&flat, &[], draw_noise(rng, p, SIDE));
+        let noise = draw_noise(rng, parents.len(), SIDE);
+        let (frames, preds) = self.children_timed(&flat, &[], actions, noise)?;
+        let k = actions.len();
+        let states: Vec<u8> = parents
+            .iter()
+            .flat_map(|s| std::iter::repeat_n(s.as_slice(), k).flatten().copied())
+            .collect();
+        Ok(transitions(&states, &frames, preds))
+    }
+}
+
+impl Nets {
+    /// Every one of `actions` from each of the frame stacks `parents` (`p` of them, one
+    /// after another), parent by parent: the `p · k` generated frames and the RP's
+    /// predictions, with the encoder run once per parent (on its noise plane: `noise` is
+    /// `p` planes, a parent's children share it) and the decoder's shares split
+    /// ([`crate::nets::gdm::Gdm::decode_children`]) from two parents on. `absences` as in
+    /// [`Nets::generate_timed`], one per parent. What a tree level asks, in process and
+    /// on the server's model worker.
+    pub fn children_timed(
+        &self,
+        parents: &[u8],
+        absences: &[Option<Absence>],
+        actions: &[usize],
+        noise: Vec<f32>,
+    ) -> Result<(Vec<u8>, Vec<RewardPrediction>)> {
+        let (p, k) = (parents.len() / (FRAMES * PIX), actions.len());
+        let dev = &self.dev;
+        let x = signed_frames(parents, p, FRAMES, SIDE, dev)?;
+        let planes = self.prior(parents, absences, noise);
         let z = Tensor::from_vec(planes, (p, 1, SIDE, SIDE), dev)?;
         let encoded = self.gdm.encode(&x, &z)?;
         let acts: Vec<usize> = (0..p).flat_map(|_| actions.iter().copied()).collect();
@@ -568,11 +594,11 @@ impl WorldModel for Nets {
         };
         let frames = to_u8_frames(&next)?;
         let states: Vec<u8> = parents
-            .iter()
-            .flat_map(|s| std::iter::repeat_n(s.as_slice(), k).flatten().copied())
+            .chunks(FRAMES * PIX)
+            .flat_map(|s| std::iter::repeat_n(s, k).flatten().copied())
             .collect();
         let preds = self.predict_rewards(&states, &acts, &frames)?;
-        Ok(transitions(&states, &frames, preds))
+        Ok((frames, preds))
     }
 }
 

@@ -70,6 +70,9 @@ type ValueJobs = Vec<(Vec<u8>, ValuesTx)>;
 
 enum Work {
     Dream(DreamIn, Reply<DreamOut>),
+    /// A tree level ([`Nets::children_timed`]): `states` and `absences` are the parents,
+    /// `actions` what each of them takes, `noise` one plane per parent.
+    Children(DreamIn, Reply<DreamOut>),
     Values(Vec<u8>, Leaf, ValuesTx),
 }
 
@@ -221,6 +224,7 @@ impl NetSim {
 fn job_states(j: &Job) -> usize {
     match &j.work {
         Work::Dream(d, _) => d.actions.len(),
+        Work::Children(c, _) => c.states.len() / (FRAMES * PIX) * c.actions.len(),
         Work::Values(s, _, _) => s.len() / (FRAMES * PIX),
     }
 }
@@ -280,13 +284,20 @@ fn run_batch(nets: &Nets, jobs: Vec<Job>) {
         if j.deadline < now {
             let late = JobError::Expired(now.saturating_duration_since(j.deadline));
             match j.work {
-                Work::Dream(_, tx) => drop(tx.send(Err(late))),
+                Work::Dream(_, tx) | Work::Children(_, tx) => drop(tx.send(Err(late))),
                 Work::Values(_, _, tx) => drop(tx.send(Err(late))),
             }
             continue;
         }
         match j.work {
             Work::Dream(d, tx) => dreams.push((d, tx)),
+            Work::Children(c, tx) => {
+                let out = nets
+                    .children_timed(&c.states, &c.absences, &c.actions, c.noise)
+                    .map(|(frames, preds)| DreamOut { frames, preds })
+                    .map_err(|e| JobError::Model(e.to_string()));
+                let _ = tx.send(out);
+            }
             Work::Values(s, leaf, tx) => {
                 if let Some((_, group)) = values.iter_mut().find(|(l, _)| *l == leaf) {
                     group.push((s, tx));
@@ -410,22 +421,72 @@ impl WorldModel for NetSim {
                 noise: draw_noise(rng, chunk.len(), SIDE),
             })?;
             let next = transitions(&flat, &step.frames, step.preds);
-            out.extend(next.into_iter().zip(chunk).map(|(t, parent)| {
-                let frame = &t.next[(FRAMES - 1) * PIX..];
-                let absence = match parent.absence {
-                    Some(a) => Some(a.then(frame)),
-                    None => Absence::of_stack(&t.next),
-                };
-                Transition {
-                    next: NetState {
-                        stack: t.next,
-                        absence,
-                    },
-                    outcome: t.outcome,
-                }
-            }));
+            out.extend(
+                next.into_iter()
+                    .zip(chunk)
+                    .map(|(t, parent)| child(parent, t)),
+            );
         }
         Ok(out)
+    }
+
+    /// One job per level (of at most [`MAX_BATCH`] children) through
+    /// [`Nets::children_timed`]: the GDM's encoder runs once per parent, as in process,
+    /// where the plain [`WorldModel::expand_children`] would run the whole GDM per child.
+    /// A parent's children share its noise plane.
+    fn expand_children(
+        &self,
+        parents: &[NetState],
+        actions: &[usize],
+        rng: &mut Pcg64,
+    ) -> BlockResult<Vec<Transition<NetState>>> {
+        let k = actions.len();
+        let mut out = Vec::with_capacity(parents.len() * k);
+        if k == 0 {
+            return Ok(out);
+        }
+        for chunk in parents.chunks((MAX_BATCH / k).max(1)) {
+            let flat = stacks(chunk);
+            let level = DreamIn {
+                states: flat,
+                absences: chunk.iter().map(|s| s.absence).collect(),
+                actions: actions.to_vec(),
+                noise: draw_noise(rng, chunk.len(), SIDE),
+            };
+            let step = self.ask(|tx| Work::Children(level, tx))?;
+            let states: Vec<u8> = chunk
+                .iter()
+                .flat_map(|s| {
+                    std::iter::repeat_n(s.stack.as_slice(), k)
+                        .flatten()
+                        .copied()
+                })
+                .collect();
+            let next = transitions(&states, &step.frames, step.preds);
+            out.extend(
+                next.into_iter()
+                    .enumerate()
+                    .map(|(i, t)| child(&chunk[i / k], t)),
+            );
+        }
+        Ok(out)
+    }
+}
+
+/// A dream transition from `parent`, with the child's clock: counted on from the
+/// parent's where it knew one, else read from the child's own frames.
+fn child(parent: &NetState, t: Transition<Vec<u8>>) -> Transition<NetState> {
+    let frame = &t.next[(FRAMES - 1) * PIX..];
+    let absence = match parent.absence {
+        Some(a) => Some(a.then(frame)),
+        None => Absence::of_stack(&t.next),
+    };
+    Transition {
+        next: NetState {
+            stack: t.next,
+            absence,
+        },
+        outcome: t.outcome,
     }
 }
 
@@ -614,6 +675,60 @@ mod tests {
             .generate(&hidden, &[0], draw_noise(&mut rng, 1, SIDE))
             .unwrap();
         assert_eq!(&got.next.stack[(FRAMES - 1) * PIX..], &want[..]);
+    }
+
+    /// A plan's tree level on the server runs as in process: one job, the encoder once
+    /// per parent on its own noise plane ([`Nets::children_timed`]), each child's clock
+    /// counted on from its parent's; a parent with no clock reads its child's frames.
+    #[test]
+    fn a_tree_level_is_one_job_with_the_encoder_once_per_parent() {
+        let (nets, twin) = (
+            Nets::seeded_small_latent(7, 0.3),
+            Nets::seeded_small_latent(7, 0.3),
+        );
+        let sim = small_model_of(nets);
+        let parents: Vec<NetState> = (0..3)
+            .map(|i| {
+                let mut s = NetState::of_frames(input(i).states);
+                if i == 1 {
+                    s.absence = Some(Absence {
+                        frames: 4,
+                        since_reset: false,
+                    });
+                }
+                s
+            })
+            .collect();
+        let actions = [0, 2, 3];
+        let got = sim
+            .expand_children(&parents, &actions, &mut Pcg64::seed_from_u64(3))
+            .unwrap();
+        assert_eq!(sim.batches(), 1, "one model call for the level");
+        let flat = stacks(&parents);
+        let absences: Vec<_> = parents.iter().map(|s| s.absence).collect();
+        let noise = draw_noise(&mut Pcg64::seed_from_u64(3), parents.len(), SIDE);
+        let (frames, preds) = twin
+            .children_timed(&flat, &absences, &actions, noise)
+            .unwrap();
+        assert_eq!(got.len(), parents.len() * actions.len());
+        for (i, t) in got.iter().enumerate() {
+            let parent = &parents[i / actions.len()];
+            let frame = &frames[i * PIX..(i + 1) * PIX];
+            assert!(
+                &t.next.stack[(FRAMES - 1) * PIX..] == frame,
+                "child {i}'s frame"
+            );
+            assert!(
+                t.next.stack[..(FRAMES - 1) * PIX] == parent.stack[PIX..],
+                "child {i} keeps its parent's last frames"
+            );
+            assert_eq!(t.outcome, preds[i], "child {i}'s reward prediction");
+            let want = match parent.absence {
+                Some(a) => Some(a.then(frame)),
+                None => Absence::of_stack(&t.next.stack),
+            };
+            assert_eq!(t.next.absence, want, "child {i}'s clock");
+        }
     }
 
     /// Concurrent requests share model calls, and sharing changes no answer: each
