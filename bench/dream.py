@@ -63,12 +63,17 @@ def main() -> None:
                 single.reset()
         for n, v in vecs.items():
             v.reset(seed=r)
-            steps = max(5, args.steps // n)
+            # Two steps untimed after the reset (whose sessions' spare emulators the server
+            # remakes in the background, ~70 ms of CPU each), then about a second of steps:
+            # what is measured is stepping, as model_speed's rows are.
+            for _ in range(2):
+                v.step(v.action_space.sample())
+            steps = max(20, 4 * args.steps // n)
             t = time.perf_counter()
             for _ in range(steps):
                 v.step(v.action_space.sample())
             fps[n].append(n * steps / (time.perf_counter() - t))
-        clients_fps.append(step_together(clients, max(5, args.steps // 32), r))
+        clients_fps.append(step_together(clients, max(20, 4 * args.steps // 32), r))
         for d in plan_rt:
             for _ in range(args.plan_reps):
                 t = time.perf_counter()

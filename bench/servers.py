@@ -97,7 +97,8 @@ def served_speed(
     try:
         if "dream" in parts:
             for n in (8, 32):
-                out[f"dream_vector{n}_frames_per_s"] = vector("gats/DreamPong-v0", n, steps)
+                # Dream sessions hold an emulator each (for resyncs): the same wait as below.
+                out[f"dream_vector{n}_frames_per_s"] = vector("gats/DreamPong-v0", n, steps, settle_s=1.5)
         if "real" in parts:
             # The creates took the server's spare emulators; it loads new ones (a ROM load,
             # ~0.15 s each here) on a thread of its own, which would share the cores with
