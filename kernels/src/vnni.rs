@@ -24,7 +24,8 @@
 //! f32 GEMM.
 //!
 //! A layer's weights are the same matrix at every call, so their packing is **kept**: the
-//! conv layers hand their weight tensor to [`keep`] (under [`crate::Precision::Int8`]),
+//! conv and dense layers hand their weight tensor to [`keep`] (under
+//! [`crate::Precision::Int8`]),
 //! and a product whose `a` is a kept tensor's slice, in the same layout, reuses the words,
 //! scales and offsets packed at its first call instead of quantising `a` again (in a
 //! depth-2 plan at batch 1–9 that packing was 12 % of the time, on the calling thread
@@ -96,13 +97,8 @@ static KEPT: RwLock<Option<(KeptMap, usize)>> = RwLock::new(None);
 /// quantised once per layout and reused. The weights must not change while kept (see
 /// the module).
 pub fn keep(tensor: &candle_core::Tensor, data: &[f32]) {
-    let key = (data.as_ptr() as usize, data.len());
-    if KEPT
-        .read()
-        .unwrap_or_else(PoisonError::into_inner)
-        .as_ref()
-        .is_some_and(|(map, _)| map.contains_key(&key))
-    {
+    let key = key_of(data);
+    if holds(key) {
         return;
     }
     let mut kept = KEPT.write().unwrap_or_else(PoisonError::into_inner);
@@ -130,11 +126,20 @@ pub(crate) fn keep_weights(w: &candle_core::Tensor) -> candle_core::Result<()> {
 /// Whether `a` is a kept tensor's slice (its packing made once, so that even a product
 /// of a few columns pays: the dense layers' at a tree level's batch).
 pub fn is_kept(a: MatRef<'_>) -> bool {
-    let (data, _, _) = a.raw();
+    holds(key_of(a.raw().0))
+}
+
+/// A slice's key in the kept map: its address and length.
+fn key_of(data: &[f32]) -> (usize, usize) {
+    (data.as_ptr() as usize, data.len())
+}
+
+/// Whether the slice of `key` is kept.
+fn holds(key: (usize, usize)) -> bool {
     KEPT.read()
         .unwrap_or_else(PoisonError::into_inner)
         .as_ref()
-        .is_some_and(|(map, _)| map.contains_key(&(data.as_ptr() as usize, data.len())))
+        .is_some_and(|(map, _)| map.contains_key(&key))
 }
 
 /// Forgets every kept packing (and releases the tensors held for them).
@@ -154,7 +159,7 @@ pub fn kept() -> usize {
 /// tensor's slice; `None` for any other `a`.
 fn kept_packing(a: MatRef<'_>, mp: usize) -> Option<Arc<PackedA>> {
     let (data, rs, cs) = a.raw();
-    let key = (data.as_ptr() as usize, data.len());
+    let key = key_of(data);
     let form = (a.rows(), a.cols(), rs, cs);
     {
         let kept = KEPT.read().unwrap_or_else(PoisonError::into_inner);
@@ -702,7 +707,7 @@ mod tests {
     /// Whether `data`'s packing in `form` is kept.
     fn packed(data: &[f32], form: Form) -> bool {
         KEPT.read().unwrap().as_ref().is_some_and(|(map, _)| {
-            map.get(&(data.as_ptr() as usize, data.len()))
+            map.get(&key_of(data))
                 .is_some_and(|e| e.packs.iter().any(|(f, _)| *f == form))
         })
     }
