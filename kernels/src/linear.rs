@@ -261,7 +261,10 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
         candle_core::bail!("linear: input has {i} features, the weight expects {i_w}");
     }
     let bias = bias_or_zeros(bias, o, x)?;
-    crate::vnni::keep_weights(w)?;
+    // A layer the int8 kernel can run (the heads of a few outputs stay f32).
+    if crate::vnni::fits(o, i) {
+        crate::vnni::keep_weights(w)?;
+    }
     x.contiguous()?
         .apply_op3(&w.contiguous()?, &bias, LinearOp { b, i, o })
 }

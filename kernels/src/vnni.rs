@@ -56,14 +56,22 @@ pub fn available() -> bool {
 /// [`is_kept`]), and laid out as the packers read (`b`'s rows contiguous, `a`'s rows or
 /// columns contiguous).
 pub fn worth(a: MatRef<'_>, b: MatRef<'_>) -> bool {
+    takes(a, b) && (b.cols() >= 16 || is_kept(a))
+}
+
+/// Whether the kernel can run the product at all: `a` at least a block of rows and 32
+/// deep, with its rows or columns contiguous, and `b` some columns with contiguous rows.
+/// (What [`matmul`] asserts: [`worth`]'s cache lookup may change under it, as another
+/// thread forgets the packings.)
+fn takes(a: MatRef<'_>, b: MatRef<'_>) -> bool {
     let (_, ars, acs) = a.raw();
     let (_, _, bcs) = b.raw();
-    a.rows() >= MR
-        && a.cols() >= 32
-        && b.cols() >= 1
-        && bcs == 1
-        && (acs == 1 || ars == 1)
-        && (b.cols() >= 16 || is_kept(a))
+    fits(a.rows(), a.cols()) && b.cols() >= 1 && bcs == 1 && (acs == 1 || ars == 1)
+}
+
+/// Whether an `a` of `rows × depth` is one the kernel runs (a block of rows, 32 deep).
+pub(crate) fn fits(rows: usize, depth: usize) -> bool {
+    rows >= MR && depth >= 32
 }
 
 thread_local! {
@@ -86,10 +94,13 @@ struct Kept {
 /// Kept weights by their slice's address and length.
 type KeptMap = HashMap<(usize, usize), Kept>;
 
-/// Most words of kept packings: past it every packing is forgotten (a process that loads
-/// model after model; one shipped model keeps about 10 M).
-const MAX_KEPT_WORDS: usize = 64 << 20;
+/// Most bytes kept, the held tensors' and their packings' together: past it nothing more
+/// is kept (a process that loads model after model, or a layer that makes its weights
+/// afresh at every call, as spectral norm does), and those products pack per call. The
+/// shipped model keeps well under 100 MB.
+const MAX_KEPT_BYTES: usize = 512 << 20;
 
+/// The kept map and the bytes it holds.
 static KEPT: RwLock<Option<(KeptMap, usize)>> = RwLock::new(None);
 
 /// Keeps the packing of products whose `a` is `data`, the f32 elements of `tensor`
@@ -102,11 +113,19 @@ pub fn keep(tensor: &candle_core::Tensor, data: &[f32]) {
         return;
     }
     let mut kept = KEPT.write().unwrap_or_else(PoisonError::into_inner);
-    let (map, _) = kept.get_or_insert_with(Default::default);
-    map.entry(key).or_insert_with(|| Kept {
-        _tensor: tensor.clone(),
-        packs: Vec::new(),
-    });
+    let (map, bytes) = kept.get_or_insert_with(Default::default);
+    let held = 4 * data.len();
+    if *bytes + held > MAX_KEPT_BYTES || map.contains_key(&key) {
+        return;
+    }
+    *bytes += held;
+    map.insert(
+        key,
+        Kept {
+            _tensor: tensor.clone(),
+            packs: Vec::new(),
+        },
+    );
 }
 
 /// Under int8, keeps the packing of a layer's weights for the products that take them
@@ -179,19 +198,22 @@ fn kept_packing(a: MatRef<'_>, mp: usize) -> Option<Arc<PackedA>> {
     unsafe { imp::pack_a(a, mp, &mut pa) };
     let pa = Arc::new(pa);
     let mut kept = KEPT.write().unwrap_or_else(PoisonError::into_inner);
-    let (map, words) = kept.as_mut()?;
-    if *words + pa.words.len() > MAX_KEPT_WORDS {
-        // Forget the rest; this one is still used for the product at hand.
-        *kept = None;
+    let Some((map, bytes)) = kept.as_mut() else {
         return Some(pa);
-    }
-    let entry = map.get_mut(&key)?;
+    };
+    let size = 4 * (pa.words.len() + pa.scale.len() + pa.offset.len());
+    let Some(entry) = map.get_mut(&key) else {
+        // Forgotten meanwhile: used for the product at hand only.
+        return Some(pa);
+    };
     if let Some((_, p)) = entry.packs.iter().find(|(f, _)| *f == form) {
         // Another thread packed it meanwhile.
         return Some(p.clone());
     }
-    *words += pa.words.len();
-    entry.packs.push((form, pa.clone()));
+    if *bytes + size <= MAX_KEPT_BYTES {
+        *bytes += size;
+        entry.packs.push((form, pa.clone()));
+    }
     Some(pa)
 }
 
@@ -223,7 +245,7 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
     let (m, k, n) = (a.rows(), a.cols(), b.cols());
     assert!(available(), "AVX-512 VNNI is not available");
     assert!(
-        worth(a, b),
+        takes(a, b),
         "a {m} × {k} by {n} product the int8 kernel does not take"
     );
     assert_eq!(b.rows(), k, "inner dimensions differ");
