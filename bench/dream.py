@@ -104,6 +104,8 @@ def step_together(clients: list[gats_client.DreamPongEnv], steps: int, seed: int
     """Frames/s of every client stepping `steps` times at once, each on its own thread."""
     for i, c in enumerate(clients):
         c.reset(seed=seed * 100 + i)
+        for _ in range(2):  # untimed, as the vector rows' first steps after a reset
+            c.step(0)
     start = threading.Barrier(len(clients) + 1)
 
     def run(c: gats_client.DreamPongEnv, i: int) -> None:

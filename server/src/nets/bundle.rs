@@ -228,6 +228,14 @@ pub fn next_stacks(states: &[u8], frames: &[u8]) -> Vec<u8> {
     out
 }
 
+/// Each of `stacks` `k` times in a row, one after another: a tree level's children's
+/// parents.
+pub fn each_repeated<'a>(stacks: impl Iterator<Item = &'a [u8]>, k: usize) -> Vec<u8> {
+    stacks
+        .flat_map(|s| std::iter::repeat_n(s, k).flatten().copied())
+        .collect()
+}
+
 /// The transitions of one GDM + RP step: each state's next stack (its frames shifted,
 /// the generated one last) with its reward prediction.
 pub fn transitions(
@@ -553,11 +561,7 @@ impl WorldModel for Nets {
         let flat = parents.concat();
         let noise = draw_noise(rng, parents.len(), SIDE);
         let (frames, preds) = self.children_timed(&flat, &[], actions, noise)?;
-        let k = actions.len();
-        let states: Vec<u8> = parents
-            .iter()
-            .flat_map(|s| std::iter::repeat_n(s.as_slice(), k).flatten().copied())
-            .collect();
+        let states = each_repeated(parents.iter().map(Vec::as_slice), actions.len());
         Ok(transitions(&states, &frames, preds))
     }
 }
@@ -593,10 +597,7 @@ impl Nets {
             self.gdm.decode(&encoded.repeat_each(k)?, &onehot)?
         };
         let frames = to_u8_frames(&next)?;
-        let states: Vec<u8> = parents
-            .chunks(FRAMES * PIX)
-            .flat_map(|s| std::iter::repeat_n(s, k).flatten().copied())
-            .collect();
+        let states = each_repeated(parents.chunks(FRAMES * PIX), k);
         let preds = self.predict_rewards(&states, &acts, &frames)?;
         Ok((frames, preds))
     }

@@ -5,7 +5,7 @@
 use super::{stack_of, Simulator};
 use crate::env::objects::Absence;
 use crate::env::AtariEnv;
-use crate::nets::bundle::transitions;
+use crate::nets::bundle::{each_repeated, transitions};
 use crate::nets::{draw_noise, Leaf, Nets, ServedMeta, FRAMES, PIX, SIDE};
 use crate::plan::blocks::{BlockError, BlockResult, RewardPrediction, Transition, WorldModel};
 use gats_schemas::ModelInfo;
@@ -454,14 +454,7 @@ impl WorldModel for NetSim {
                 noise: draw_noise(rng, chunk.len(), SIDE),
             };
             let step = self.ask(|tx| Work::Children(level, tx))?;
-            let states: Vec<u8> = chunk
-                .iter()
-                .flat_map(|s| {
-                    std::iter::repeat_n(s.stack.as_slice(), k)
-                        .flatten()
-                        .copied()
-                })
-                .collect();
+            let states = each_repeated(chunk.iter().map(|s| s.stack.as_slice()), k);
             let next = transitions(&states, &step.frames, step.preds);
             out.extend(
                 next.into_iter()
