@@ -22,11 +22,11 @@ enum Prim {
     WeightGrad,
 }
 
-fn threads() -> usize {
+pub(crate) fn threads() -> usize {
     rayon::current_num_threads().max(1)
 }
 
-fn gemm_par(t: usize) -> Parallelism {
+pub(crate) fn gemm_par(t: usize) -> Parallelism {
     if t > 1 {
         Parallelism::Rayon(t)
     } else {

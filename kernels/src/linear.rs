@@ -93,7 +93,7 @@ fn forward(x: &[f32], w: &[f32], bias: &[f32], (b, i, o): (usize, usize, usize))
             }
         }
         let mut yt = vec![0.0f32; o * b];
-        let par = Parallelism::Rayon(rayon::current_num_threads());
+        let par = crate::conv::gemm_par(crate::conv::threads());
         matmul(&mut yt, wm, MatRef::new(&xt, i, b), false, par);
         return untransposed(&yt, bias, b, o);
     }

@@ -64,9 +64,15 @@ pub fn worth(a: MatRef<'_>, b: MatRef<'_>) -> bool {
 /// (What [`matmul`] asserts: [`worth`]'s cache lookup may change under it, as another
 /// thread forgets the packings.)
 fn takes(a: MatRef<'_>, b: MatRef<'_>) -> bool {
-    let (_, ars, acs) = a.raw();
     let (_, _, bcs) = b.raw();
-    fits(a.rows(), a.cols()) && b.cols() >= 1 && bcs == 1 && (acs == 1 || ars == 1)
+    packs(a) && b.cols() >= 1 && bcs == 1
+}
+
+/// Whether the packer takes `a`: one the kernel runs ([`fits`]), its rows or columns
+/// contiguous.
+fn packs(a: MatRef<'_>) -> bool {
+    let (_, ars, acs) = a.raw();
+    fits(a.rows(), a.cols()) && (acs == 1 || ars == 1)
 }
 
 /// Whether an `a` of `rows × depth` is one the kernel runs (a block of rows, 32 deep).
@@ -103,6 +109,17 @@ const MAX_KEPT_BYTES: usize = 512 << 20;
 /// The kept map and the bytes it holds.
 static KEPT: RwLock<Option<(KeptMap, usize)>> = RwLock::new(None);
 
+/// [`KEPT`] to read (a panic while it was held leaves it as it was: every change to it
+/// is whole).
+fn kept_read() -> std::sync::RwLockReadGuard<'static, Option<(KeptMap, usize)>> {
+    KEPT.read().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// [`KEPT`] to change.
+fn kept_write() -> std::sync::RwLockWriteGuard<'static, Option<(KeptMap, usize)>> {
+    KEPT.write().unwrap_or_else(PoisonError::into_inner)
+}
+
 /// Keeps the packing of products whose `a` is `data`, the f32 elements of `tensor`
 /// (contiguous, as the conv layers read them): from the next such product on, `a` is
 /// quantised once per layout and reused. The weights must not change while kept (see
@@ -112,7 +129,7 @@ pub fn keep(tensor: &candle_core::Tensor, data: &[f32]) {
     if holds(key) {
         return;
     }
-    let mut kept = KEPT.write().unwrap_or_else(PoisonError::into_inner);
+    let mut kept = kept_write();
     let (map, bytes) = kept.get_or_insert_with(Default::default);
     let held = 4 * data.len();
     if *bytes + held > MAX_KEPT_BYTES || map.contains_key(&key) {
@@ -155,23 +172,19 @@ fn key_of(data: &[f32]) -> (usize, usize) {
 
 /// Whether the slice of `key` is kept.
 fn holds(key: (usize, usize)) -> bool {
-    KEPT.read()
-        .unwrap_or_else(PoisonError::into_inner)
+    kept_read()
         .as_ref()
         .is_some_and(|(map, _)| map.contains_key(&key))
 }
 
 /// Forgets every kept packing (and releases the tensors held for them).
 pub fn forget() {
-    *KEPT.write().unwrap_or_else(PoisonError::into_inner) = None;
+    *kept_write() = None;
 }
 
 /// How many tensors are kept (for tests).
 pub fn kept() -> usize {
-    KEPT.read()
-        .unwrap_or_else(PoisonError::into_inner)
-        .as_ref()
-        .map_or(0, |(map, _)| map.len())
+    kept_read().as_ref().map_or(0, |(map, _)| map.len())
 }
 
 /// `a`'s kept packing, packing and keeping it at the first call, if `a` is a kept
@@ -181,23 +194,16 @@ fn kept_packing(a: MatRef<'_>, mp: usize) -> Option<Arc<PackedA>> {
     let key = key_of(data);
     let form = (a.rows(), a.cols(), rs, cs);
     {
-        let kept = KEPT.read().unwrap_or_else(PoisonError::into_inner);
+        let kept = kept_read();
         let entry = kept.as_ref()?.0.get(&key)?;
         if let Some((_, p)) = entry.packs.iter().find(|(f, _)| *f == form) {
             return Some(p.clone());
         }
     }
-    let kq = a.cols().div_ceil(4);
-    let mut pa = PackedA {
-        words: vec![0; kq * mp],
-        scale: vec![0.0; mp],
-        offset: vec![0; mp],
-    };
-    // SAFETY: as in `matmul`: features checked, buffers of the packer's sizes, layout
-    // checked by `worth`.
-    unsafe { imp::pack_a(a, mp, &mut pa) };
+    let mut pa = PackedA::new();
+    pack_into(a, mp, &mut pa);
     let pa = Arc::new(pa);
-    let mut kept = KEPT.write().unwrap_or_else(PoisonError::into_inner);
+    let mut kept = kept_write();
     let Some((map, bytes)) = kept.as_mut() else {
         return Some(pa);
     };
@@ -257,19 +263,7 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
     let mut own = PackedA::new();
     if kept.is_none() {
         own = PACKED.with_borrow_mut(std::mem::take);
-        // The packer writes every word of the rows < m; the padding rows' words may be
-        // stale, as their sums are never written out. So the buffer only grows, with no
-        // fill per product.
-        if own.words.len() < kq * mp {
-            own.words.resize(kq * mp, 0);
-        }
-        own.scale.clear();
-        own.scale.resize(mp, 0.0);
-        own.offset.clear();
-        own.offset.resize(mp, 0);
-        // SAFETY: `available` checked the features; the buffers have the sizes the packer
-        // writes (`kq · mp` words, `mp` scales and offsets) and `worth` checked the layout.
-        unsafe { imp::pack_a(a, mp, &mut own) };
+        pack_into(a, mp, &mut own);
     }
     let pa: &PackedA = kept.as_deref().unwrap_or(&own);
     let out = SyncPtr(dst.as_mut_ptr());
@@ -331,6 +325,27 @@ pub fn matmul(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool, p
     if kept.is_none() {
         PACKED.with_borrow_mut(|buffers| *buffers = own);
     }
+}
+
+/// `a` (`m` rows padded to `mp`) quantised and packed into `pa`'s buffers, sized first.
+/// The packer writes every word of the rows < m; the padding rows' words may be stale, as
+/// their sums are never written out. So the words only grow, with no fill per product.
+fn pack_into(a: MatRef<'_>, mp: usize, pa: &mut PackedA) {
+    let words = a.cols().div_ceil(4) * mp;
+    if pa.words.len() < words {
+        pa.words.resize(words, 0);
+    }
+    pa.scale.clear();
+    pa.scale.resize(mp, 0.0);
+    pa.offset.clear();
+    pa.offset.resize(mp, 0);
+    assert!(
+        available() && packs(a),
+        "an a the int8 packer does not take"
+    );
+    // SAFETY: the features and `a`'s layout are checked just above; the buffers have the
+    // sizes the packer writes (`kq · mp` words, `mp` scales and offsets).
+    unsafe { imp::pack_a(a, mp, pa) };
 }
 
 /// `imp::block`'s arguments: a's packing and its padded rows, the panel and its column
