@@ -104,6 +104,16 @@ impl<M: Serialize + DeserializeOwned> Checkpoint<M> {
     /// Reads `dir` (a checkpoint directory, or a run directory holding `ckpt/`). With
     /// `blobs`, also the named blob files (a missing one is an error).
     pub fn load(dir: &Path, stems: &[&str], blobs: &[&str]) -> Result<Checkpoint<M>, CkptError> {
+        Self::load_with(dir, stems, &[], blobs)
+    }
+
+    /// [`Checkpoint::load`], and the tensor files of `optional` that are there.
+    pub fn load_with(
+        dir: &Path,
+        stems: &[&str],
+        optional: &[&str],
+        blobs: &[&str],
+    ) -> Result<Checkpoint<M>, CkptError> {
         let mut dir = dir.to_path_buf();
         if !dir.join("meta.json").exists() {
             for candidate in [dir_of(&dir), dir.join("ckpt.old")] {
@@ -130,9 +140,12 @@ impl<M: Serialize + DeserializeOwned> Checkpoint<M> {
         let meta: M = serde_json::from_value(json)
             .map_err(|e| invalid(&p, format!("not gats metadata: {e}")))?;
         let mut tensors = HashMap::new();
-        for stem in stems {
+        for (i, stem) in stems.iter().chain(optional).enumerate() {
             let p = dir.join(format!("{stem}.safetensors"));
             if !p.exists() {
+                if i >= stems.len() {
+                    continue;
+                }
                 return Err(invalid(&p, "missing"));
             }
             let t = candle_core::safetensors::load(&p, &candle_core::Device::Cpu)

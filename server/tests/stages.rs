@@ -10,6 +10,8 @@ use gats_server::learn::stages::{self, ModelStage, StageInputs};
 use gats_server::learn::train::Trainer;
 use gats_server::learn::Config;
 use gats_server::learn::RunCheckpoint;
+use gats_server::nets::bundle::GDM_EMA;
+use gats_server::nets::Nets;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -70,6 +72,19 @@ fn net(dir: &Path, name: &str) -> HashMap<String, Vec<f32>> {
         .map(|(k, t)| {
             let v = t.to_dtype(candle_core::DType::F32).unwrap();
             (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap())
+        })
+        .collect()
+}
+
+/// The GDM weights of served nets, as [`net`] reads a checkpoint's.
+fn served_gdm(nets: &Nets) -> HashMap<String, Vec<f32>> {
+    let data = nets.vars().gdm.data().lock().unwrap();
+    data.iter()
+        .map(|(k, v)| {
+            (
+                k.clone(),
+                v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+            )
         })
         .collect()
 }
@@ -146,7 +161,12 @@ fn stages_chain_from_an_export() {
         q_from: None,
         updates,
     };
-    let mut whole = ModelStage::new(tiny(), inputs(6), &m1).unwrap();
+    // With the GDM's moving average on (`--gdm-ema`), which must resume exactly too.
+    let averaged = || Config {
+        gdm_ema: 0.5,
+        ..tiny()
+    };
+    let mut whole = ModelStage::new(averaged(), inputs(6), &m1).unwrap();
     whole.run(1, 3, true).unwrap();
     assert_eq!(whole.updates, 6);
     assert_eq!(
@@ -164,7 +184,7 @@ fn stages_chain_from_an_export() {
     assert!(m1.join("curves.png").exists() && m1.join("frames.png").exists());
 
     // The same stage stopped at 3 and resumed to 6 ends with the same nets.
-    let mut first = ModelStage::new(tiny(), inputs(3), &m2).unwrap();
+    let mut first = ModelStage::new(averaged(), inputs(3), &m2).unwrap();
     first.run(1, 3, true).unwrap();
     drop(first);
     assert_eq!(ModelStage::resume(&m2, None).unwrap().updates, 3);
@@ -180,7 +200,7 @@ fn stages_chain_from_an_export() {
         "3",
         "--quiet",
     ]);
-    for name in NET_NAMES {
+    for name in NET_NAMES.into_iter().chain([GDM_EMA]) {
         assert_eq!(
             net(&m1, name),
             net(&m2, name),
@@ -195,6 +215,46 @@ fn stages_chain_from_an_export() {
             .collect()
     };
     assert_eq!(rows(&m1), rows(&m2));
+    // The average is the GDM that is served, exported and warm-started from.
+    let (raw, ema) = (net(&m1, "gdm"), net(&m1, GDM_EMA));
+    assert_ne!(raw, ema, "the average lags the trained weights");
+    let (served, _) = Nets::load(&m1).unwrap();
+    assert_eq!(
+        served_gdm(&served),
+        ema,
+        "gats-serve and eval load the average"
+    );
+    let averaged_export = export_of(&m1, "averaged-export");
+    let f16 = |w: &HashMap<String, Vec<f32>>| -> HashMap<String, Vec<f32>> {
+        w.iter()
+            .map(|(k, v)| {
+                let t = candle_core::Tensor::new(v.as_slice(), &candle_core::Device::Cpu)
+                    .and_then(|t| t.to_dtype(candle_core::DType::F16))
+                    .and_then(|t| t.to_dtype(candle_core::DType::F32))
+                    .unwrap();
+                (k.clone(), t.to_vec1().unwrap())
+            })
+            .collect()
+    };
+    assert_eq!(net(&averaged_export, "gdm"), f16(&ema));
+    let _ = std::fs::remove_dir_all(averaged_export);
+    // One update from the export: the average is half the start and half the step.
+    let one = tmp("model-ema1");
+    ModelStage::new(averaged(), inputs(1), &one)
+        .unwrap()
+        .run(1, 1, true)
+        .unwrap();
+    let (start, stepped, avg) = (net(&exported, "gdm"), net(&one, "gdm"), net(&one, GDM_EMA));
+    for (k, a) in &avg {
+        for (i, &x) in a.iter().enumerate() {
+            let want = 0.5 * start[k][i] + 0.5 * stepped[k][i];
+            assert!(
+                (x - want).abs() <= 1e-6 * want.abs().max(1.0),
+                "{k}[{i}]: {x} vs {want}"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(one);
     let no_init = StageInputs {
         init_from: None,
         ..inputs(2)

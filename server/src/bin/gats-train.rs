@@ -711,8 +711,9 @@ fn main() -> anyhow::Result<()> {
             );
         }
         Cmd::Export { model, out, f32 } => {
-            use gats_server::nets::bundle::SERVED_NETS;
-            let ck = RunCheckpoint::load(&model, &SERVED_NETS, &[])?;
+            use gats_server::nets::bundle::{served_checkpoint, SERVED_NETS};
+            // A run's GDM is exported as it is served: its moving average where it has one.
+            let ck: RunCheckpoint = served_checkpoint(&model)?;
             std::fs::create_dir_all(&out)?;
             let dtype = if f32 {
                 candle_core::DType::F32

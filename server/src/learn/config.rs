@@ -191,6 +191,14 @@ pub struct Config {
     #[arg(skip)]
     #[serde(default)]
     pub gdm_serve_clock: crate::nets::latent::Clock,
+    /// Polyak averaging of the GDM (not in the paper): an exponential moving average of
+    /// its weights, this decay per model update, kept beside the trained weights
+    /// (`gdm_ema.safetensors`) and served, evaluated and exported in their place. One
+    /// stage's checkpoints 50 updates apart moved the ball error at k = 16 by a fifth
+    /// (`models/pong/README.md`, step 26): the average smooths that walk. 0: none.
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub gdm_ema: f64,
     /// Standard deviation of the GDM's Gaussian noise plane. At 1 it drowns the ball (a
     /// one- or two-pixel object) in the first layer. Runs saved before this flag used 1.
     #[arg(long, default_value_t = 0.1)]
@@ -366,6 +374,9 @@ impl Config {
                 "--gdm-serve-fraction and --gdm-exit-fraction must be in [0, 1], their sum too"
                     .into(),
             );
+        }
+        if !(0.0..1.0).contains(&self.gdm_ema) {
+            return Err("--gdm-ema must be in [0, 1)".into());
         }
         if !(self.chain_weight >= 0.0 && self.chain_weight.is_finite()) {
             return Err("--chain-weight must be a finite number ≥ 0".into());

@@ -64,6 +64,10 @@ pub struct Agent {
     pub critic: Critic,
     /// The GDM that teaches this one (`--gdm-teacher`), frozen; set by the model stage.
     pub teacher: Option<crate::nets::gdm::Gdm>,
+    /// The moving average of the GDM's weights (`--gdm-ema`), by the GDM's names; empty
+    /// until the first generator step with it on (so that it starts from the weights the
+    /// training starts from, a warm start's too).
+    pub gdm_ema: VarMap,
 }
 
 impl std::ops::Deref for Agent {
@@ -295,6 +299,7 @@ impl Agent {
             q_target,
             critic,
             teacher: None,
+            gdm_ema: VarMap::new(),
         };
         agent.sync_target()?;
         Ok(agent)
@@ -329,6 +334,27 @@ impl Agent {
         for (k, v) in src.iter() {
             if let Some(t) = dst.get(k) {
                 t.set(v.as_tensor())?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The GDM's moving average: with `Some(decay)`, one step of it,
+    /// `ema ← decay · ema + (1 − decay) · gdm`; with `None`, the GDM's weights copied into
+    /// an average that is still empty (before the first step, so that the average starts
+    /// from the weights the training starts from).
+    pub fn average_gdm(&self, decay: Option<f64>) -> Result<()> {
+        let poisoned = || candle_core::Error::Msg("poisoned".into());
+        let gdm = self.nets.vars().gdm.data().lock().map_err(|_| poisoned())?;
+        let mut ema = self.gdm_ema.data().lock().map_err(|_| poisoned())?;
+        for (k, v) in gdm.iter() {
+            let w = v.as_tensor();
+            match (ema.get(k), decay) {
+                (Some(e), Some(d)) => e.set(&((e.as_tensor() * d)? + (w * (1.0 - d))?)?)?,
+                (Some(_), None) => {}
+                (None, _) => {
+                    ema.insert(k.clone(), candle_core::Var::from_tensor(&w.copy()?)?);
+                }
             }
         }
         Ok(())
@@ -561,7 +587,13 @@ impl Agent {
             g_loss = ((g_loss + (c1 * (cfg.lambda_l1 as f64 * w))?)?
                 + (c2 * (cfg.lambda_l2 as f64 * w))?)?;
         }
+        if cfg.gdm_ema > 0.0 {
+            self.average_gdm(None)?;
+        }
         opts.gdm.backward_step(&g_loss)?;
+        if cfg.gdm_ema > 0.0 {
+            self.average_gdm(Some(cfg.gdm_ema))?;
+        }
 
         let mut rp_acc = None;
         for _ in 0..cfg.rp_updates {

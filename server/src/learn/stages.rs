@@ -19,12 +19,13 @@ use super::nets::{
 use super::plot;
 use super::replay::Replay;
 use super::train::{
-    device, learning_state, load_chains, load_learning_state, model_means, stats_mean, TrainResult,
-    CHAINS_BLOB,
+    device, learning_state, load_chains, load_learning_checkpoint, load_learning_state,
+    model_means, stats_mean, TrainResult, CHAINS_BLOB,
 };
 use super::Config;
 use crate::ckpt::{self, Checkpoint};
 use crate::env::{AtariEnv, Rom};
+use crate::nets::bundle::{average_as_gdm, GDM_EMA};
 use crate::nets::latent::{Absence, Clock, Survey};
 use crate::nets::Nets;
 use rand::SeedableRng;
@@ -36,7 +37,8 @@ use std::time::Instant;
 
 /// Copies every net of [`NET_NAMES`] that `dir` (an export, a run or a checkpoint
 /// directory) holds into `agent`; the target net takes Q's weights where `dir` has no
-/// target net of its own. Returns the names loaded; an error if `dir` has no Q.
+/// target net of its own, and the GDM is the one served (a run's moving average of it,
+/// where it keeps one). Returns the names loaded; an error if `dir` has no Q.
 pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
     let ck_dir = checkpoint_dir(dir);
     let present: Vec<&'static str> = NET_NAMES
@@ -47,7 +49,8 @@ pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
     if !present.contains(&"q") {
         anyhow::bail!("{}: no q.safetensors to start from", ck_dir.display());
     }
-    let ck = RunCheckpoint::load(&ck_dir, &present, &[])?;
+    let mut ck = RunCheckpoint::load_with(&ck_dir, &present, &[GDM_EMA], &[])?;
+    average_as_gdm(&mut ck);
     for name in &present {
         let vars = agent
             .var_map(name)
@@ -274,8 +277,8 @@ pub fn write_serve_clock(model: &Path, data: &Path) -> TrainResult<Clock> {
 /// fine-tunes into a faster generator (its critic starts afresh, at the new width).
 /// Returns the megabytes of weights written.
 pub fn write_pruned(model: &Path, ngf: usize, out: &Path) -> TrainResult<f64> {
-    use crate::nets::bundle::SERVED_NETS;
-    let ck = RunCheckpoint::load(model, &SERVED_NETS, &[])?;
+    use crate::nets::bundle::{served_checkpoint, SERVED_NETS};
+    let ck: RunCheckpoint = served_checkpoint(model)?;
     let mut json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(model.join("meta.json"))?)?;
     let wide: crate::nets::ServedMeta = serde_json::from_value(json.clone())?;
@@ -495,15 +498,7 @@ impl ModelStage {
 
     /// Continues the stage saved in `out`, to `updates` in total if given.
     pub fn resume(out: &Path, updates: Option<u64>) -> TrainResult<ModelStage> {
-        let ck = RunCheckpoint::load(
-            out,
-            &NET_NAMES
-                .iter()
-                .copied()
-                .chain(["optim"])
-                .collect::<Vec<_>>(),
-            &["stage.json"],
-        )?;
+        let ck = load_learning_checkpoint(out, &["stage.json"])?;
         let mut info: StageInfo = serde_json::from_slice(&ck.blobs["stage.json"])?;
         if let Some(u) = updates {
             info.updates = u;

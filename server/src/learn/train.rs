@@ -21,6 +21,7 @@ use super::plot;
 use super::replay::{Replay, Taken};
 use crate::ckpt::{self, Checkpoint};
 use crate::env::{AtariEnv, Rom};
+use crate::nets::bundle::GDM_EMA;
 use crate::plan::{AnyPlanner, Planner, World};
 use candle_core::Device;
 use gats_schemas::EnvOptions;
@@ -150,15 +151,7 @@ impl Trainer {
     /// Continues the run saved in `dir`, with its config except `steps` (which may be
     /// raised to train longer). CSV rows written after the checkpoint are dropped.
     pub fn resume(dir: &Path, rom: &Rom, steps: Option<u64>) -> TrainResult<Trainer> {
-        let ck = RunCheckpoint::load(
-            dir,
-            &NET_NAMES
-                .iter()
-                .copied()
-                .chain(["optim"])
-                .collect::<Vec<_>>(),
-            &BLOBS,
-        )?;
+        let ck = load_learning_checkpoint(dir, &BLOBS)?;
         let mut cfg = ck.meta.config.clone();
         if let Some(s) = steps {
             cfg.steps = s;
@@ -522,7 +515,17 @@ pub(crate) fn learning_state(
         optim_steps.push(s);
     }
     tensors.insert("optim".into(), optim);
+    let ema = ckpt::tensors_of(&agent.gdm_ema);
+    if !ema.is_empty() {
+        tensors.insert(GDM_EMA.into(), ema);
+    }
     (tensors, optim_steps)
+}
+
+/// The checkpoint at `dir` with its [`learning_state`] (and the blobs named).
+pub(crate) fn load_learning_checkpoint(dir: &Path, blobs: &[&str]) -> TrainResult<RunCheckpoint> {
+    let stems: Vec<&str> = NET_NAMES.iter().copied().chain(["optim"]).collect();
+    Ok(RunCheckpoint::load_with(dir, &stems, &[GDM_EMA], blobs)?)
 }
 
 /// Puts [`learning_state`] from `ck` back: the nets into `agent`, and its optimisers,
@@ -534,6 +537,11 @@ pub(crate) fn load_learning_state(
 ) -> TrainResult<Optimisers> {
     for (i, name) in NET_NAMES.iter().enumerate() {
         ckpt::load_into(&agent.vars[i], &ck.tensors[*name], name)?;
+    }
+    if let Some(ema) = ck.tensors.get(GDM_EMA) {
+        // The average's variables made (as copies of the GDM's), then its weights read.
+        agent.average_gdm(None)?;
+        ckpt::load_into(&agent.gdm_ema, ema, GDM_EMA)?;
     }
     let mut opts = agent.optimisers(cfg)?;
     let optim = &ck.tensors["optim"];

@@ -211,6 +211,26 @@ impl NetVars {
 /// The stems of the nets a served model needs (a shipped model holds only these).
 pub const SERVED_NETS: [&str; 4] = ["q", "q_prime", "gdm", "rp"];
 
+/// The stem of the GDM's moving average a run keeps with `--gdm-ema`.
+pub const GDM_EMA: &str = "gdm_ema";
+
+/// The served nets of the checkpoint or export at `dir`, as served: where the run kept
+/// a moving average of its GDM ([`GDM_EMA`]), that average is its GDM.
+pub fn served_checkpoint<M: serde::Serialize + serde::de::DeserializeOwned>(
+    dir: &Path,
+) -> std::result::Result<Checkpoint<M>, CkptError> {
+    let mut ck = Checkpoint::load_with(dir, &SERVED_NETS, &[GDM_EMA], &[])?;
+    average_as_gdm(&mut ck);
+    Ok(ck)
+}
+
+/// Puts the GDM's moving average of `ck`, where it holds one, in the place of its GDM.
+pub fn average_as_gdm<M>(ck: &mut Checkpoint<M>) {
+    if let Some(ema) = ck.tensors.remove(GDM_EMA) {
+        ck.tensors.insert("gdm".into(), ema);
+    }
+}
+
 fn invalid(path: &Path, message: impl Into<String>) -> CkptError {
     CkptError::Invalid {
         path: path.to_path_buf(),
@@ -282,7 +302,7 @@ impl Nets {
     /// weights stored as f16 are widened to f32. The config is checked before any net
     /// is built.
     pub fn load(dir: &Path) -> std::result::Result<(Nets, ServedMeta), CkptError> {
-        let ck: Checkpoint<ServedMeta> = Checkpoint::load(dir, &SERVED_NETS, &[])?;
+        let ck: Checkpoint<ServedMeta> = served_checkpoint(dir)?;
         let meta = ck.meta.clone();
         meta.config
             .nets
