@@ -473,6 +473,67 @@ fn stages_chain_from_an_export() {
     }
 }
 
+/// The weights of an agent's net `name`, as f32.
+fn weights(agent: &gats_server::learn::nets::Agent, name: &str) -> HashMap<String, Vec<f32>> {
+    let data = agent.var_map(name).unwrap().data().lock().unwrap();
+    data.iter()
+        .map(|(k, v)| {
+            (
+                k.clone(),
+                v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// `--critic-warmup` trains the critic alone before the generator's first update, at
+/// `--critic-lr`.
+#[test]
+fn the_critic_warms_up_alone_at_its_own_rate() {
+    let opts = EnvOptions {
+        repeat_action_probability: 0.0,
+        ..EnvOptions::default()
+    };
+    let data = tmp("critic-data");
+    stages::collect(&rom(), None, opts, 200, 4, &data, true).unwrap();
+    // The largest change of a trained critic weight over a warm-up of two updates at `lr`,
+    // and whether the GDM stayed as it was.
+    let warm = |lr: f64, name: &str| -> (f32, bool) {
+        let out = tmp(name);
+        let cfg = Config {
+            critic_warmup: 2,
+            critic_lr: Some(lr),
+            ..tiny()
+        };
+        let inputs = StageInputs {
+            data: &data,
+            init_from: None,
+            q_from: None,
+            updates: 0,
+        };
+        let mut stage = ModelStage::new(cfg, inputs, &out).unwrap();
+        let (critic, gdm) = (
+            weights(&stage.agent, "critic"),
+            weights(&stage.agent, "gdm"),
+        );
+        stage.run(1, 1, true).unwrap();
+        let moved = weights(&stage.agent, "critic")
+            .iter()
+            .filter(|(k, _)| !k.ends_with("sn_u"))
+            .flat_map(|(k, v)| v.iter().zip(&critic[k]).map(|(a, b)| (a - b).abs()))
+            .fold(0f32, f32::max);
+        let _ = std::fs::remove_dir_all(out);
+        (moved, weights(&stage.agent, "gdm") == gdm)
+    };
+    let (fast, kept) = warm(1e-3, "critic-fast");
+    let (slow, _) = warm(1e-4, "critic-slow");
+    assert!(kept, "the warm-up leaves the generator alone");
+    // Adam moves a weight by about its rate per step.
+    assert!((5e-4..=2.5e-3).contains(&fast), "{fast}");
+    assert!((5e-5..=2.5e-4).contains(&slow), "{slow}");
+    let _ = std::fs::remove_dir_all(data);
+}
+
 /// `--gdm-serve-latent` (with `--gdm-serve-ways`): the model stage measures the prior on
 /// its dataset, keeps it
 /// through an export (the served nets then draw the bit), and the flag is refused where

@@ -213,6 +213,19 @@ pub struct Config {
     /// Learning rate of GDM, critic, RP and Q′ (Adam).
     #[arg(long, default_value_t = 2e-4)]
     pub model_lr: f64,
+    /// Learning rate of the critic (Adam) [default: `--model-lr`]. A model stage from an
+    /// export starts a fresh critic (exports carry none), which at a fine-tuning rate stays
+    /// near chance (`gdm_w` about 1e-5 through model stage 13): its adversarial term is
+    /// then noise, and the pixel losses alone hedge what they cannot tell apart.
+    #[arg(long)]
+    #[serde(default)]
+    pub critic_lr: Option<f64>,
+    /// Model stage: critic-only updates before the first generator update (against the
+    /// GDM it starts from, one-step frames, `--gan-batch`), so that a fresh critic knows
+    /// the generator's frames before its term moves the generator. 0: none.
+    #[arg(long, default_value_t = 0)]
+    #[serde(default)]
+    pub critic_warmup: u64,
     /// Adam's ε for GDM, critic, RP and Q′ (authors' code: PyTorch's default 1e-8), apart
     /// from the Q network's DQN value 1.5e-4. Runs saved before this flag used 1.5e-4.
     #[arg(long, default_value_t = 1e-8)]
@@ -374,6 +387,12 @@ impl Config {
                 "--gdm-serve-fraction and --gdm-exit-fraction must be in [0, 1], their sum too"
                     .into(),
             );
+        }
+        if self
+            .critic_lr
+            .is_some_and(|lr| !(lr > 0.0 && lr.is_finite()))
+        {
+            return Err("--critic-lr must be a positive number".into());
         }
         if !(0.0..1.0).contains(&self.gdm_ema) {
             return Err("--gdm-ema must be in [0, 1)".into());

@@ -381,7 +381,8 @@ impl Agent {
             q: make(&v.q, cfg.optimizer, cfg.lr)?,
             q_prime: model(&v.q_prime)?,
             gdm: model(&v.gdm)?,
-            critic: model(critic)?,
+            critic: make(critic, Adam, cfg.critic_lr.unwrap_or(cfg.model_lr))?
+                .with_eps(cfg.model_adam_eps),
             rp: model(&v.rp)?,
         })
     }
@@ -559,17 +560,7 @@ impl Agent {
         );
         let a0 = one_hot(&actions[0], self.num_actions, dev)?;
 
-        // Critic: maximise D(real) − D(fake) (spectral norm keeps it Lipschitz).
-        let d_real = self
-            .critic
-            .forward_t(&first, &real0, &a0, true)?
-            .mean_all()?;
-        let d_fake = self
-            .critic
-            .forward_t(&first, &fake0.detach(), &a0, true)?
-            .mean_all()?;
-        let w = (&d_real - &d_fake)?;
-        opts.critic.backward_step(&w.neg()?)?;
+        let w = self.critic_step(&mut opts.critic, &first, &real0, &fake0, &a0)?;
 
         // Generator: adversarial + λ1 L1 + λ2 L2 (of the rollout, and of the chains' step).
         let adv = self
@@ -608,6 +599,56 @@ impl Agent {
             qp_loss: qp_loss.unwrap_or(f32::NAN),
             chain_l1,
         }))
+    }
+
+    /// One critic update: maximise D(real) − D(fake) for the stacks `first` and actions
+    /// `act` (spectral norm keeps it Lipschitz); returns that Wasserstein estimate.
+    fn critic_step(
+        &self,
+        opt: &mut Optim,
+        first: &Tensor,
+        real: &Tensor,
+        fake: &Tensor,
+        act: &Tensor,
+    ) -> Result<Tensor> {
+        let d_real = self.critic.forward_t(first, real, act, true)?.mean_all()?;
+        let d_fake = self
+            .critic
+            .forward_t(first, &fake.detach(), act, true)?
+            .mean_all()?;
+        let w = (&d_real - &d_fake)?;
+        opt.backward_step(&w.neg()?)?;
+        Ok(w)
+    }
+
+    /// A critic-only update (`--critic-warmup`): `cfg.gan_batch` real transitions, the
+    /// GDM's one-step frames from their stacks; returns the Wasserstein estimate, `None`
+    /// if the replay has no transition yet.
+    pub fn critic_update(
+        &self,
+        opt: &mut Optim,
+        replay: &Replay,
+        cfg: &Config,
+        rng: &mut Pcg64,
+    ) -> Result<Option<f32>> {
+        let Some(ts) = replay.sample(rng, cfg.gan_batch, 1, 0.0) else {
+            return Ok(None);
+        };
+        let (n, dev) = (ts.len(), &self.dev);
+        let bytes = stacks(replay, &ts, 0);
+        let first = signed_frames(&bytes, n, FRAMES, SIDE, dev)?;
+        let real_bytes = frames_at(replay, &ts, 1);
+        let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
+        let acts: Vec<usize> = ts
+            .iter()
+            .map(|&t| replay.taken(t).map_or(0, |x| x.action as usize))
+            .collect();
+        let act = one_hot(&acts, self.num_actions, dev)?;
+        let planes = self.posterior(&bytes, &real_bytes, draw_noise(rng, n, SIDE));
+        let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
+        let fake = self.gdm.forward(&first, &act, &z)?.detach();
+        let w = self.critic_step(opt, &first, &real, &fake, &act)?;
+        Ok(Some(w.to_scalar()?))
     }
 
     /// The GDM's L1 and L2 ([`pixel_losses`]) of `pred`, made from `inputs` (stacks, one-hot

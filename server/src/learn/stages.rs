@@ -571,6 +571,9 @@ impl ModelStage {
         if log_every == 0 || ckpt_every == 0 || !ckpt_every.is_multiple_of(log_every) {
             anyhow::bail!("--save-every must be a positive multiple of --row-every");
         }
+        if self.updates == 0 {
+            self.warm_critic(quiet)?;
+        }
         let bar = progress(self.info.updates, quiet, "updates");
         bar.set_position(self.updates);
         let (sitting, wall0) = (Instant::now(), self.wall_s);
@@ -611,6 +614,42 @@ impl ModelStage {
             }
         }
         bar.finish();
+        Ok(())
+    }
+
+    /// `--critic-warmup` critic-only updates (a fresh stage's, before its first generator
+    /// update; a stage killed during them has no checkpoint and starts over the same way).
+    fn warm_critic(&mut self, quiet: bool) -> TrainResult<()> {
+        let n = self.cfg.critic_warmup;
+        if n == 0 {
+            return Ok(());
+        }
+        let bar = progress(n, quiet, "critic warm-up updates");
+        let mut w = Vec::with_capacity(n as usize);
+        for _ in 0..n {
+            let Some(x) = self.agent.critic_update(
+                &mut self.opts.critic,
+                &self.data,
+                &self.cfg,
+                &mut self.rng,
+            )?
+            else {
+                anyhow::bail!("the dataset has no transition for the critic");
+            };
+            w.push(x);
+            bar.inc(1);
+            bar.set_message(format!("W {x:.5}"));
+        }
+        bar.finish();
+        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+        let tenth = w.len().div_ceil(10);
+        if !quiet {
+            eprintln!(
+                "critic warm-up: Wasserstein estimate {:.5} over its first {tenth} updates, {:.5} over its last",
+                mean(&w[..tenth]),
+                mean(&w[w.len() - tenth..])
+            );
+        }
         Ok(())
     }
 
