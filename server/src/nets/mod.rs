@@ -145,9 +145,38 @@ pub fn tiled_actions(onehot: &Tensor, h: usize, w: usize) -> Result<Tensor> {
 }
 
 /// The GDM's noise planes for `b` frames of `side²`, drawn from the caller's RNG, so
-/// that generation is reproducible from a seed.
+/// that generation is reproducible from a seed: Box–Muller in f32 keeping both draws of
+/// each pair (a served 32-env dream step draws 226k of them; the f64 one-draw form was
+/// 6 % of its time).
 pub fn draw_noise<R: Rng>(rng: &mut R, b: usize, side: usize) -> Vec<f32> {
-    (0..b * side * side).map(|_| standard_normal(rng)).collect()
+    let n = b * side * side;
+    let mut out = Vec::with_capacity(n + 1);
+    while out.len() < n {
+        let (x, y) = normal_pair_f32(rng.next_u64());
+        out.extend([x, y]);
+    }
+    out.truncate(n);
+    out
+}
+
+/// Two independent N(0, 1) draws (Box–Muller in f32) from the 48 high bits of `bits`:
+/// two 24-bit uniforms, the first in (0, 1] (so the tails end at 5.8σ).
+fn normal_pair_f32(bits: u64) -> (f32, f32) {
+    const UNIT: f32 = 1.0 / (1u32 << 24) as f32;
+    let u1 = ((bits >> 40) as f32 + 1.0) * UNIT;
+    let u2 = ((bits >> 16) & 0xff_ffff) as f32 * UNIT;
+    let r = (-2.0 * u1.ln()).sqrt();
+    let (s, c) = (std::f32::consts::TAU * u2).sin_cos();
+    (r * c, r * s)
+}
+
+/// Two independent N(0, 1) draws from two uniforms (Box–Muller).
+fn normal_pair<R: Rng>(rng: &mut R) -> (f32, f32) {
+    let u1: f64 = rng.gen::<f64>().max(1e-12);
+    let u2: f64 = rng.gen();
+    let r = (-2.0 * u1.ln()).sqrt();
+    let (s, c) = (2.0 * std::f64::consts::PI * u2).sin_cos();
+    ((r * c) as f32, (r * s) as f32)
 }
 
 /// [`draw_noise`] as a tensor `(B, 1, side, side)`.
@@ -186,16 +215,47 @@ pub fn seeded_init<R: Rng>(vars: &VarMap, rng: &mut R) -> Result<()> {
     Ok(())
 }
 
-/// One draw of N(0, 1) (Box–Muller), so that the nets need no extra crate.
+/// One draw of N(0, 1) (Box–Muller, the pair's second draw dropped), so that the nets
+/// need no extra crate; what seeded initialisation draws.
 pub fn standard_normal<R: Rng>(rng: &mut R) -> f32 {
-    let u1: f64 = rng.gen::<f64>().max(1e-12);
-    let u2: f64 = rng.gen();
-    ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+    normal_pair(rng).0
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn noise_planes_are_standard_normal_and_independent() {
+        use rand::SeedableRng;
+        use rand_pcg::Pcg64;
+        // 2 · 84² + 1 draws: an odd count ends halfway through a pair.
+        let v = draw_noise(&mut Pcg64::seed_from_u64(11), 2, 84);
+        let v = [v, draw_noise(&mut Pcg64::seed_from_u64(12), 1, 1)].concat();
+        assert_eq!(v.len(), 2 * 84 * 84 + 1);
+        let n = v.len() as f64;
+        let mean = v.iter().map(|&x| x as f64).sum::<f64>() / n;
+        let var = v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n;
+        // Standard errors: 1/√n ≈ 0.008 for the mean, √(2/n) ≈ 0.012 for the variance.
+        assert!(
+            mean.abs() < 0.04 && (var - 1.0).abs() < 0.06,
+            "{mean} {var}"
+        );
+        let share = |f: fn(f32) -> bool| v.iter().filter(|&&x| f(x)).count() as f64 / n;
+        assert!((share(|x| x.abs() < 1.0) - 0.6827).abs() < 0.02);
+        assert!((share(|x| x.abs() > 2.0) - 0.0455).abs() < 0.01);
+        // The two draws of a pair (neighbours) are uncorrelated, as are the pairs.
+        let corr = |lag: usize| {
+            let m = v.len() - lag;
+            (0..m).map(|i| (v[i] * v[i + lag]) as f64).sum::<f64>() / m as f64
+        };
+        assert!(
+            corr(1).abs() < 0.04 && corr(2).abs() < 0.04,
+            "{} {}",
+            corr(1),
+            corr(2)
+        );
+    }
 
     #[test]
     fn one_hot_refuses_an_action_outside_the_space() {
