@@ -528,14 +528,17 @@ pub fn fidelity(
     samples: usize,
     seed: u64,
 ) -> anyhow::Result<Fidelity> {
-    let mut rng = Pcg64::seed_from_u64(seed);
+    // The start points from their own stream: the states every model is judged on do
+    // not move with the random numbers a model's generation draws.
+    let mut starts_rng = Pcg64::seed_from_u64(seed);
+    let mut rng = Pcg64::seed_from_u64(seed ^ 0x6e6f_6973_6520_7273);
     let mut at_k = vec![AtK::default(); horizon];
     let (mut mistakes, mut gap, mut scale) = ([0usize; 2], 0.0, 0.0);
     let mut confusion = [[0u64; 3]; 3];
     let (mut rollouts_done, mut transitions) = (0, 0);
     for (replay, _) in plays {
         let starts = replay
-            .sample(&mut rng, samples, horizon, 0.0)
+            .sample(&mut starts_rng, samples, horizon, 0.0)
             .ok_or_else(|| anyhow::anyhow!("held-out set too short for {horizon}-step rollouts"))?;
         rollouts_done += starts.len();
         rollout_errors(nets, replay, &starts, &mut at_k, &mut rng)?;
