@@ -208,6 +208,13 @@ fn bce_with_logits(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
     ((logits.relu()? - (logits * targets)?)? + softplus)?.mean_all()
 }
 
+/// The actions taken at `t + offset` for each `t` of `ts` (0 where none is stored).
+fn actions_at(replay: &Replay, ts: &[u64], offset: u64) -> Vec<usize> {
+    ts.iter()
+        .map(|&t| replay.taken(t + offset).map_or(0, |x| x.action as usize))
+        .collect()
+}
+
 fn frames_at(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
     ts.iter()
         .flat_map(|&t| replay.frame(t + offset).iter().copied())
@@ -370,19 +377,17 @@ impl Agent {
             Optim::new(kind, lr, &data, |k| k.ends_with(SN_SUFFIX))
         };
         use super::optim::OptimKind::Adam;
-        let model = |vars: &VarMap| {
-            Ok::<_, candle_core::Error>(
-                make(vars, Adam, cfg.model_lr)?.with_eps(cfg.model_adam_eps),
-            )
+        let model_at = |vars: &VarMap, lr| {
+            Ok::<_, candle_core::Error>(make(vars, Adam, lr)?.with_eps(cfg.model_adam_eps))
         };
+        let model = |vars: &VarMap| model_at(vars, cfg.model_lr);
         let v = self.nets.vars();
         let critic = self.var_map("critic").expect("the agent has a critic");
         Ok(Optimisers {
             q: make(&v.q, cfg.optimizer, cfg.lr)?,
             q_prime: model(&v.q_prime)?,
             gdm: model(&v.gdm)?,
-            critic: make(critic, Adam, cfg.critic_lr.unwrap_or(cfg.model_lr))?
-                .with_eps(cfg.model_adam_eps),
+            critic: model_at(critic, cfg.critic_lr.unwrap_or(cfg.model_lr))?,
             rp: model(&v.rp)?,
         })
     }
@@ -501,13 +506,7 @@ impl Agent {
         let dev = &self.dev;
         let mut cur = signed_frames(&stacks(replay, &ts, 0), n, FRAMES, SIDE, dev)?;
         let first = cur.clone();
-        let actions: Vec<Vec<usize>> = (0..l)
-            .map(|k| {
-                ts.iter()
-                    .map(|&t| replay.taken(t + k as u64).map_or(0, |x| x.action as usize))
-                    .collect()
-            })
-            .collect();
+        let actions: Vec<Vec<usize>> = (0..l).map(|k| actions_at(replay, &ts, k as u64)).collect();
         let p_self = cfg.self_feed(updates);
         let (mut l1, mut l2) = (
             Tensor::zeros((), DType::F32, dev)?,
@@ -639,10 +638,7 @@ impl Agent {
         let first = signed_frames(&bytes, n, FRAMES, SIDE, dev)?;
         let real_bytes = frames_at(replay, &ts, 1);
         let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
-        let acts: Vec<usize> = ts
-            .iter()
-            .map(|&t| replay.taken(t).map_or(0, |x| x.action as usize))
-            .collect();
+        let acts = actions_at(replay, &ts, 0);
         let act = one_hot(&acts, self.num_actions, dev)?;
         let planes = self.posterior(&bytes, &real_bytes, draw_noise(rng, n, SIDE));
         let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
@@ -691,11 +687,7 @@ impl Agent {
         }
         let dev = &self.dev;
         let cur = signed_frames(&chains.stacks, n, FRAMES, SIDE, dev)?;
-        let acts: Vec<usize> = chains
-            .at
-            .iter()
-            .map(|&t| replay.taken(t).map_or(0, |x| x.action as usize))
-            .collect();
+        let acts = actions_at(replay, &chains.at, 0);
         let real_bytes = frames_at(replay, &chains.at, 1);
         let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
         let prev = if cfg.motion_against_fed {
@@ -785,10 +777,7 @@ impl Agent {
             return Ok(None);
         };
         let s = stacks(replay, &ts, 0);
-        let acts: Vec<usize> = ts
-            .iter()
-            .map(|&t| replay.taken(t).map_or(0, |x| x.action as usize))
-            .collect();
+        let acts = actions_at(replay, &ts, 0);
         let gen = self.generate_stacks(&s, &acts, rng)?;
         let loss = match cfg.q_prime_target {
             QPrimeTarget::Td => {
