@@ -35,6 +35,19 @@ pub enum QPrimeTarget {
     Distill,
 }
 
+/// Which frame of a GDM rollout the critic judges (`--critic-step`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum CriticStep {
+    /// The first generated frame, from the real stack and its action (the paper).
+    #[default]
+    First,
+    /// The self-fed rollout's last frame (`--rollout-len` steps on), from the real stack
+    /// the rollout started from and every action taken in it: what the GDM draws once its
+    /// own frames feed it, where a hedged ball shows.
+    Last,
+}
+
 fn one() -> f32 {
     1.0
 }
@@ -226,6 +239,14 @@ pub struct Config {
     #[arg(long, default_value_t = 0)]
     #[serde(default)]
     pub critic_warmup: u64,
+    /// Which frame of each GDM rollout the critic judges: `first` (the paper: one-step
+    /// frames, which the shipped GDM draws within a pixel, so the critic finds nothing to
+    /// tell) or `last` (the self-fed rollout's last frame, its actions all given; the
+    /// adversarial gradient reaches every step of the rollout). The critic's shape
+    /// follows: a run's critic is kept for that setting.
+    #[arg(long, value_enum, default_value_t = CriticStep::First)]
+    #[serde(default)]
+    pub critic_step: CriticStep,
     /// Adam's ε for GDM, critic, RP and Q′ (authors' code: PyTorch's default 1e-8), apart
     /// from the Q network's DQN value 1.5e-4. Runs saved before this flag used 1.5e-4.
     #[arg(long, default_value_t = 1e-8)]
@@ -343,6 +364,15 @@ impl Config {
             gdm_serve_hazard: self.gdm_serve_hazard,
             gdm_serve_directions: self.gdm_serve_directions,
             gdm_serve_clock: self.gdm_serve_clock,
+        }
+    }
+
+    /// Steps of the GDM rollout up to the frame the critic judges (`--critic-step`): its
+    /// actions are the critic's action input, one-hot each.
+    pub fn critic_steps(&self) -> usize {
+        match self.critic_step {
+            CriticStep::First => 1,
+            CriticStep::Last => self.rollout_len.max(1),
         }
     }
 

@@ -175,6 +175,16 @@ fn stacks(replay: &Replay, ts: &[u64], offset: u64) -> Vec<u8> {
     out
 }
 
+/// What the critic judges of one batch of GDM rollouts: the real stacks they started
+/// from, the real and the generated frame of the judged step, and the one-hot actions of
+/// every step up to it, concatenated.
+struct Judged {
+    first: Tensor,
+    real: Tensor,
+    fake: Tensor,
+    act: Tensor,
+}
+
 /// What a model update draws from: the replay, and the times of its serves and of the
 /// ball's exits around which `cfg.gdm_serve_fraction` and `cfg.gdm_exit_fraction` of the
 /// GDM's rollouts are drawn (none: uniform draws).
@@ -282,7 +292,8 @@ impl Agent {
             .collect();
         let vb = |v: &VarMap| VarBuilder::from_varmap(v, DType::F32, dev);
         let q_target = QNet::new(FRAMES, num_actions, vb(&q_target_vars))?;
-        let critic = Critic::new(cfg.ngf, FRAMES, num_actions, vb(&critic_vars))?;
+        let critic_actions = num_actions * cfg.critic_steps();
+        let critic = Critic::new(cfg.ngf, FRAMES, critic_actions, vb(&critic_vars))?;
         let nets = Nets::new(&cfg.net_config(), num_actions, dev, served.clone())?;
         for v in &vars {
             seeded_init(v, rng)?;
@@ -502,69 +513,33 @@ impl Agent {
         let Some(ts) = sampled else {
             return Ok(None);
         };
-        let n = ts.len();
         let dev = &self.dev;
-        let mut cur = signed_frames(&stacks(replay, &ts, 0), n, FRAMES, SIDE, dev)?;
-        let first = cur.clone();
-        let actions: Vec<Vec<usize>> = (0..l).map(|k| actions_at(replay, &ts, k as u64)).collect();
-        let p_self = cfg.self_feed(updates);
         let (mut l1, mut l2) = (
             Tensor::zeros((), DType::F32, dev)?,
             Tensor::zeros((), DType::F32, dev)?,
         );
-        let mut fake0 = None;
-        let mut real0 = None;
-        let mut prev = first.narrow(1, FRAMES - 1, 1)?;
-        // The stacks as bytes, for the serve latent's bits (kept only with a latent).
-        let latent = self.has_serve_latent();
-        let mut cur_bytes = if latent {
-            stacks(replay, &ts, 0)
-        } else {
-            Vec::new()
-        };
-        for (k, acts) in actions.iter().enumerate() {
-            let real_bytes = frames_at(replay, &ts, k as u64 + 1);
-            let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
-            let planes = self.posterior(&cur_bytes, &real_bytes, draw_noise(rng, n, SIDE));
-            let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
-            let act = one_hot(acts, self.num_actions, dev)?;
-            let pred = self.gdm.forward(&cur, &act, &z)?;
-            let (e1, e2) = self.gdm_losses(&pred, &real, &prev, (&cur, &act, &z), cfg)?;
-            l1 = (l1 + e1)?;
-            l2 = (l2 + e2)?;
-            if k == 0 {
-                fake0 = Some(pred.clone());
-                real0 = Some(real.clone());
-            }
-            let fed = if rng.gen_bool(p_self) {
-                pred
-            } else {
-                real.clone()
-            };
-            if latent {
-                let fed_bytes = to_u8_frames(&fed.detach())?;
-                cur_bytes = next_stacks(&cur_bytes, &fed_bytes);
-            }
-            prev = if cfg.motion_against_fed {
-                fed.detach()
-            } else {
-                real
-            };
-            cur = Tensor::cat(&[&cur.narrow(1, 1, FRAMES - 1)?, &fed], 1)?;
-        }
+        let p_self = cfg.self_feed(updates);
+        let judged = self.rollout(
+            replay,
+            &ts,
+            l,
+            p_self,
+            cfg,
+            rng,
+            |pred, real, prev, inputs| {
+                let (e1, e2) = self.gdm_losses(pred, real, prev, inputs, cfg)?;
+                l1 = (&l1 + e1)?;
+                l2 = (&l2 + e2)?;
+                Ok(())
+            },
+        )?;
         let (l1, l2) = ((l1 / l as f64)?, (l2 / l as f64)?);
-        let (fake0, real0) = (
-            fake0.expect("rollout_len ≥ 1"),
-            real0.expect("rollout_len ≥ 1"),
-        );
-        let a0 = one_hot(&actions[0], self.num_actions, dev)?;
-
-        let w = self.critic_step(&mut opts.critic, &first, &real0, &fake0, &a0)?;
+        let w = self.critic_step(&mut opts.critic, &judged)?;
 
         // Generator: adversarial + λ1 L1 + λ2 L2 (of the rollout, and of the chains' step).
         let adv = self
             .critic
-            .forward_t(&first, &fake0, &a0, false)?
+            .forward_t(&judged.first, &judged.fake, &judged.act, false)?
             .mean_all()?
             .neg()?;
         let mut g_loss = ((adv * cfg.lambda_adv as f64)?
@@ -600,16 +575,84 @@ impl Agent {
         }))
     }
 
-    /// One critic update: maximise D(real) − D(fake) for the stacks `first` and actions
-    /// `act` (spectral norm keeps it Lipschitz); returns that Wasserstein estimate.
-    fn critic_step(
+    /// A self-fed GDM rollout of `len` steps from the stacks at `ts` with the actions
+    /// taken there: each step's prediction is fed back with probability `p_self` (the real
+    /// frame otherwise), and handed to `each` with the real frame, the frame the motion
+    /// weights count against and the GDM's inputs (stacks, one-hot actions, noise planes).
+    /// The gradient runs through every fed prediction. Returns what the critic judges
+    /// (`cfg.critic_step`).
+    #[allow(clippy::too_many_arguments)]
+    fn rollout(
         &self,
-        opt: &mut Optim,
-        first: &Tensor,
-        real: &Tensor,
-        fake: &Tensor,
-        act: &Tensor,
-    ) -> Result<Tensor> {
+        replay: &Replay,
+        ts: &[u64],
+        len: usize,
+        p_self: f64,
+        cfg: &Config,
+        rng: &mut Pcg64,
+        mut each: impl FnMut(&Tensor, &Tensor, &Tensor, (&Tensor, &Tensor, &Tensor)) -> Result<()>,
+    ) -> Result<Judged> {
+        let (n, dev) = (ts.len(), &self.dev);
+        let mut cur = signed_frames(&stacks(replay, ts, 0), n, FRAMES, SIDE, dev)?;
+        let first = cur.clone();
+        let mut prev = first.narrow(1, FRAMES - 1, 1)?;
+        // The stacks as bytes, for the serve latent's bits (kept only with a latent).
+        let latent = self.has_serve_latent();
+        let mut cur_bytes = if latent {
+            stacks(replay, ts, 0)
+        } else {
+            Vec::new()
+        };
+        let judged_at = cfg.critic_steps().min(len) - 1;
+        let (mut acts, mut judged) = (Vec::new(), None);
+        for k in 0..len {
+            let real_bytes = frames_at(replay, ts, k as u64 + 1);
+            let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
+            let planes = self.posterior(&cur_bytes, &real_bytes, draw_noise(rng, n, SIDE));
+            let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
+            let act = one_hot(&actions_at(replay, ts, k as u64), self.num_actions, dev)?;
+            let pred = self.gdm.forward(&cur, &act, &z)?;
+            each(&pred, &real, &prev, (&cur, &act, &z))?;
+            if k <= judged_at {
+                acts.push(act);
+            }
+            if k == judged_at {
+                judged = Some((pred.clone(), real.clone()));
+            }
+            let fed = if rng.gen_bool(p_self) {
+                pred
+            } else {
+                real.clone()
+            };
+            if latent {
+                let fed_bytes = to_u8_frames(&fed.detach())?;
+                cur_bytes = next_stacks(&cur_bytes, &fed_bytes);
+            }
+            prev = if cfg.motion_against_fed {
+                fed.detach()
+            } else {
+                real
+            };
+            cur = Tensor::cat(&[&cur.narrow(1, 1, FRAMES - 1)?, &fed], 1)?;
+        }
+        let (fake, real) = judged.expect("rollouts take at least one step");
+        Ok(Judged {
+            first,
+            real,
+            fake,
+            act: Tensor::cat(&acts, 1)?,
+        })
+    }
+
+    /// One critic update: maximise D(real) − D(fake) on `judged` (spectral norm keeps it
+    /// Lipschitz); returns that Wasserstein estimate.
+    fn critic_step(&self, opt: &mut Optim, judged: &Judged) -> Result<Tensor> {
+        let Judged {
+            first,
+            real,
+            fake,
+            act,
+        } = judged;
         let d_real = self.critic.forward_t(first, real, act, true)?.mean_all()?;
         let d_fake = self
             .critic
@@ -620,9 +663,10 @@ impl Agent {
         Ok(w)
     }
 
-    /// A critic-only update (`--critic-warmup`): `cfg.gan_batch` real transitions, the
-    /// GDM's one-step frames from their stacks; returns the Wasserstein estimate, `None`
-    /// if the replay has no transition yet.
+    /// A critic-only update (`--critic-warmup`): `cfg.gan_batch` real sequences, the
+    /// GDM's own frames of the judged step from their stacks (`cfg.critic_step`: one
+    /// step, or a fully self-fed rollout); returns the Wasserstein estimate, `None` if the
+    /// replay has no such sequence yet.
     pub fn critic_update(
         &self,
         opt: &mut Optim,
@@ -630,20 +674,12 @@ impl Agent {
         cfg: &Config,
         rng: &mut Pcg64,
     ) -> Result<Option<f32>> {
-        let Some(ts) = replay.sample(rng, cfg.gan_batch, 1, 0.0) else {
+        let len = cfg.critic_steps();
+        let Some(ts) = replay.sample(rng, cfg.gan_batch, len, 0.0) else {
             return Ok(None);
         };
-        let (n, dev) = (ts.len(), &self.dev);
-        let bytes = stacks(replay, &ts, 0);
-        let first = signed_frames(&bytes, n, FRAMES, SIDE, dev)?;
-        let real_bytes = frames_at(replay, &ts, 1);
-        let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
-        let acts = actions_at(replay, &ts, 0);
-        let act = one_hot(&acts, self.num_actions, dev)?;
-        let planes = self.posterior(&bytes, &real_bytes, draw_noise(rng, n, SIDE));
-        let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
-        let fake = self.gdm.forward(&first, &act, &z)?.detach();
-        let w = self.critic_step(opt, &first, &real, &fake, &act)?;
+        let judged = self.rollout(replay, &ts, len, 1.0, cfg, rng, |_, _, _, _| Ok(()))?;
+        let w = self.critic_step(opt, &judged)?;
         Ok(Some(w.to_scalar()?))
     }
 
@@ -850,6 +886,68 @@ mod tests {
         let mut s = Vec::new();
         assert!(r.write_stack(t, &mut s));
         s
+    }
+
+    /// `--critic-step`: the critic judges the first generated frame with its action, or
+    /// the self-fed rollout's last frame with every action of the rollout; its action
+    /// input is sized for it, and one critic update runs on either.
+    #[test]
+    fn the_critic_judges_the_frame_its_step_names_with_the_actions_up_to_it() -> Result<()> {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            config: Config,
+        }
+        use clap::Parser;
+        let r = replay();
+        let (t, len) = (3u64, 3usize);
+        for (step, judged_k) in [("first", 0usize), ("last", len - 1)] {
+            let cfg = Cli::parse_from([
+                "gats-train",
+                "--ngf",
+                "4",
+                "--rollout-len",
+                "3",
+                "--critic-step",
+                step,
+            ])
+            .config;
+            let mut rng = Pcg64::seed_from_u64(5);
+            let agent = Agent::new(&cfg, 6, &Device::Cpu, &mut rng)?;
+            let mut preds = Vec::new();
+            let judged = agent.rollout(&r, &[t], len, 1.0, &cfg, &mut rng, |p, _, _, _| {
+                preds.push(p.flatten_all()?.to_vec1::<f32>()?);
+                Ok(())
+            })?;
+            assert_eq!(preds.len(), len, "{step}: the rollout runs all its steps");
+            let got: Vec<f32> = judged.fake.flatten_all()?.to_vec1()?;
+            assert_eq!(got, preds[judged_k], "{step}: the judged frame");
+            let want = signed_frames(r.frame(t + judged_k as u64 + 1), 1, 1, SIDE, &agent.dev)?;
+            let real: Vec<f32> = judged.real.flatten_all()?.to_vec1()?;
+            assert_eq!(
+                real,
+                want.flatten_all()?.to_vec1::<f32>()?,
+                "{step}: its real frame"
+            );
+            let first = signed_frames(&real_stack(&r, t), 1, FRAMES, SIDE, &agent.dev)?;
+            assert_eq!(
+                judged.first.flatten_all()?.to_vec1::<f32>()?,
+                first.flatten_all()?.to_vec1::<f32>()?,
+                "{step}: conditioned on the real stack the rollout starts from"
+            );
+            // One-hot actions of steps 0..=judged_k, side by side.
+            let act: Vec<f32> = judged.act.flatten_all()?.to_vec1()?;
+            let mut want_act = vec![0f32; 6 * (judged_k + 1)];
+            for k in 0..=judged_k {
+                let a = r.taken(t + k as u64).expect("stored").action as usize;
+                want_act[6 * k + a] = 1.0;
+            }
+            assert_eq!(act, want_act, "{step}: the actions");
+            let mut opts = agent.optimisers(&cfg)?;
+            let w = agent.critic_step(&mut opts.critic, &judged)?;
+            assert!(w.to_scalar::<f32>()?.is_finite(), "{step}");
+        }
+        Ok(())
     }
 
     #[test]
