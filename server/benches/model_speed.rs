@@ -79,6 +79,12 @@ fn main() -> anyhow::Result<()> {
         let out = nets.dream(&states[..n * FRAMES * PIX], &actions, noise);
         drop(out.expect("dream"));
     };
+    // The noise planes of a 32-env step (part of every dream row below).
+    let mut noise_rng = Pcg64::seed_from_u64(1);
+    println!(
+        "ROW noise_planes32_ms {:.2}",
+        time_ms(reps * 3, || drop(draw_noise(&mut noise_rng, 32, SIDE)))
+    );
     println!(
         "ROW dream_step_p50_ms {:.2}",
         time_ms(reps * 3, || dream(1))

@@ -146,28 +146,95 @@ pub fn tiled_actions(onehot: &Tensor, h: usize, w: usize) -> Result<Tensor> {
 
 /// The GDM's noise planes for `b` frames of `side²`, drawn from the caller's RNG, so
 /// that generation is reproducible from a seed: Box–Muller in f32 keeping both draws of
-/// each pair (a served 32-env dream step draws 226k of them; the f64 one-draw form was
-/// 6 % of its time).
+/// each pair, one `u64` per pair (a served 32-env dream step draws 226k of them). The
+/// words are drawn first, then turned into pairs by [`normal_pairs`] in straight-line
+/// f32 arithmetic that the compiler vectorises (libm's `ln` and `sin_cos` made it 5 % of a
+/// 32-env step).
 pub fn draw_noise<R: Rng>(rng: &mut R, b: usize, side: usize) -> Vec<f32> {
     let n = b * side * side;
-    let mut out = Vec::with_capacity(n + 1);
-    while out.len() < n {
-        let (x, y) = normal_pair_f32(rng.next_u64());
-        out.extend([x, y]);
-    }
+    let words: Vec<u64> = (0..n.div_ceil(2)).map(|_| rng.next_u64()).collect();
+    let mut out = vec![0.0f32; 2 * words.len()];
+    normal_pairs(&words, &mut out);
     out.truncate(n);
     out
 }
 
-/// Two independent N(0, 1) draws (Box–Muller in f32) from the 48 high bits of `bits`:
-/// two 24-bit uniforms, the first in (0, 1] (so the tails end at 5.8σ).
-fn normal_pair_f32(bits: u64) -> (f32, f32) {
+/// Two independent N(0, 1) draws per word of `bits` into `out` (`2 · bits.len()`: the
+/// first draws of the pairs, then the second ones): two 24-bit uniforms from the word's
+/// 48 high bits, the first in (0, 1] (so the tails end at 5.8σ), `r = √(−2 ln u₁)` at
+/// the angle `2π(u₂ − ½)`. With AVX2 and FMA (checked at run time) the same loop is
+/// compiled for 8 lanes.
+fn normal_pairs(bits: &[u64], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features the function is compiled for.
+        unsafe { normal_pairs_avx2(bits, out) };
+        return;
+    }
+    normal_pairs_any(bits, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn normal_pairs_avx2(bits: &[u64], out: &mut [f32]) {
+    normal_pairs_any(bits, out);
+}
+
+#[inline(always)]
+fn normal_pairs_any(bits: &[u64], out: &mut [f32]) {
     const UNIT: f32 = 1.0 / (1u32 << 24) as f32;
-    let u1 = ((bits >> 40) as f32 + 1.0) * UNIT;
-    let u2 = ((bits >> 16) & 0xff_ffff) as f32 * UNIT;
-    let r = (-2.0 * u1.ln()).sqrt();
-    let (s, c) = (std::f32::consts::TAU * u2).sin_cos();
-    (r * c, r * s)
+    let (xs, ys) = out.split_at_mut(bits.len());
+    for ((&w, x), y) in bits.iter().zip(xs).zip(ys) {
+        // Both below 2²⁴: exact as i32 and as f32.
+        let u1 = (((w >> 40) as i32) as f32 + 1.0) * UNIT;
+        let u2 = (((w >> 16) & 0xff_ffff) as i32) as f32 * UNIT;
+        let r = (-2.0 * ln_unit(u1)).sqrt();
+        let (s, c) = sin_cos_turn(u2 - 0.5);
+        *x = r * c;
+        *y = r * s;
+    }
+}
+
+/// `ln x` for `x` in (0, 1] to within 2e-7 of ln's value (absolute): `x = m · 2^e`
+/// with `m` in [√½, √2), `ln m = 2 atanh t`, `t = (m − 1)/(m + 1)`, |t| ≤ 0.172, to t⁹.
+#[inline(always)]
+fn ln_unit(x: f32) -> f32 {
+    let bits = x.to_bits();
+    // Exponent and mantissa, the mantissa moved into [√½, √2).
+    let (mut e, mut m) = (
+        ((bits >> 23) & 0xff) as i32 - 127,
+        f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000),
+    );
+    let high = m > std::f32::consts::SQRT_2;
+    m = if high { m * 0.5 } else { m };
+    e += i32::from(high);
+    let t = (m - 1.0) / (m + 1.0);
+    let t2 = t * t;
+    let series = 1.0 + t2 * (1.0 / 3.0 + t2 * (1.0 / 5.0 + t2 * (1.0 / 7.0 + t2 * (1.0 / 9.0))));
+    e as f32 * std::f32::consts::LN_2 + 2.0 * t * series
+}
+
+/// `(sin 2πx, cos 2πx)` for `x` in [−½, ½) to within 3e-7: the angle less its nearest
+/// quarter turn (|y| ≤ π/4), Taylor polynomials to y⁹ and y⁸, then the quarter's rotation.
+/// No libm call, so that [`normal_pairs`]'s loop vectorises.
+#[inline(always)]
+fn sin_cos_turn(x: f32) -> (f32, f32) {
+    // The nearest quarter turn q in −2..=2, kept a float (a saturating float-to-int cast
+    // is a branch per lane).
+    let q = (x * 4.0 + 0.5).floor();
+    let y = (x - q * 0.25) * std::f32::consts::TAU;
+    let y2 = y * y;
+    // Coefficients as constants: a division by a literal is a division at run time.
+    const S: [f32; 4] = [-1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362_880.0];
+    const C: [f32; 4] = [-0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40_320.0];
+    let s = y * (1.0 + y2 * (S[0] + y2 * (S[1] + y2 * (S[2] + y2 * S[3]))));
+    let c = 1.0 + y2 * (C[0] + y2 * (C[1] + y2 * (C[2] + y2 * C[3])));
+    // Turned by q quarters: (s, c), (c, −s), (−s, −c), (−c, s) for q mod 4 = 0, 1, 2, 3
+    // (q = −1 is 3, q = −2 is 2), as selects rather than branches.
+    let (a, b) = if q.abs() == 1.0 { (c, s) } else { (s, c) };
+    let sa = if q <= -1.0 || q >= 2.0 { -1.0 } else { 1.0 };
+    let sb = if q >= 1.0 || q <= -2.0 { -1.0 } else { 1.0 };
+    (a * sa, b * sb)
 }
 
 /// Two independent N(0, 1) draws from two uniforms (Box–Muller).
@@ -224,6 +291,22 @@ pub fn standard_normal<R: Rng>(rng: &mut R) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The noise's `ln` and `sin`/`cos` against libm's over their whole ranges.
+    #[test]
+    fn the_noise_polynomials_match_libm() {
+        let (mut ln_err, mut trig_err) = (0f64, 0f64);
+        for i in 1..=(1u32 << 24) {
+            let x = i as f32 / (1u32 << 24) as f32;
+            ln_err = ln_err.max((ln_unit(x) as f64 - (x as f64).ln()).abs());
+            let t = x - 0.5;
+            let (s, c) = sin_cos_turn(t);
+            let a = std::f64::consts::TAU * t as f64;
+            trig_err = trig_err.max((s as f64 - a.sin()).abs().max((c as f64 - a.cos()).abs()));
+        }
+        assert!(ln_err < 1e-6, "ln off by {ln_err}");
+        assert!(trig_err < 1e-6, "sin/cos off by {trig_err}");
+    }
 
     #[test]
     fn noise_planes_are_standard_normal_and_independent() {
