@@ -117,13 +117,13 @@ fn main() -> Result<()> {
         VarBuilder::from_varmap(&sn_vars, DType::F32, &dev),
     )?;
     let plain = Plain::new(VarBuilder::from_varmap(&plain_vars, DType::F32, &dev))?;
-    let mut opts = Vec::new();
-    for vars in [&sn_vars, &plain_vars] {
+    let optimiser = |vars: &VarMap| -> Result<Optim> {
         seeded_init(vars, &mut Pcg64::seed_from_u64(1))?;
         let all = vars.data().lock().expect("not poisoned").clone();
         let skip = |k: &str| k.ends_with(SN_SUFFIX);
-        opts.push(Optim::new(OptimKind::Adam, lr, &all, skip)?.with_eps(1e-8));
-    }
+        Ok(Optim::new(OptimKind::Adam, lr, &all, skip)?.with_eps(1e-8))
+    };
+    let (mut sn_opt, mut plain_opt) = (optimiser(&sn_vars)?, optimiser(&plain_vars)?);
     let act = one_hot(&vec![0; b], ACTIONS, &dev)?;
     let mut rng = Pcg64::seed_from_u64(2);
     println!("# critic probe: Adam at {lr}, batch {b}; W = D(real) − D(fake)");
@@ -154,8 +154,8 @@ fn main() -> Result<()> {
                 ranked(&plain_real, &plain_fake)?
             );
         }
-        opts[0].backward_step(&w_sn.neg()?)?;
-        opts[1].backward_step(&w_plain.neg()?)?;
+        sn_opt.backward_step(&w_sn.neg()?)?;
+        plain_opt.backward_step(&w_plain.neg()?)?;
     }
     Ok(())
 }
