@@ -162,8 +162,8 @@ pub fn draw_noise<R: Rng>(rng: &mut R, b: usize, side: usize) -> Vec<f32> {
 /// Two independent N(0, 1) draws per word of `bits` into `out` (`2 · bits.len()`: the
 /// first draws of the pairs, then the second ones): two 24-bit uniforms from the word's
 /// 48 high bits, the first in (0, 1] (so the tails end at 5.8σ), `r = √(−2 ln u₁)` at
-/// the angle `2π(u₂ − ½)`. With AVX2 and FMA (checked at run time) the same loop is
-/// compiled for 8 lanes.
+/// the angle `2π(u₂ − ½)`. Where the CPU has AVX2 and FMA (checked at run time) the same
+/// loop runs compiled for them.
 fn normal_pairs(bits: &[u64], out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
@@ -195,7 +195,8 @@ fn normal_pairs_any(bits: &[u64], out: &mut [f32]) {
     }
 }
 
-/// `ln x` for `x` in (0, 1] to within 2e-7 of ln's value (absolute): `x = m · 2^e`
+/// `ln x` for `x` in (0, 1] to within 1.1e-7 of ln's value, relative to `max(1, |ln x|)`
+/// (the test's measure): `x = m · 2^e`
 /// with `m` in [√½, √2), `ln m = 2 atanh t`, `t = (m − 1)/(m + 1)`, |t| ≤ 0.172, to t⁹.
 #[inline(always)]
 fn ln_unit(x: f32) -> f32 {
@@ -214,7 +215,7 @@ fn ln_unit(x: f32) -> f32 {
     e as f32 * std::f32::consts::LN_2 + 2.0 * t * series
 }
 
-/// `(sin 2πx, cos 2πx)` for `x` in [−½, ½) to within 3e-7: the angle less its nearest
+/// `(sin 2πx, cos 2πx)` for `x` in [−½, ½) to within 1e-7: the angle less its nearest
 /// quarter turn (|y| ≤ π/4), Taylor polynomials to y⁹ and y⁸, then the quarter's rotation.
 /// No libm call, so that [`normal_pairs`]'s loop vectorises.
 #[inline(always)]
@@ -292,20 +293,25 @@ pub fn standard_normal<R: Rng>(rng: &mut R) -> f32 {
 mod tests {
     use super::*;
 
-    /// The noise's `ln` and `sin`/`cos` against libm's over their whole ranges.
+    /// The noise's `ln` and `sin`/`cos` against f64's over every input the sampler draws.
     #[test]
     fn the_noise_polynomials_match_libm() {
         let (mut ln_err, mut trig_err) = (0f64, 0f64);
         for i in 1..=(1u32 << 24) {
             let x = i as f32 / (1u32 << 24) as f32;
-            ln_err = ln_err.max((ln_unit(x) as f64 - (x as f64).ln()).abs());
-            let t = x - 0.5;
+            // Relative to |ln x| where that is above 1: f32's own rounding near 2⁻²⁴
+            // (ln x ≈ −16.6) is 1e-6 absolute.
+            let want = (x as f64).ln();
+            ln_err = ln_err.max((ln_unit(x) as f64 - want).abs() / want.abs().max(1.0));
+            // The angles the sampler draws: u₂ − ½ for u₂ = 0, 2⁻²⁴, …, 1 − 2⁻²⁴.
+            let t = (i - 1) as f32 / (1u32 << 24) as f32 - 0.5;
             let (s, c) = sin_cos_turn(t);
             let a = std::f64::consts::TAU * t as f64;
             trig_err = trig_err.max((s as f64 - a.sin()).abs().max((c as f64 - a.cos()).abs()));
         }
-        assert!(ln_err < 1e-6, "ln off by {ln_err}");
-        assert!(trig_err < 1e-6, "sin/cos off by {trig_err}");
+        eprintln!("ln off by at most {ln_err:.1e}, sin/cos by {trig_err:.1e}");
+        assert!(ln_err < 3e-7, "ln off by {ln_err}");
+        assert!(trig_err < 3e-7, "sin/cos off by {trig_err}");
     }
 
     #[test]
