@@ -165,6 +165,16 @@ impl<M: Serialize + DeserializeOwned> Checkpoint<M> {
     }
 }
 
+/// Whether `tensors` holds every variable of `vars` at its shape (what [`load_into`]
+/// needs).
+pub fn fits(vars: &candle_nn::VarMap, tensors: &HashMap<String, Tensor>) -> bool {
+    let Ok(data) = vars.data().lock() else {
+        return false;
+    };
+    data.iter()
+        .all(|(name, var)| tensors.get(name).is_some_and(|t| t.dims() == var.dims()))
+}
+
 /// Copies named tensors into a var map's variables, checking names and shapes.
 pub fn load_into(
     vars: &candle_nn::VarMap,

@@ -5,6 +5,7 @@
 use clap::Parser;
 use gats_schemas::EnvOptions;
 use gats_server::env::Rom;
+use gats_server::learn::config::CriticStep;
 use gats_server::learn::nets::NET_NAMES;
 use gats_server::learn::stages::{self, ModelStage, StageInputs};
 use gats_server::learn::train::Trainer;
@@ -531,6 +532,57 @@ fn the_critic_warms_up_alone_at_its_own_rate() {
     // Adam moves a weight by about its rate per step.
     assert!((5e-4..=2.5e-3).contains(&fast), "{fast}");
     assert!((5e-5..=2.5e-4).contains(&slow), "{slow}");
+    let _ = std::fs::remove_dir_all(data);
+}
+
+/// A stage warm-started from a run directory whose critic has other shapes (another
+/// `--critic-step`: its action input) takes the run's other nets and a fresh critic, where
+/// it used to stop on the loader's shape error.
+#[test]
+fn a_run_whose_critic_judged_another_step_warm_starts_a_fresh_critic() {
+    let opts = EnvOptions {
+        repeat_action_probability: 0.0,
+        ..EnvOptions::default()
+    };
+    let data = tmp("critic-shape-data");
+    stages::collect(&rom(), None, opts, 200, 4, &data, true).unwrap();
+    let inputs = |init_from| StageInputs {
+        data: &data,
+        init_from,
+        q_from: None,
+        updates: 1,
+    };
+    let run = tmp("critic-shape-run");
+    ModelStage::new(tiny(), inputs(None), &run)
+        .unwrap()
+        .run(1, 1, true)
+        .unwrap();
+    let last = Config {
+        critic_step: CriticStep::Last,
+        rollout_len: 3,
+        ..tiny()
+    };
+    let out = tmp("critic-shape-next");
+    let next = ModelStage::new(last.clone(), inputs(Some(&run)), &out)
+        .expect("a critic of other shapes starts afresh");
+    assert_eq!(
+        weights(&next.agent, "gdm"),
+        net(&run, "gdm"),
+        "the run's GDM"
+    );
+    let theirs = net(&run, "critic");
+    let fresh = weights(&next.agent, "critic");
+    let fc = "fc.weight";
+    assert_ne!(
+        fresh[fc].len(),
+        theirs[fc].len(),
+        "{fc}: the action input's width"
+    );
+    // The conv layers fit both, and are not the run's either: the whole critic is fresh.
+    assert_ne!(fresh["c0.weight"], theirs["c0.weight"]);
+    // The same setting as the run's keeps its critic.
+    let again = ModelStage::new(tiny(), inputs(Some(&run)), &tmp("critic-shape-same")).unwrap();
+    assert_eq!(weights(&again.agent, "critic"), theirs);
     let _ = std::fs::remove_dir_all(data);
 }
 

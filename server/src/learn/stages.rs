@@ -38,7 +38,8 @@ use std::time::Instant;
 /// Copies every net of [`NET_NAMES`] that `dir` (an export, a run or a checkpoint
 /// directory) holds into `agent`; the target net takes Q's weights where `dir` has no
 /// target net of its own, and the GDM is the one served (a run's moving average of it,
-/// where it keeps one). Returns the names loaded; an error if `dir` has no Q.
+/// where it keeps one); a critic of other shapes than the agent's is left out (it starts
+/// afresh). Returns the names loaded; an error if `dir` has no Q.
 pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
     let ck_dir = checkpoint_dir(dir);
     let present: Vec<&'static str> = NET_NAMES
@@ -51,6 +52,19 @@ pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
     }
     let mut ck = RunCheckpoint::load_with(&ck_dir, &present, &[GDM_EMA], &[])?;
     average_as_gdm(&mut ck);
+    let mut present = present;
+    // A run's critic is shaped by its `--critic-step` and `--rollout-len` (its action
+    // input): one that does not fit this stage's starts afresh, as from an export.
+    if present.contains(&"critic") {
+        let vars = agent.var_map("critic").expect("the agent has a critic");
+        if !ckpt::fits(vars, &ck.tensors["critic"]) {
+            tracing::warn!(
+                "{}: its critic has other shapes than this stage's (--critic-step, --rollout-len): the critic starts afresh",
+                ck_dir.display()
+            );
+            present.retain(|n| *n != "critic");
+        }
+    }
     for name in &present {
         let vars = agent
             .var_map(name)
