@@ -242,8 +242,9 @@ pub struct Config {
     /// Which frame of each GDM rollout the critic judges: `first` (the paper: one-step
     /// frames, which the shipped GDM draws within a pixel, so the critic finds nothing to
     /// tell) or `last` (the self-fed rollout's last frame, its actions all given; the
-    /// adversarial gradient reaches every step of the rollout). The critic's shape
-    /// follows: a run's critic is kept for that setting.
+    /// adversarial gradient reaches every step of the rollout). The critic's action input
+    /// follows (`--rollout-len` one-hots with `last`): a warm start from a run whose critic
+    /// had another shape starts the critic afresh.
     #[arg(long, value_enum, default_value_t = CriticStep::First)]
     #[serde(default)]
     pub critic_step: CriticStep,
