@@ -168,11 +168,25 @@ impl<M: Serialize + DeserializeOwned> Checkpoint<M> {
 /// Whether `tensors` holds every variable of `vars` at its shape (what [`load_into`]
 /// needs).
 pub fn fits(vars: &candle_nn::VarMap, tensors: &HashMap<String, Tensor>) -> bool {
-    let Ok(data) = vars.data().lock() else {
-        return false;
-    };
-    data.iter()
-        .all(|(name, var)| tensors.get(name).is_some_and(|t| t.dims() == var.dims()))
+    vars.data()
+        .lock()
+        .is_ok_and(|data| mismatch(&data, tensors).is_none())
+}
+
+/// The first variable of `vars` that `tensors` lacks or holds at another shape, said.
+fn mismatch(
+    vars: &HashMap<String, candle_core::Var>,
+    tensors: &HashMap<String, Tensor>,
+) -> Option<String> {
+    vars.iter().find_map(|(name, var)| match tensors.get(name) {
+        None => Some(format!("lacks {name}")),
+        Some(t) if t.dims() != var.dims() => Some(format!(
+            "{name} has shape {:?}, the net wants {:?}",
+            t.dims(),
+            var.dims()
+        )),
+        Some(_) => None,
+    })
 }
 
 /// Copies named tensors into a var map's variables, checking names and shapes.
@@ -186,20 +200,11 @@ pub fn load_into(
         .data()
         .lock()
         .map_err(|_| invalid(&path, "var map poisoned"))?;
+    if let Some(why) = mismatch(&data, tensors) {
+        return Err(invalid(&path, why));
+    }
     for (name, var) in data.iter() {
-        let t = tensors
-            .get(name)
-            .ok_or_else(|| invalid(&path, format!("lacks {name}")))?;
-        if t.dims() != var.dims() {
-            return Err(invalid(
-                &path,
-                format!(
-                    "{name} has shape {:?}, the net wants {:?}",
-                    t.dims(),
-                    var.dims()
-                ),
-            ));
-        }
+        let t = &tensors[name];
         // Exports store f16: widened (or narrowed) to the net's own dtype.
         var.set(
             &t.to_dtype(var.dtype())

@@ -42,7 +42,7 @@ use std::time::Instant;
 /// afresh). Returns the names loaded; an error if `dir` has no Q.
 pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
     let ck_dir = checkpoint_dir(dir);
-    let present: Vec<&'static str> = NET_NAMES
+    let mut present: Vec<&'static str> = NET_NAMES
         .iter()
         .copied()
         .filter(|n| ck_dir.join(format!("{n}.safetensors")).exists())
@@ -52,7 +52,6 @@ pub fn warm_start(agent: &Agent, dir: &Path) -> TrainResult<Vec<&'static str>> {
     }
     let mut ck = RunCheckpoint::load_with(&ck_dir, &present, &[GDM_EMA], &[])?;
     average_as_gdm(&mut ck);
-    let mut present = present;
     // A run's critic is shaped by its `--critic-step` and `--rollout-len` (its action
     // input): one that does not fit this stage's starts afresh, as from an export.
     if present.contains(&"critic") {
