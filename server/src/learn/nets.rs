@@ -593,16 +593,13 @@ impl Agent {
         mut each: impl FnMut(&Tensor, &Tensor, &Tensor, (&Tensor, &Tensor, &Tensor)) -> Result<()>,
     ) -> Result<Judged> {
         let (n, dev) = (ts.len(), &self.dev);
-        let mut cur = signed_frames(&stacks(replay, ts, 0), n, FRAMES, SIDE, dev)?;
+        let start = stacks(replay, ts, 0);
+        let mut cur = signed_frames(&start, n, FRAMES, SIDE, dev)?;
         let first = cur.clone();
         let mut prev = first.narrow(1, FRAMES - 1, 1)?;
         // The stacks as bytes, for the serve latent's bits (kept only with a latent).
         let latent = self.has_serve_latent();
-        let mut cur_bytes = if latent {
-            stacks(replay, ts, 0)
-        } else {
-            Vec::new()
-        };
+        let mut cur_bytes = if latent { start } else { Vec::new() };
         let judged_at = cfg.critic_steps().min(len) - 1;
         let (mut acts, mut judged) = (Vec::new(), None);
         for k in 0..len {
