@@ -65,6 +65,17 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
+/// A dataset of `steps` of random play without sticky actions (seed 4), at `tmp(name)`.
+fn random_play(name: &str, steps: u64) -> PathBuf {
+    let opts = EnvOptions {
+        repeat_action_probability: 0.0,
+        ..EnvOptions::default()
+    };
+    let data = tmp(name);
+    stages::collect(&rom(), None, opts, steps, 4, &data, true).unwrap();
+    data
+}
+
 /// Every tensor of net `name` in the checkpoint or export at `dir`, as f32.
 fn net(dir: &Path, name: &str) -> HashMap<String, Vec<f32>> {
     let ck = RunCheckpoint::load(dir, &[name], &[]).unwrap();
@@ -491,12 +502,7 @@ fn weights(agent: &gats_server::learn::nets::Agent, name: &str) -> HashMap<Strin
 /// `--critic-lr`.
 #[test]
 fn the_critic_warms_up_alone_at_its_own_rate() {
-    let opts = EnvOptions {
-        repeat_action_probability: 0.0,
-        ..EnvOptions::default()
-    };
-    let data = tmp("critic-data");
-    stages::collect(&rom(), None, opts, 200, 4, &data, true).unwrap();
+    let data = random_play("critic-data", 200);
     // The largest change of a trained critic weight over a warm-up of two updates at `lr`,
     // and whether the GDM stayed as it was.
     let warm = |lr: f64, name: &str| -> (f32, bool) {
@@ -540,12 +546,7 @@ fn the_critic_warms_up_alone_at_its_own_rate() {
 /// it used to stop on the loader's shape error.
 #[test]
 fn a_run_whose_critic_judged_another_step_warm_starts_a_fresh_critic() {
-    let opts = EnvOptions {
-        repeat_action_probability: 0.0,
-        ..EnvOptions::default()
-    };
-    let data = tmp("critic-shape-data");
-    stages::collect(&rom(), None, opts, 200, 4, &data, true).unwrap();
+    let data = random_play("critic-shape-data", 200);
     let inputs = |init_from| StageInputs {
         data: &data,
         init_from,
@@ -593,13 +594,8 @@ fn a_run_whose_critic_judged_another_step_warm_starts_a_fresh_critic() {
 #[test]
 fn the_serve_latent_is_measured_on_the_stage_data_and_served_from_its_export() {
     let rom = rom();
-    let opts = EnvOptions {
-        repeat_action_probability: 0.0,
-        ..EnvOptions::default()
-    };
     // Random play from a reset: the first serve comes 14 steps in, then points.
-    let data = tmp("latent-data");
-    stages::collect(&rom, None, opts, 400, 4, &data, true).unwrap();
+    let data = random_play("latent-data", 400);
     let (replay, _) = stages::load_dataset(&data).unwrap();
     let (survey, events) = stages::survey(&replay);
     let (want, hidden) = survey.hazard().unwrap();
