@@ -21,13 +21,15 @@ const SIDE: usize = 84;
 const NDF: usize = 24;
 const ACTIONS: usize = 6;
 
-fn arg<T: std::str::FromStr>(name: &str, default: T) -> T {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
+/// The WGAN critic beside a twin without spectral norm, on a crisp ball against a smudge.
+#[derive(clap::Parser)]
+struct Args {
+    /// Adam steps of each critic.
+    #[arg(long, default_value_t = 300)]
+    steps: usize,
+    /// Adam's learning rate for both.
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
 }
 
 /// The critic's layers (`nets::critic`) without spectral norm.
@@ -107,7 +109,8 @@ fn batch(rng: &mut Pcg64, b: usize, dev: &Device) -> Result<[Tensor; 3]> {
 }
 
 fn main() -> Result<()> {
-    let (steps, lr, b) = (arg("--steps", 300usize), arg("--lr", 1e-4f64), 16);
+    let Args { steps, lr } = clap::Parser::parse();
+    let b = 16;
     let dev = Device::Cpu;
     let (sn_vars, plain_vars) = (VarMap::new(), VarMap::new());
     let sn = Critic::new(
