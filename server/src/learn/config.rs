@@ -172,6 +172,16 @@ pub struct Config {
     #[arg(long, default_value_t = 0.0)]
     #[serde(default)]
     pub gdm_exit_fraction: f64,
+    /// Model stage: noise planes drawn per GDM step of the rollouts and the chains (not
+    /// in the paper). The step is trained with the one of them whose frame comes closest
+    /// to the real one (per sample, by the pixel losses' own weights), found by forward
+    /// passes without a gradient: a best-of-K ("winner takes all", implicit maximum
+    /// likelihood) loss. Pixel losses ask for the mean of the frames a state can lead to,
+    /// a faint ball that both bounces and leaves; this asks each noise plane for one of
+    /// them. 1 (the default): one plane, as before.
+    #[arg(long, default_value_t = 1)]
+    #[serde(default = "one_usize")]
+    pub gdm_best_of: usize,
     /// Model stage: a served model directory whose GDM teaches this one (distillation):
     /// the GDM's pixel losses are taken against the teacher's frame, made from the same
     /// stack, action and noise plane (the serve latent's bit in it), as well as against the
@@ -400,9 +410,10 @@ impl Config {
             || self.chain_len == 0
             || self.rp_updates == 0
             || self.n_step == 0
+            || self.gdm_best_of == 0
         {
             return Err(
-                "batch sizes, --ngf, --rollout-len, --chain-len, --rp-updates and --n-step must be positive"
+                "batch sizes, --ngf, --rollout-len, --chain-len, --rp-updates, --n-step and --gdm-best-of must be positive"
                     .into(),
             );
         }

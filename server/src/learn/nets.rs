@@ -605,9 +605,10 @@ impl Agent {
         for k in 0..len {
             let real_bytes = frames_at(replay, ts, k as u64 + 1);
             let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
-            let planes = self.posterior(&cur_bytes, &real_bytes, draw_noise(rng, n, SIDE));
-            let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
             let act = one_hot(&actions_at(replay, ts, k as u64), self.num_actions, dev)?;
+            let z = self.step_noise((&cur, &act), (&real, &prev), cfg, rng, |noise| {
+                self.posterior(&cur_bytes, &real_bytes, noise)
+            })?;
             let pred = self.gdm.forward(&cur, &act, &z)?;
             each(&pred, &real, &prev, (&cur, &act, &z))?;
             if k <= judged_at {
@@ -703,6 +704,55 @@ impl Agent {
         Ok((mix(own.0, theirs.0)?, mix(own.1, theirs.1)?))
     }
 
+    /// The noise planes of one GDM step from the stacks `cur` under the one-hot actions
+    /// `act`, toward the `real` next frames (`prev`: what the motion weights count
+    /// against). `planes` makes a batch's planes from its noise (the serve latent's bits
+    /// written in). One draw; with `--gdm-best-of K`, K draws, and per sample the plane
+    /// whose frame (a forward pass without gradient) scores lowest by the pixel losses'
+    /// own weights. The first draw is the one a single draw takes, so K = 1 draws the
+    /// same numbers as before.
+    fn step_noise(
+        &self,
+        (cur, act): (&Tensor, &Tensor),
+        (real, prev): (&Tensor, &Tensor),
+        cfg: &Config,
+        rng: &mut Pcg64,
+        planes: impl Fn(Vec<f32>) -> Vec<f32>,
+    ) -> Result<Tensor> {
+        let (n, dev) = (real.dim(0)?, &self.dev);
+        let shape = (n, 1, SIDE, SIDE);
+        let mut best = planes(draw_noise(rng, n, SIDE));
+        if cfg.gdm_best_of == 1 {
+            return Tensor::from_vec(best, shape, dev);
+        }
+        let w = if cfg.motion_weight > 0.0 {
+            motion_weights(real, prev, cfg.motion_weight)?
+        } else {
+            real.ones_like()?
+        };
+        let cur = cur.detach();
+        let score = |z: &[f32]| -> Result<Vec<f32>> {
+            let z = Tensor::from_slice(z, shape, dev)?;
+            let d = (self.gdm.forward(&cur, act, &z)?.detach() - real)?;
+            let per = ((d.abs()? * cfg.lambda_l1 as f64)? + (d.sqr()? * cfg.lambda_l2 as f64)?)?;
+            (&w * per)?.flatten_from(1)?.sum(1)?.to_vec1()
+        };
+        let mut best_score = score(&best)?;
+        let first: f32 = best_score.iter().sum();
+        for _ in 1..cfg.gdm_best_of {
+            let cand = planes(draw_noise(rng, n, SIDE));
+            for (i, s) in score(&cand)?.into_iter().enumerate() {
+                if s < best_score[i] {
+                    best_score[i] = s;
+                    best[i * PIX..(i + 1) * PIX].copy_from_slice(&cand[i * PIX..(i + 1) * PIX]);
+                }
+            }
+        }
+        let chosen: f32 = best_score.iter().sum();
+        tracing::trace!(target: "gats::best_of", "chosen / first draw's score {:.4}", chosen / first);
+        Tensor::from_vec(best, shape, dev)
+    }
+
     /// Advances every chain one step: the GDM's next frame from each chain's stack and
     /// the real action, its losses against the real next frame (returned, for the
     /// generator's loss), and the frame rounded to u8 and pushed onto the chain's stack
@@ -728,9 +778,10 @@ impl Agent {
         } else {
             signed_frames(&frames_at(replay, &chains.at, 0), n, 1, SIDE, dev)?
         };
-        let planes = self.posterior(&chains.stacks, &real_bytes, draw_noise(rng, n, SIDE));
-        let z = Tensor::from_vec(planes, (n, 1, SIDE, SIDE), dev)?;
         let act = one_hot(&acts, self.num_actions, dev)?;
+        let z = self.step_noise((&cur, &act), (&real, &prev), cfg, rng, |noise| {
+            self.posterior(&chains.stacks, &real_bytes, noise)
+        })?;
         let pred = self.gdm.forward(&cur, &act, &z)?;
         let losses = self.gdm_losses(&pred, &real, &prev, (&cur, &act, &z), cfg)?;
         let frames = to_u8_frames(&pred.detach())?;
@@ -885,30 +936,100 @@ mod tests {
         s
     }
 
-    /// `--critic-step`: the critic judges the first generated frame with its action, or
-    /// the self-fed rollout's last frame with every action of the rollout; its action
-    /// input is sized for it, and one critic update runs on either.
-    #[test]
-    fn the_critic_judges_the_frame_its_step_names_with_the_actions_up_to_it() -> Result<()> {
+    /// A run's config from `gats-train`'s flags.
+    fn config(flags: &[&str]) -> Config {
         #[derive(clap::Parser)]
         struct Cli {
             #[command(flatten)]
             config: Config,
         }
         use clap::Parser;
+        Cli::parse_from(std::iter::once("gats-train").chain(flags.iter().copied())).config
+    }
+
+    /// `--gdm-best-of K`: each sample of a GDM step is trained with the one of K noise
+    /// draws whose frame scores lowest by the weighted pixel losses; K = 1 is the single
+    /// draw of before.
+    #[test]
+    fn best_of_k_trains_each_sample_with_its_closest_draw() -> Result<()> {
+        let r = replay();
+        let ts = [2u64, 5, 8, 15, 19, 22];
+        let n = ts.len();
+        let dev = Device::Cpu;
+        let cur = signed_frames(&stacks(&r, &ts, 0), n, FRAMES, SIDE, &dev)?;
+        let real = signed_frames(&frames_at(&r, &ts, 1), n, 1, SIDE, &dev)?;
+        let prev = cur.narrow(1, FRAMES - 1, 1)?;
+        let single = config(&["--ngf", "4"]);
+        let agent = Agent::new(&single, 6, &dev, &mut Pcg64::seed_from_u64(3))?;
+        let act = one_hot(&actions_at(&r, &ts, 0), 6, &dev)?;
+        let same = |v: Vec<f32>| v;
+        let z = agent.step_noise(
+            (&cur, &act),
+            (&real, &prev),
+            &single,
+            &mut Pcg64::seed_from_u64(9),
+            same,
+        )?;
+        let want = draw_noise(&mut Pcg64::seed_from_u64(9), n, SIDE);
+        assert_eq!(
+            z.flatten_all()?.to_vec1::<f32>()?,
+            want,
+            "K = 1 is one draw"
+        );
+
+        let k = 4;
+        let cfg = config(&["--ngf", "4", "--gdm-best-of", "4", "--motion-weight", "5"]);
+        let mut rng = Pcg64::seed_from_u64(9);
+        let draws: Vec<Vec<f32>> = (0..k).map(|_| draw_noise(&mut rng, n, SIDE)).collect();
+        let z = agent.step_noise(
+            (&cur, &act),
+            (&real, &prev),
+            &cfg,
+            &mut Pcg64::seed_from_u64(9),
+            same,
+        )?;
+        let got = z.flatten_all()?.to_vec1::<f32>()?;
+        // Each draw's score per sample, as the pixel losses weigh it.
+        let w = motion_weights(&real, &prev, 5.0)?;
+        let scores: Vec<Vec<f32>> = draws
+            .iter()
+            .map(|d| {
+                let z = Tensor::from_slice(d, (n, 1, SIDE, SIDE), &dev)?;
+                let diff = (agent.gdm.forward(&cur, &act, &z)? - &real)?;
+                let per = ((diff.abs()? * cfg.lambda_l1 as f64)?
+                    + (diff.sqr()? * cfg.lambda_l2 as f64)?)?;
+                (&w * per)?.flatten_from(1)?.sum(1)?.to_vec1()
+            })
+            .collect::<Result<_>>()?;
+        let mut not_first = 0;
+        for i in 0..n {
+            let best = (0..k)
+                .min_by(|&a, &b| scores[a][i].total_cmp(&scores[b][i]))
+                .expect("k > 0");
+            not_first += (best != 0) as usize;
+            assert_eq!(
+                got[i * PIX..(i + 1) * PIX],
+                draws[best][i * PIX..(i + 1) * PIX],
+                "sample {i}: draw {best} scores {:?}",
+                (0..k).map(|j| scores[j][i]).collect::<Vec<_>>()
+            );
+        }
+        assert!(
+            not_first > 0,
+            "the draws differ, so some sample takes a later one"
+        );
+        Ok(())
+    }
+
+    /// `--critic-step`: the critic judges the first generated frame with its action, or
+    /// the self-fed rollout's last frame with every action of the rollout; its action
+    /// input is sized for it, and one critic update runs on either.
+    #[test]
+    fn the_critic_judges_the_frame_its_step_names_with_the_actions_up_to_it() -> Result<()> {
         let r = replay();
         let (t, len) = (3u64, 3usize);
         for (step, judged_k) in [("first", 0usize), ("last", len - 1)] {
-            let cfg = Cli::parse_from([
-                "gats-train",
-                "--ngf",
-                "4",
-                "--rollout-len",
-                "3",
-                "--critic-step",
-                step,
-            ])
-            .config;
+            let cfg = config(&["--ngf", "4", "--rollout-len", "3", "--critic-step", step]);
             let mut rng = Pcg64::seed_from_u64(5);
             let agent = Agent::new(&cfg, 6, &Device::Cpu, &mut rng)?;
             let mut preds = Vec::new();
