@@ -72,6 +72,12 @@ impl Client {
         self.rt.block_on(self.inner.batch(ops))
     }
 
+    /// Steps or resets many sessions in one query, with the request's other fields
+    /// ([`crate::Client::batch_request`]).
+    pub fn batch_request(&self, req: BatchRequest) -> Result<BatchReply> {
+        self.rt.block_on(self.inner.batch_request(req))
+    }
+
     /// The RGB screen of a session.
     pub fn render(&self, env_id: u64) -> Result<RenderReply> {
         self.rt.block_on(self.inner.render(env_id))

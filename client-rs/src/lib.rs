@@ -475,6 +475,18 @@ impl Client {
     /// Steps or resets many sessions: one query per server holding some of them, the
     /// servers' at once; the results in the order of `ops`.
     pub async fn batch(&self, ops: Vec<BatchOp>) -> Result<BatchReply> {
+        self.batch_request(BatchRequest {
+            ops,
+            newest_frame: false,
+        })
+        .await
+    }
+
+    /// [`Client::batch`] with the request's other fields: with `newest_frame`, each step
+    /// result's `obs` is the session's newest frame alone (`[1, 84, 84]`), which the
+    /// caller stacks onto the previous observation's last three.
+    pub async fn batch_request(&self, req: BatchRequest) -> Result<BatchReply> {
+        let BatchRequest { ops, newest_frame } = req;
         let mut groups: Vec<(String, Vec<usize>, Vec<BatchOp>)> = Vec::new();
         for (i, op) in ops.into_iter().enumerate() {
             let owner = self.fleet.owner(op.env_id);
@@ -490,7 +502,7 @@ impl Client {
             let (owner, _, ops) = groups.pop().unwrap_or_default();
             let key = self.fleet.keys_of(&owner).batch();
             return self
-                .call_on(&owner, &key, Some(&BatchRequest { ops }))
+                .call_on(&owner, &key, Some(&BatchRequest { ops, newest_frame }))
                 .await;
         }
         let mut tasks = tokio::task::JoinSet::new();
@@ -500,7 +512,7 @@ impl Client {
             tasks.spawn(async move {
                 let key = client.fleet.keys_of(&owner).batch();
                 let r: Result<BatchReply> = client
-                    .call_on(&owner, &key, Some(&BatchRequest { ops }))
+                    .call_on(&owner, &key, Some(&BatchRequest { ops, newest_frame }))
                     .await;
                 (at, r)
             });

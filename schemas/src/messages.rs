@@ -526,11 +526,16 @@ pub struct BatchOp {
 }
 
 /// `env/batch` request: many sessions stepped or reset in one query, run in parallel.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BatchRequest {
     /// The operations; each env id at most once.
     pub ops: Vec<BatchOp>,
+    /// Step results carry each session's newest frame only (`obs` of shape `[1, 84, 84]`,
+    /// a quarter of the bytes): the frames before it are the previous observation's
+    /// last three, which the client holds. Reset results carry the whole stack as ever.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub newest_frame: bool,
 }
 
 /// Result of one batch operation: exactly one of `ok` and `error` is present.

@@ -166,6 +166,19 @@ fn golden_vectors_match() {
                         seed: Some(7),
                     },
                 ],
+                newest_frame: false,
+            },
+        ),
+        check(
+            "batch_request_newest",
+            BatchRequest {
+                ops: vec![BatchOp {
+                    env_id: 1,
+                    action: Some(2),
+                    reset: false,
+                    seed: None,
+                }],
+                newest_frame: true,
             },
         ),
         check(

@@ -434,17 +434,64 @@ fn an_oversized_batch_is_refused_and_the_server_keeps_serving() {
         .chain(1_000_000..1_040_000)
         .map(op)
         .collect();
-    let got = call(&svc, &k.batch(), &BatchRequest { ops: ops.clone() });
+    let got = call(
+        &svc,
+        &k.batch(),
+        &BatchRequest {
+            ops: ops.clone(),
+            ..Default::default()
+        },
+    );
     assert_eq!(code(&got), Some(ErrorCode::InvalidArgument));
     // Within the limit, unknown ids are per-op errors and the known one steps.
     let small = BatchRequest {
         ops: ops[..40].to_vec(),
+        ..Default::default()
     };
     let reply: BatchReply = decode(&call(&svc, &k.batch(), &small).unwrap()).unwrap();
     assert!(reply.results[0].ok.is_some());
     assert!(reply.results[1..]
         .iter()
         .all(|r| r.error.as_ref().map(|e| e.code) == Some(ErrorCode::UnknownEnv)));
+}
+
+/// `newest_frame`: a batch's step results carry each session's newest frame alone,
+/// which stacked onto the previous observation's last three is the whole stack a plain
+/// batch answers; its reset results carry the whole stack.
+#[test]
+fn a_newest_frame_batch_answers_steps_with_the_frame_that_completes_the_stack() {
+    let svc = copy_service();
+    let k = svc.keys().clone();
+    let [plain, newest] = [0, 1].map(|_| session(&svc, EnvKind::Real, Phase::NeverReset));
+    let batch = |env_id: u64, newest_frame: bool, action: Option<i64>| -> StepReply {
+        let op = BatchOp {
+            env_id,
+            action,
+            reset: action.is_none(),
+            seed: action.is_none().then_some(7),
+        };
+        let req = BatchRequest {
+            ops: vec![op],
+            newest_frame,
+        };
+        let mut reply: BatchReply = decode(&call(&svc, &k.batch(), &req).unwrap()).unwrap();
+        reply.results.remove(0).ok.expect("the op ran")
+    };
+    let full = batch(plain, false, None);
+    let reset = batch(newest, true, None);
+    assert_eq!(reset.obs, full.obs, "a reset answers the whole stack");
+    let pix = 84 * 84;
+    let mut stack = reset.obs.data;
+    for t in 0..40 {
+        let action = Some([0, 2, 3, 1][t % 4]);
+        let want = batch(plain, false, action);
+        let got = batch(newest, true, action);
+        assert_eq!(got.obs.shape, vec![1, 84, 84]);
+        assert_eq!((got.reward, got.terminated), (want.reward, want.terminated));
+        stack.drain(..pix);
+        stack.extend_from_slice(&got.obs.data);
+        assert_eq!(stack, want.obs.data, "step {t}: the stack");
+    }
 }
 
 /// Ids are random and below 2^53, and a restarted server (a new service) knows none of
@@ -582,6 +629,7 @@ fn a_batchs_model_steps_run_at_once_on_kept_threads() {
                 seed: None,
             })
             .collect(),
+        ..Default::default()
     };
     let mut threads = std::collections::HashSet::new();
     for _ in 0..3 {
@@ -817,6 +865,7 @@ fn a_watched_session_tells_every_operation_in_order_and_an_unwatched_one_nothing
                     seed: None,
                 },
             ],
+            ..Default::default()
         },
     )
     .unwrap();

@@ -130,6 +130,17 @@ fn reset_as_step(r: ResetReply) -> StepReply {
     }
 }
 
+/// `obs` cut to its newest frame (a batch's `newest_frame`): shape `[1, ...]`, the last
+/// of its `shape[0]` frames.
+fn keep_newest_frame(obs: &mut Observation) {
+    let frames = obs.shape.first().copied().unwrap_or(1).max(1) as usize;
+    let frame = obs.data.len() / frames;
+    obs.data.drain(..obs.data.len() - frame);
+    if let Some(n) = obs.shape.first_mut() {
+        *n = 1;
+    }
+}
+
 /// The first 12 hex digits of a digest, for messages.
 fn short_digest(d: &str) -> &str {
     d.get(..12).unwrap_or(d)
@@ -796,13 +807,19 @@ impl<S: Simulator> Service<S> {
         }
         let results = results
             .into_iter()
-            .map(|r| {
-                r.into_inner()
+            .zip(&req.ops)
+            .map(|(r, op)| {
+                let mut r = r
+                    .into_inner()
                     .unwrap_or_else(|p| p.into_inner())
                     .unwrap_or_else(|| BatchResult {
                         ok: None,
                         error: Some(err(ErrorCode::Internal, "the op was not run")),
-                    })
+                    });
+                if let (true, false, Some(ok)) = (req.newest_frame, op.reset, &mut r.ok) {
+                    keep_newest_frame(&mut ok.obs);
+                }
+                r
             })
             .collect();
         Ok(BatchReply { results })
