@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -82,6 +85,46 @@ def test_vector_env_steps_and_autoresets_next_step(env_kwargs: dict[str, str]) -
     assert list(infos["elapsed_steps"]) == [0, 0, 0]
     venv.close()
     single.close()
+
+
+def test_vector_env_stacks_newest_frames_into_the_observations_of_whole_stacks(
+    env_kwargs: dict[str, str],
+) -> None:
+    # Sticky actions on and a short episode: the steps and the autoresets of both agree.
+    kw = {"max_episode_steps": 6, **env_kwargs}
+    newest = gats_client.RealPongVectorEnv(num_envs=3, **kw)
+    plain = gats_client.RealPongVectorEnv(num_envs=3, newest_frame=False, **kw)
+    shapes: dict[str, list[int]] = {"newest": [], "plain": []}
+    Batch = Callable[..., list[dict[str, Any]]]
+
+    def spy(batch: Batch, seen: list[int]) -> Batch:
+        """``batch``, noting how many frames each result's observation holds."""
+
+        def spied(ops: list[dict[str, Any]], newest_frame: bool = False) -> list[dict[str, Any]]:
+            results = batch(ops, newest_frame)
+            seen.extend(int(r["ok"]["obs"]["shape"][0]) for r in results)
+            return results
+
+        return spied
+
+    newest.conn.batch = spy(newest.conn.batch, shapes["newest"])  # type: ignore[method-assign]
+    plain.conn.batch = spy(plain.conn.batch, shapes["plain"])  # type: ignore[method-assign]
+    a, _ = newest.reset(seed=3)
+    b, _ = plain.reset(seed=3)
+    np.testing.assert_array_equal(a, b)
+    rng = np.random.default_rng(1)
+    for t in range(16):
+        actions = rng.integers(0, 6, 3)
+        a, ra, ta, ua, _ = newest.step(actions)
+        b, rb, tb, ub, _ = plain.step(actions)
+        np.testing.assert_array_equal(a, b, err_msg=f"step {t}")
+        assert (ra == rb).all() and (ta == tb).all() and (ua == ub).all()
+        a[:] = 0  # the caller's copy: writing to it leaves the next stacks alone
+    # Steps came back as newest frames, resets (the first and the autoresets) as stacks.
+    assert shapes["newest"].count(1) == 3 * 14 and shapes["newest"].count(4) == 3 * 3
+    assert set(shapes["plain"]) == {4}
+    newest.close()
+    plain.close()
 
 
 def test_make_with_module_prefix_registers(env_kwargs: dict[str, str]) -> None:

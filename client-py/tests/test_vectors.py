@@ -59,7 +59,9 @@ def test_client_requests_encode_to_the_golden_bytes() -> None:
     assert protocol.encode(protocol.reset_request()) == golden("reset_request_empty")
     assert protocol.encode(protocol.step_request(3)) == golden("step_request")
     ops = [protocol.batch_op(1, action=2), protocol.batch_op(2, reset=True, seed=7)]
-    assert protocol.encode({"ops": ops}) == golden("batch_request")
+    assert protocol.encode(protocol.batch_request(ops)) == golden("batch_request")
+    newest = protocol.batch_request([protocol.batch_op(1, action=2)], newest_frame=True)
+    assert protocol.encode(newest) == golden("batch_request_newest")
 
 
 def test_replies_decode_to_arrays() -> None:

@@ -395,16 +395,18 @@ class Connection:
             "is gats-serve running with that --namespace?"
         )
 
-    def batch(self, ops: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    def batch(self, ops: list[dict[str, Any]], newest_frame: bool = False) -> list[dict[str, Any]]:
         """Steps or resets many sessions (``protocol.batch_op``s): one query to each server
         holding some of them, all sent before any reply is awaited; the results in the
-        order of ``ops``."""
+        order of ``ops``. With ``newest_frame`` a step result's ``obs`` is the session's
+        newest frame alone (shape ``[1, 84, 84]``), for a caller that keeps the stacks."""
         groups: dict[str, list[int]] = {}
         for i, op in enumerate(ops):
             groups.setdefault(self.owner(op["env_id"]), []).append(i)
         sent = []
         for server, at in groups.items():
-            key, payload = self.keys.server(server).batch(), protocol.encode({"ops": [ops[i] for i in at]})
+            body = protocol.batch_request([ops[i] for i in at], newest_frame)
+            key, payload = self.keys.server(server).batch(), protocol.encode(body)
             sent.append((at, key, payload, server, self._send(key, payload, server)))
         results: list[dict[str, Any]] = [{}] * len(ops)
         failed: GatsError | None = None

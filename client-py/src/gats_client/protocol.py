@@ -141,6 +141,15 @@ def batch_op(
     return {"env_id": int(env_id), **stream_op(action, reset, seed)}
 
 
+def batch_request(ops: list[dict[str, Any]], newest_frame: bool = False) -> dict[str, Any]:
+    """A ``BatchRequest`` of ``batch_op``s; ``newest_frame`` asks for step results that carry
+    each session's newest frame alone."""
+    body: dict[str, Any] = {"ops": ops}
+    if newest_frame:
+        body["newest_frame"] = True
+    return body
+
+
 def stream_op(action: int | None = None, reset: bool = False, seed: int | None = None) -> dict[str, Any]:
     """A ``StreamOp``: a step of ``action``, or a reset (with ``seed``)."""
     op: dict[str, Any] = {}

@@ -63,7 +63,12 @@ def stack_infos(infos: list[dict[str, Any]]) -> dict[str, Any]:
 class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt.NDArray[Any]]):
     """``num_envs`` real Pong sessions; keywords as :class:`gats_client.RealPongEnv`. Among
     several servers the sub-envs are spread (each placed on the least loaded), unless
-    ``server`` names one for all; a step is one batch per server, all at once."""
+    ``server`` names one for all; a step is one batch per server, all at once.
+
+    ``newest_frame`` (default on): a step's reply carries each sub-env's newest frame
+    alone, a quarter of the bytes, and the vector env stacks it onto the previous
+    observation's last three (the observations are the same). Off, and with ``stream``,
+    every reply carries the whole stacks."""
 
     metadata: dict[str, Any] = {  # noqa: RUF012
         "render_modes": [],
@@ -82,6 +87,7 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         render_mode: str | None = None,
         stream: bool = False,
         server: str | None = None,
+        newest_frame: bool = True,
         **options: Any,
     ) -> None:
         if num_envs < 1:
@@ -105,6 +111,9 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self._needs_reset = np.zeros(num_envs, dtype=bool)
+        self._newest_frame = newest_frame and not stream
+        # The last observations, which newest-frame replies complete.
+        self._last: ArrayU8 | None = None
         self._closed = False
         self._streams: list[Streamer] = []
         if stream:
@@ -123,19 +132,36 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
                 streamer.send(sop)
             return [s.receive(sop) for s, sop in zip(self._streams, sops, strict=True)]
         out = []
-        for r in self.conn.batch(ops):
+        for r in self.conn.batch(ops, newest_frame=self._newest_frame):
             if r.get("error") is not None:
                 raise from_body(r["error"])
             out.append(r["ok"])
         return out
 
     def _collect(self, results: list[dict[str, Any]]) -> tuple[ArrayU8, dict[str, Any]]:
-        # Each observation's bytes copied once, straight into the batch.
-        first = protocol.to_array(results[0]["obs"])
-        obs = np.empty((len(results), *first.shape), dtype=np.uint8)
-        obs[0] = first
-        for i, r in enumerate(results[1:], 1):
-            obs[i] = protocol.array_view(r["obs"], first.shape)
+        # Each observation's bytes copied once, straight into the batch; a newest frame
+        # (a step's reply with newest_frame) after the last observation's last three.
+        shape = self.single_observation_space.shape
+        assert shape is not None
+        obs = np.empty((len(results), *shape), dtype=np.uint8)
+        bodies = [r["obs"] for r in results]
+        last = self._last
+        newest = [i for i, b in enumerate(bodies) if b["shape"][0] != shape[0]] if last is not None else []
+        if last is not None and newest:
+            # The previous observations' last frames, every row in one copy.
+            if len(newest) == len(bodies):
+                obs[:, :-1] = last
+            else:
+                obs[newest, :-1] = last[newest]
+        one, rows = (1, *shape[1:]), set(newest)
+        for i, body in enumerate(bodies):
+            if i in rows:
+                obs[i, -1:] = protocol.array_view(body, one)
+            else:
+                obs[i] = protocol.array_view(body, shape)
+        # What the next newest frames complete, kept apart from what the caller gets
+        # (and may write to).
+        self._last = obs[:, 1:].copy() if self._newest_frame else None
         return obs, stack_infos([r["info"] for r in results])
 
     def reset(
