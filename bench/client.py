@@ -2,7 +2,9 @@
 
 - in-process ``ALE/Pong-v5`` + AtariPreprocessing + FrameStackObservation (one env);
 - ``gats/RealPong-v0`` over Zenoh, one env stepped sequentially (latency p50/p99);
-- the gats vector env with 8 and 16 sub-envs (one batched query per step);
+- the gats vector env with 8 and 16 sub-envs (one batched query per step), and the
+  16-env one with ``newest_frame=False`` (replies carry whole stacks, not each sub-env's
+  newest frame) beside it;
 - the same single env and 16-env vector env with ``stream=True`` (steps published and
   answered on the session's event stream), each beside its query-stepped twin;
 - EnvPool 1.2.5 in-process, 16 Pong-v5 envs on 2 threads: the fastest engine a user would
@@ -11,11 +13,12 @@
 
     .venv/bin/python bench/client.py --endpoint tcp/127.0.0.1:7447 [--rounds 5] [--steps 1500]
 
-Needs a running release server that lets one client hold the 42 sessions this opens at
+Needs a running release server that lets one client hold the 58 sessions this opens at
 once (``bench/run`` starts one with ``--max-sessions-per-client 128``; the default is 32).
 Rounds are interleaved.
 Prints ``ROW <name> <value> <in-process value> <ratio>`` lines; for throughput the
-ratio is gats / in-process (goal >= 1.0 for the vector env).
+ratio is gats / in-process (goal >= 1.0 for the vector env); the ratios of the
+whole-stacks and EnvPool rows are medians of the rounds' ratios.
 """
 
 from __future__ import annotations
@@ -35,8 +38,9 @@ import gats_client
 
 gym.register_envs(ale_py)
 
-# Sessions open at once: the single env, the 8- and 16-env vector envs and the streamed pair.
-SESSIONS = 1 + 8 + 16 + 1 + 16
+# Sessions open at once: the single env, the 8- and 16-env vector envs, the 16-env one
+# answered whole stacks and the streamed pair.
+SESSIONS = 1 + 8 + 16 + 16 + 1 + 16
 
 
 def envpool_round(pool: Any, steps: int, rng: np.random.Generator) -> float:
@@ -57,6 +61,12 @@ def make_envpool() -> Any:
     pool = envpool.make("Pong-v5", env_type="gymnasium", num_envs=16, batch_size=16, num_threads=2)
     pool.reset()
     return pool
+
+
+def per_round(a: list[float], b: list[float]) -> float:
+    """The median over rounds of a / b, each round's pair measured minutes closer than
+    the medians of the two sides are."""
+    return statistics.median(x / y for x, y in zip(a, b, strict=True))
 
 
 def pct(xs: list[float], q: float) -> float:
@@ -82,8 +92,10 @@ def main() -> None:
         )
     remote.reset(seed=0)
     vecs = {n: gats_client.RealPongVectorEnv(n, endpoint=args.endpoint) for n in (8, 16)}
-    for v in vecs.values():
+    stacks = gats_client.RealPongVectorEnv(16, endpoint=args.endpoint, newest_frame=False)
+    for v in (*vecs.values(), stacks):
         v.reset(seed=0)
+    stacks_rate: list[float] = []
     streamed = gats_client.RealPongEnv(endpoint=args.endpoint, stream=True)
     streamed.reset(seed=0)
     svec = gats_client.RealPongVectorEnv(16, endpoint=args.endpoint, stream=True)
@@ -107,6 +119,7 @@ def main() -> None:
         remote_rate.append(len(lat) / sum(lat))
         for n, v in vecs.items():
             vec_rate[n].append(vector_round(v, args.steps * 2, rng))
+        stacks_rate.append(vector_round(stacks, args.steps * 2, rng))
         lat = single_round(streamed, args.steps, rng)
         stream_lat += lat
         stream_rate.append(len(lat) / sum(lat))
@@ -134,10 +147,13 @@ def main() -> None:
     print(f"ROW streamed_vs_query_sequential_steps_per_s {sr:.0f} {r:.0f} {sr / r:.2f}")
     sv, qv = statistics.median(svec_rate), statistics.median(vec_rate[16])
     print(f"ROW streamed_vs_query_vector16_steps_per_s {sv:.0f} {qv:.0f} {sv / qv:.2f}")
+    st, ratio = statistics.median(stacks_rate), per_round(vec_rate[16], stacks_rate)
+    print(f"ROW newest_vs_stacks_vector16_steps_per_s {qv:.0f} {st:.0f} {ratio:.2f}")
     if pool_rate:
-        m, ep = statistics.median(vec_rate[16]), statistics.median(pool_rate)
-        print(f"ROW vector16_vs_envpool16_steps_per_s {m:.0f} {ep:.0f} {m / ep:.2f}")
+        ep, ratio = statistics.median(pool_rate), per_round(vec_rate[16], pool_rate)
+        print(f"ROW vector16_vs_envpool16_steps_per_s {qv:.0f} {ep:.0f} {ratio:.2f}")
     remote.close()
+    stacks.close()
     streamed.close()
     svec.close()
     for v in vecs.values():
