@@ -2,9 +2,10 @@
 //! release `gats-serve` on loopback and the same model loaded in this process, stepped in
 //! turns, step by step (which side goes first alternates too). Each round times `--steps`
 //! batched dream steps of N sessions through the Rust client (one `env/batch` query per
-//! step, the vector env's path) and as many in-process `Nets::dream` calls at batch N on
-//! the sessions' own states, with the server's noise, each served step beside an
-//! in-process one; the ratio is taken within each round, and its median printed.
+//! step, answered with the newest frames: the Python vector env's path) and as many
+//! in-process `Nets::dream` calls at batch N on the sessions' own states, with the
+//! server's noise, each served step beside an in-process one; the ratio is taken within
+//! each round, and its median printed.
 //!
 //! ```text
 //! cargo bench -p gats-server --bench served_dream -- [--rounds 9] [--steps 8] [--model DIR]
@@ -19,7 +20,7 @@ mod common;
 mod support;
 
 use common::{arg, median};
-use gats_client::gats_schemas::{BatchOp, EnvKind};
+use gats_client::gats_schemas::{BatchOp, BatchRequest, EnvKind};
 use gats_client::{blocking, ConnectOptions};
 use gats_server::nets::{draw_noise, Nets, Precision, SIDE};
 use rand::{Rng, SeedableRng};
@@ -71,7 +72,10 @@ fn main() -> anyhow::Result<()> {
             for op in ops.iter_mut() {
                 op.action = Some(rng.gen_range(0..6));
             }
-            let reply = client.batch(ops.clone())?;
+            let reply = client.batch_request(BatchRequest {
+                ops: ops.clone(),
+                newest_frame: true,
+            })?;
             for (op, r) in ops.iter_mut().zip(reply.results) {
                 let ok =
                     r.ok.ok_or_else(|| anyhow::anyhow!("step failed: {:?}", r.error))?;
