@@ -19,6 +19,18 @@ pub mod plan;
 pub mod serve;
 pub mod sim;
 
+/// Logs to stderr at the levels `RUST_LOG` names, else at `default` (an `EnvFilter`
+/// directive such as `info`). Call once, early in `main` of a binary.
+pub fn init_logging(default: &str) {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| default.into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 /// Keeps freed memory mapped instead of returning it to the OS within milliseconds
 /// (mimalloc's default purge delay): a training or serving step frees and reallocates the
 /// same multi-megabyte tensors every time, and re-faulting those pages (the kernel zeroes

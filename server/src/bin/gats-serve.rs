@@ -109,13 +109,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> anyhow::Result<()> {
     gats_server::keep_freed_memory();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    gats_server::init_logging("info,zenoh=warn");
     let args = Args::parse();
     args.precision.apply()?;
     gats_schemas::validate_namespace(&args.namespace).map_err(anyhow::Error::msg)?;

@@ -468,12 +468,7 @@ fn given(id: &str) -> bool {
 
 fn main() -> anyhow::Result<()> {
     gats_server::keep_freed_memory();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    gats_server::init_logging("info");
     let args = Args::parse();
     let infers = matches!(
         args.cmd,
