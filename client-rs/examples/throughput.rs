@@ -22,15 +22,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let ids: Vec<u64> = (0..k)
         .map(|_| client.create(EnvKind::Real, None).map(|c| c.env_id))
         .collect::<Result<_, _>>()?;
-    let mut ops: Vec<BatchOp> = ids
-        .iter()
-        .map(|&env_id| BatchOp {
-            env_id,
-            action: None,
-            reset: true,
-            seed: Some(env_id),
-        })
-        .collect();
+    let mut ops: Vec<BatchOp> = ids.iter().map(|&id| BatchOp::reset(id, Some(id))).collect();
     client.batch(ops.clone())?;
     let (mut steps, mut bytes, mut t) = (0usize, 0usize, 0u64);
     let start = Instant::now();

@@ -525,6 +525,28 @@ pub struct BatchOp {
     pub seed: Option<u64>,
 }
 
+impl BatchOp {
+    /// A step of session `env_id` by `action`.
+    pub fn step(env_id: u64, action: i64) -> BatchOp {
+        BatchOp {
+            env_id,
+            action: Some(action),
+            reset: false,
+            seed: None,
+        }
+    }
+
+    /// A reset of session `env_id`, seeded with `seed` (else its stream goes on).
+    pub fn reset(env_id: u64, seed: Option<u64>) -> BatchOp {
+        BatchOp {
+            env_id,
+            action: None,
+            reset: true,
+            seed,
+        }
+    }
+}
+
 /// `env/batch` request: many sessions stepped or reset in one query, run in parallel.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -52,15 +52,7 @@ fn main() -> anyhow::Result<()> {
         let ids: Vec<u64> = (0..n)
             .map(|_| client.create(EnvKind::Dream, None).map(|c| c.env_id))
             .collect::<Result<_, _>>()?;
-        let mut ops: Vec<BatchOp> = ids
-            .iter()
-            .map(|&env_id| BatchOp {
-                env_id,
-                action: None,
-                reset: true,
-                seed: Some(env_id),
-            })
-            .collect();
+        let mut ops: Vec<BatchOp> = ids.iter().map(|&id| BatchOp::reset(id, Some(id))).collect();
         // The in-process states: the sessions' own first observations.
         let mut states = Vec::new();
         for r in client.batch(ops.clone())?.results {

@@ -464,12 +464,9 @@ fn a_newest_frame_batch_answers_steps_with_the_frame_that_completes_the_stack() 
     let k = svc.keys().clone();
     let [plain, newest] = [0, 1].map(|_| session(&svc, EnvKind::Real, Phase::NeverReset));
     let batch = |env_id: u64, newest_frame: bool, action: Option<i64>| -> StepReply {
-        let op = BatchOp {
-            env_id,
-            action,
-            reset: action.is_none(),
-            seed: action.is_none().then_some(7),
-        };
+        let op = action.map_or(BatchOp::reset(env_id, Some(7)), |a| {
+            BatchOp::step(env_id, a)
+        });
         let req = BatchRequest {
             ops: vec![op],
             newest_frame,
