@@ -264,6 +264,14 @@ fn pixel_losses(
     }
 }
 
+/// Each sample's pixel losses of `pred` against `real` as `--gdm-best-of` ranks them:
+/// λ1·|d| + λ2·d² at every pixel, weighted by `w`, summed over the sample's pixels.
+fn sample_scores(pred: &Tensor, real: &Tensor, w: &Tensor, cfg: &Config) -> Result<Vec<f32>> {
+    let d = (pred - real)?;
+    let per = ((d.abs()? * cfg.lambda_l1 as f64)? + (d.sqr()? * cfg.lambda_l2 as f64)?)?;
+    (w * per)?.flatten_from(1)?.sum(1)?.to_vec1()
+}
+
 fn huber(x: &Tensor, delta: f32) -> Result<Tensor> {
     let a = x.abs()?;
     let quad = (x.sqr()? * 0.5)?;
@@ -733,9 +741,7 @@ impl Agent {
         let cur = cur.detach();
         let score = |z: &[f32]| -> Result<Vec<f32>> {
             let z = Tensor::from_slice(z, shape, dev)?;
-            let d = (self.gdm.forward(&cur, act, &z)?.detach() - real)?;
-            let per = ((d.abs()? * cfg.lambda_l1 as f64)? + (d.sqr()? * cfg.lambda_l2 as f64)?)?;
-            (&w * per)?.flatten_from(1)?.sum(1)?.to_vec1()
+            sample_scores(&self.gdm.forward(&cur, act, &z)?.detach(), real, &w, cfg)
         };
         let mut best_score = score(&best)?;
         let first: f32 = best_score.iter().sum();
@@ -962,43 +968,27 @@ mod tests {
         let single = config(&["--ngf", "4"]);
         let agent = Agent::new(&single, 6, &dev, &mut Pcg64::seed_from_u64(3))?;
         let act = one_hot(&actions_at(&r, &ts, 0), 6, &dev)?;
-        let same = |v: Vec<f32>| v;
-        let z = agent.step_noise(
-            (&cur, &act),
-            (&real, &prev),
-            &single,
-            &mut Pcg64::seed_from_u64(9),
-            same,
-        )?;
+        // The planes step_noise picks under `cfg`, its draws from seed 9.
+        let picked = |cfg: &Config| -> Result<Vec<f32>> {
+            let mut rng = Pcg64::seed_from_u64(9);
+            let z = agent.step_noise((&cur, &act), (&real, &prev), cfg, &mut rng, |v| v)?;
+            z.flatten_all()?.to_vec1()
+        };
         let want = draw_noise(&mut Pcg64::seed_from_u64(9), n, SIDE);
-        assert_eq!(
-            z.flatten_all()?.to_vec1::<f32>()?,
-            want,
-            "K = 1 is one draw"
-        );
+        assert_eq!(picked(&single)?, want, "K = 1 is one draw");
 
         let k = 4;
         let cfg = config(&["--ngf", "4", "--gdm-best-of", "4", "--motion-weight", "5"]);
         let mut rng = Pcg64::seed_from_u64(9);
         let draws: Vec<Vec<f32>> = (0..k).map(|_| draw_noise(&mut rng, n, SIDE)).collect();
-        let z = agent.step_noise(
-            (&cur, &act),
-            (&real, &prev),
-            &cfg,
-            &mut Pcg64::seed_from_u64(9),
-            same,
-        )?;
-        let got = z.flatten_all()?.to_vec1::<f32>()?;
-        // Each draw's score per sample, as the pixel losses weigh it.
+        let got = picked(&cfg)?;
+        // Each draw's score per sample, its frame from the GDM.
         let w = motion_weights(&real, &prev, 5.0)?;
         let scores: Vec<Vec<f32>> = draws
             .iter()
             .map(|d| {
                 let z = Tensor::from_slice(d, (n, 1, SIDE, SIDE), &dev)?;
-                let diff = (agent.gdm.forward(&cur, &act, &z)? - &real)?;
-                let per = ((diff.abs()? * cfg.lambda_l1 as f64)?
-                    + (diff.sqr()? * cfg.lambda_l2 as f64)?)?;
-                (&w * per)?.flatten_from(1)?.sum(1)?.to_vec1()
+                sample_scores(&agent.gdm.forward(&cur, &act, &z)?, &real, &w, &cfg)
             })
             .collect::<Result<_>>()?;
         let mut not_first = 0;
