@@ -125,6 +125,18 @@ impl Fleet {
         }
     }
 
+    /// Whether server `id` lists the optional request field `feature` in its `info`
+    /// (`InfoReply::features`); for "" (the unscoped keys), whether every known server
+    /// does. A server this client has no `info` of is taken not to.
+    pub(crate) fn accepts(&self, id: &str, feature: &str) -> bool {
+        let servers = lock(&self.servers);
+        let lists = |s: &InfoReply| s.features.iter().any(|f| f == feature);
+        match servers.iter().find(|s| s.server_id == id) {
+            Some(s) => lists(s),
+            None => id.is_empty() && !servers.is_empty() && servers.iter().all(lists),
+        }
+    }
+
     pub(crate) fn set_owner(&self, env_id: u64, server_id: &str) {
         lock(&self.owners).insert(env_id, server_id.to_string());
     }
@@ -213,6 +225,7 @@ mod tests {
             max_sessions_per_client: 32,
             idle_timeout_s: 300.0,
             max_payload_bytes: 1 << 20,
+            features: vec![],
             model: Some(ModelInfo {
                 kind: "nets".into(),
                 path: "m".into(),
@@ -292,5 +305,24 @@ mod tests {
         f.forget(7);
         f.set_servers(vec![server("a", 0, 0, "d")]);
         assert_eq!(f.owner(7), "a");
+    }
+
+    #[test]
+    fn a_request_feature_goes_only_to_servers_that_list_it() {
+        let f = Fleet::new(Keys::new("t"));
+        assert!(!f.accepts("", "newest_frame"), "no server known");
+        let mut new = server("a", 0, 0, "d");
+        new.features = vec!["newest_frame".into()];
+        f.set_servers(vec![new.clone(), server("b", 0, 0, "d")]);
+        assert!(f.accepts("a", "newest_frame"));
+        assert!(!f.accepts("a", "other"));
+        assert!(!f.accepts("b", "newest_frame"), "b predates it");
+        assert!(!f.accepts("c", "newest_frame"), "no info of c");
+        assert!(
+            !f.accepts("", "newest_frame"),
+            "the unscoped keys reach b too"
+        );
+        f.set_servers(vec![new]);
+        assert!(f.accepts("", "newest_frame"));
     }
 }

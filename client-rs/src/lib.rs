@@ -484,9 +484,12 @@ impl Client {
 
     /// [`Client::batch`] with the request's other fields: with `newest_frame`, each step
     /// result's `obs` is the session's newest frame alone (`[1, 84, 84]`), which the
-    /// caller stacks onto the previous observation's last three.
+    /// caller stacks onto the previous observation's last three. It is asked only of
+    /// servers that list it in their `info` ([`NEWEST_FRAME`] in `features`); an older
+    /// server's results carry whole stacks, which the caller tells by `obs.shape[0]`.
     pub async fn batch_request(&self, req: BatchRequest) -> Result<BatchReply> {
         let BatchRequest { ops, newest_frame } = req;
+        let newest_on = |owner: &str| newest_frame && self.fleet.accepts(owner, NEWEST_FRAME);
         let mut groups: Vec<(String, Vec<usize>, Vec<BatchOp>)> = Vec::new();
         for (i, op) in ops.into_iter().enumerate() {
             let owner = self.fleet.owner(op.env_id);
@@ -501,6 +504,7 @@ impl Client {
         if groups.len() <= 1 {
             let (owner, _, ops) = groups.pop().unwrap_or_default();
             let key = self.fleet.keys_of(&owner).batch();
+            let newest_frame = newest_on(&owner);
             return self
                 .call_on(&owner, &key, Some(&BatchRequest { ops, newest_frame }))
                 .await;
@@ -509,6 +513,7 @@ impl Client {
         let n: usize = groups.iter().map(|g| g.1.len()).sum();
         for (owner, at, ops) in groups {
             let client = self.clone();
+            let newest_frame = newest_on(&owner);
             tasks.spawn(async move {
                 let key = client.fleet.keys_of(&owner).batch();
                 let r: Result<BatchReply> = client
@@ -692,6 +697,7 @@ fn placeholder_info() -> InfoReply {
         max_sessions_per_client: 0,
         idle_timeout_s: 0.0,
         max_payload_bytes: 0,
+        features: vec![],
         model: None,
     }
 }

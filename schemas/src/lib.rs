@@ -20,6 +20,14 @@ pub use messages::*;
 /// Version of the wire protocol. Bumped on any change that an old peer would misread.
 pub const PROTOCOL_VERSION: u32 = 2;
 
+/// `BatchRequest::newest_frame`: step results carry each session's newest frame alone.
+pub const NEWEST_FRAME: &str = "newest_frame";
+
+/// The optional request fields this version of the protocol has added since
+/// [`PROTOCOL_VERSION`] was last bumped, as a server of this crate lists them in
+/// `InfoReply::features`.
+pub const FEATURES: &[&str] = &[NEWEST_FRAME];
+
 /// Why a payload could not be turned into a message.
 #[derive(Debug, thiserror::Error)]
 pub enum CodecError {

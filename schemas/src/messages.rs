@@ -203,6 +203,11 @@ pub struct InfoReply {
     pub idle_timeout_s: f64,
     /// Largest request payload accepted, in bytes.
     pub max_payload_bytes: u64,
+    /// Optional request fields added within this protocol version that the server
+    /// accepts ([`crate::FEATURES`]). A server that predates one rejects it as an
+    /// unknown field, so a client sends it only to servers that list it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub features: Vec<String>,
     /// The learned model served (dream, paired and plan need one).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<ModelInfo>,

@@ -80,6 +80,7 @@ fn golden_vectors_match() {
                 max_sessions_per_client: 32,
                 idle_timeout_s: 300.0,
                 max_payload_bytes: 1 << 20,
+                features: vec![],
                 model: None,
             },
         ),
@@ -337,6 +338,7 @@ fn golden_vectors_match() {
                 max_sessions_per_client: 32,
                 idle_timeout_s: 300.0,
                 max_payload_bytes: 1 << 20,
+                features: FEATURES.iter().map(|f| f.to_string()).collect(),
                 model: Some(ModelInfo {
                     kind: "emulator".into(),
                     path: "emulator".into(),

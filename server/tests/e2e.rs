@@ -417,3 +417,155 @@ async fn the_async_client_follows_a_sessions_events() {
         "{quiet:?}"
     );
 }
+
+/// A server of protocol version 2 from before `BatchRequest::newest_frame`: its `info`
+/// lists no features, and its batch requests are strict, an unknown field refused with
+/// `bad_request` as every request of the protocol is. A client asking for newest frames
+/// sends it a plain batch and is answered whole stacks.
+async fn server_before_newest_frames(namespace: &str) -> (zenoh::Session, String) {
+    use gats_client::gats_schemas::{
+        decode, encode, BatchReply, BatchResult, Dtype, ErrorBody, InfoReply, Keys, Observation,
+        StepInfo, StepReply, PROTOCOL_VERSION,
+    };
+    #[derive(serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct OldBatchRequest {
+        ops: Vec<BatchOp>,
+    }
+    let endpoint = format!("tcp/127.0.0.1:{}", support::free_port());
+    let config = gats_server::serve::zenoh_config(&gats_server::serve::ZenohOptions {
+        config_file: None,
+        listen: Some(vec![endpoint.clone()]),
+        connect: vec![],
+        max_message_bytes: None,
+    })
+    .unwrap();
+    let old = zenoh::open(config).await.unwrap();
+    let keys = Keys::new(namespace);
+    let id = "old-1";
+    let info = encode(&InfoReply {
+        server: "gats-serve".into(),
+        server_id: id.into(),
+        server_version: "0.1.0".into(),
+        protocol_version: PROTOCOL_VERSION,
+        namespace: namespace.into(),
+        env_kinds: vec![EnvKind::Real],
+        sessions: 2,
+        max_sessions: 64,
+        model_queue: 0,
+        plans_served: 0,
+        max_sessions_per_client: 32,
+        idle_timeout_s: 300.0,
+        max_payload_bytes: 1 << 20,
+        features: vec![],
+        model: None,
+    })
+    .unwrap();
+    std::mem::forget(
+        old.liveliness()
+            .declare_token(keys.alive(id))
+            .await
+            .unwrap(),
+    );
+    let queryable = old
+        .declare_queryable(format!("gats/{namespace}/**"))
+        .await
+        .unwrap();
+    tokio::spawn(async move {
+        while let Ok(q) = queryable.recv_async().await {
+            let key = q.key_expr().as_str().to_string();
+            let payload = q
+                .payload()
+                .map(|p| p.to_bytes().to_vec())
+                .unwrap_or_default();
+            let _ = if key.ends_with("/info") {
+                q.reply(q.key_expr().clone(), info.clone()).await
+            } else if key.ends_with("/env/batch") {
+                match decode::<OldBatchRequest>(&payload) {
+                    Ok(req) => {
+                        let stack = |i: u64| StepReply {
+                            obs: Observation {
+                                shape: vec![4, 84, 84],
+                                dtype: Dtype::Uint8,
+                                data: vec![i as u8; 4 * 84 * 84],
+                            },
+                            reward: 0.0,
+                            terminated: false,
+                            truncated: false,
+                            info: StepInfo::default(),
+                        };
+                        let results = req
+                            .ops
+                            .iter()
+                            .map(|op| BatchResult {
+                                ok: Some(stack(op.env_id)),
+                                error: None,
+                            })
+                            .collect();
+                        q.reply(
+                            q.key_expr().clone(),
+                            encode(&BatchReply { results }).unwrap(),
+                        )
+                        .await
+                    }
+                    Err(e) => {
+                        let body = ErrorBody::new(ErrorCode::BadRequest, e.to_string());
+                        q.reply_err(encode(&body).unwrap()).await
+                    }
+                }
+            } else {
+                q.reply_err(encode(&ErrorBody::new(ErrorCode::BadRequest, key)).unwrap())
+                    .await
+            };
+        }
+    });
+    (old, endpoint)
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn newest_frames_are_asked_only_of_servers_that_list_them() {
+    use gats_client::gats_schemas::{BatchRequest, NEWEST_FRAME};
+    let (_old, endpoint) = server_before_newest_frames("old").await;
+    let client = Client::connect(ConnectOptions {
+        endpoint,
+        namespace: "old".into(),
+        timeout: Duration::from_secs(10),
+        zenoh_config: None,
+    })
+    .await
+    .unwrap();
+    let reply = client
+        .batch_request(BatchRequest {
+            ops: vec![BatchOp::step(3, 0), BatchOp::step(5, 1)],
+            newest_frame: true,
+        })
+        .await
+        .expect("a server without the feature is sent a plain batch");
+    let got: Vec<(Vec<u32>, u8)> = reply
+        .results
+        .iter()
+        .map(|r| {
+            let obs = &r.ok.as_ref().expect("stepped").obs;
+            (obs.shape.clone(), obs.data[0])
+        })
+        .collect();
+    assert_eq!(got, [(vec![4, 84, 84], 3), (vec![4, 84, 84], 5)]);
+
+    // A current server lists it and answers newest frames.
+    let server = Server::start("rsnewest");
+    let client = Client::connect(server.opts("rsnewest")).await.unwrap();
+    let info = client.info().await.unwrap();
+    assert!(info.features.iter().any(|f| f == NEWEST_FRAME), "{info:?}");
+    let env = client.create(EnvKind::Real, None).await.unwrap().env_id;
+    client.reset(env, Some(1)).await.unwrap();
+    let reply = client
+        .batch_request(BatchRequest {
+            ops: vec![BatchOp::step(env, 0)],
+            newest_frame: true,
+        })
+        .await
+        .unwrap();
+    let obs = &reply.results[0].ok.as_ref().expect("stepped").obs;
+    assert_eq!(obs.shape, [1, 84, 84]);
+}

@@ -249,6 +249,7 @@ async fn late_server(router: &str, id: &str, late: Duration) -> zenoh::Session {
         max_sessions_per_client: 4,
         idle_timeout_s: 60.0,
         max_payload_bytes: 1 << 20,
+        features: vec![],
         model: None,
     };
     let bytes = encode(&info).unwrap();
