@@ -147,3 +147,71 @@ def test_a_server_whose_own_keys_come_late_is_not_taken_for_gone() -> None:
     finally:
         answer.undeclare()
         fake.close()
+
+
+def test_newest_frames_are_asked_only_of_servers_that_list_them() -> None:
+    """A made-up server of protocol version 2 from before ``newest_frame``: its ``info``
+    lists no ``features`` and its batch requests are strict (an unknown field is a
+    ``bad_request``, as every request of the protocol is). A batch asking for newest
+    frames reaches it as a plain one and comes back as whole stacks."""
+    from gats_client import protocol
+    from gats_client.connection import Connection
+
+    fake, endpoint = listening_session("peer")
+    keys, sid = protocol.Keys("old"), "old-1"
+    info = protocol.encode(
+        {
+            "server": "gats-serve",
+            "server_id": sid,
+            "protocol_version": protocol.PROTOCOL_VERSION,
+            "namespace": "old",
+            "env_kinds": ["real"],
+            "sessions": 2,
+            "max_sessions": 64,
+        }
+    )
+    asked: list[set[str]] = []
+
+    def answer(q: zenoh.Query) -> None:
+        key = str(q.key_expr)
+        if key.endswith("/info"):
+            q.reply(q.key_expr, info)
+            return
+        body = protocol.decode(q.payload.to_bytes() if q.payload is not None else b"")
+        asked.append(set(body))
+        if set(body) != {"ops"}:
+            refused = {"code": "bad_request", "message": f"unknown field in {sorted(body)}"}
+            q.reply_err(protocol.encode(refused))
+            return
+        stack = {"shape": [4, 84, 84], "dtype": "uint8"}
+        results = [
+            {
+                "ok": {
+                    "obs": {**stack, "data": bytes([op["env_id"]]) * (4 * 84 * 84)},
+                    "reward": 0.0,
+                    "terminated": False,
+                    "truncated": False,
+                    "info": {},
+                }
+            }
+            for op in body["ops"]
+        ]
+        q.reply(q.key_expr, protocol.encode({"results": results}))
+
+    token = fake.liveliness().declare_token(f"{keys.base}/alive/{sid}")
+    queryable = fake.declare_queryable(f"{keys.base}/**", answer)
+    try:
+        conn = Connection(endpoint=endpoint, namespace="old")
+        assert not conn.accepts(sid, protocol.NEWEST_FRAME)
+        ops = [protocol.batch_op(3, action=0), protocol.batch_op(5, action=1)]
+        got = conn.batch(ops, newest_frame=True)
+        assert asked == [{"ops"}]
+        assert [(r["ok"]["obs"]["shape"], r["ok"]["obs"]["data"][0]) for r in got] == [
+            ([4, 84, 84], 3),
+            ([4, 84, 84], 5),
+        ]
+        conn.session.close()
+    finally:
+        queryable.undeclare()
+        token.undeclare()
+        fake.close()

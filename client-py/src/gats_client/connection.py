@@ -290,6 +290,23 @@ class Connection:
                 owner = str(self._fleet.servers[0].get("server_id", ""))
         return owner or ""
 
+    def accepts(self, server_id: str, feature: str) -> bool:
+        """Whether server ``server_id`` lists the optional request field ``feature``
+        (``protocol.NEWEST_FRAME``, ...) in its ``info``'s ``features``; for ``""`` (the
+        unscoped keys), whether every known server does. A server predating a feature
+        refuses it as an unknown field, and one this client has no ``info`` of is taken
+        to predate it."""
+        with self._fleet.lock:
+            servers = list(self._fleet.servers)
+
+        def lists(info: dict[str, Any]) -> bool:
+            return feature in (info.get("features") or [])
+
+        for info in servers:
+            if str(info.get("server_id", "")) == server_id:
+                return lists(info)
+        return server_id == "" and bool(servers) and all(lists(i) for i in servers)
+
     def adopt(self, env_id: int, server_id: str) -> None:
         """Session ``env_id`` (made elsewhere) lives on server ``server_id``."""
         with self._fleet.lock:
@@ -399,13 +416,16 @@ class Connection:
         """Steps or resets many sessions (``protocol.batch_op``s): one query to each server
         holding some of them, all sent before any reply is awaited; the results in the
         order of ``ops``. With ``newest_frame`` a step result's ``obs`` is the session's
-        newest frame alone (shape ``[1, 84, 84]``), for a caller that keeps the stacks."""
+        newest frame alone (shape ``[1, 84, 84]``), for a caller that keeps the stacks; it
+        is asked only of servers that list it (``accepts``), and an older server's results
+        carry whole stacks, which the caller tells by ``obs`` ``shape[0]``."""
         groups: dict[str, list[int]] = {}
         for i, op in enumerate(ops):
             groups.setdefault(self.owner(op["env_id"]), []).append(i)
         sent = []
         for server, at in groups.items():
-            body = protocol.batch_request([ops[i] for i in at], newest_frame)
+            newest = newest_frame and self.accepts(server, protocol.NEWEST_FRAME)
+            body = protocol.batch_request([ops[i] for i in at], newest)
             key, payload = self.keys.server(server).batch(), protocol.encode(body)
             sent.append((at, key, payload, server, self._send(key, payload, server)))
         results: list[dict[str, Any]] = [{}] * len(ops)

@@ -14,6 +14,9 @@ import numpy as np
 import numpy.typing as npt
 
 PROTOCOL_VERSION = 2
+# An optional request field added within version 2 (``BatchRequest.newest_frame``); a
+# server lists those it accepts in its ``info``'s ``features``.
+NEWEST_FRAME = "newest_frame"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_NAMESPACE = "default"
 
