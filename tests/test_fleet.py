@@ -98,6 +98,24 @@ def test_a_vector_env_spreads_plans_balance_and_a_lost_server_fails_fast(
     venv.close()
 
 
+def made_up_info(namespace: str, server_id: str) -> bytes:
+    """The encoded ``info`` of a made-up real-env server of this protocol version that
+    lists no ``features`` (as one from before them)."""
+    from gats_client import protocol
+
+    return protocol.encode(
+        {
+            "server": "gats-serve",
+            "server_id": server_id,
+            "protocol_version": protocol.PROTOCOL_VERSION,
+            "namespace": namespace,
+            "env_kinds": ["real"],
+            "sessions": 0,
+            "max_sessions": 4,
+        }
+    )
+
+
 def test_a_server_whose_own_keys_come_late_is_not_taken_for_gone() -> None:
     """A made-up server whose token and fleet ``info`` are there at once and whose own
     (scoped) ``info`` queryable comes 0.6 s later, as a just-started server's declarations
@@ -108,17 +126,7 @@ def test_a_server_whose_own_keys_come_late_is_not_taken_for_gone() -> None:
 
     fake, endpoint = listening_session("peer")
     keys, sid = protocol.Keys("late"), "late-1"
-    info = protocol.encode(
-        {
-            "server": "gats-serve",
-            "server_id": sid,
-            "protocol_version": protocol.PROTOCOL_VERSION,
-            "namespace": "late",
-            "env_kinds": ["real"],
-            "sessions": 0,
-            "max_sessions": 4,
-        }
-    )
+    info = made_up_info("late", sid)
     token = fake.liveliness().declare_token(f"{keys.base}/alive/{sid}")
     answer = fake.declare_queryable(keys.fleet_info(), lambda q: q.reply(q.key_expr, info))
     late: list[zenoh.Queryable[None]] = []
@@ -159,17 +167,7 @@ def test_newest_frames_are_asked_only_of_servers_that_list_them() -> None:
 
     fake, endpoint = listening_session("peer")
     keys, sid = protocol.Keys("old"), "old-1"
-    info = protocol.encode(
-        {
-            "server": "gats-serve",
-            "server_id": sid,
-            "protocol_version": protocol.PROTOCOL_VERSION,
-            "namespace": "old",
-            "env_kinds": ["real"],
-            "sessions": 2,
-            "max_sessions": 64,
-        }
-    )
+    info = made_up_info("old", sid)
     asked: list[set[str]] = []
 
     def answer(q: zenoh.Query) -> None:

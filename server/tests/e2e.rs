@@ -240,10 +240,9 @@ fn test_ports_are_below_the_ephemeral_range_and_distinct() {
     assert_eq!(distinct.len(), ports.len(), "{ports:?}");
 }
 
-/// A peer that answers gats keys with something other than a gats error body is named
-/// as such at once (it used to be reported as a timeout, after the full timeout).
-#[tokio::test(flavor = "multi_thread")]
-async fn a_foreign_error_reply_is_not_a_timeout() {
+/// A Zenoh session listening on a free loopback port, as a made-up server's, and its
+/// endpoint.
+async fn made_up_server() -> (zenoh::Session, String) {
     let endpoint = format!("tcp/127.0.0.1:{}", support::free_port());
     let config = gats_server::serve::zenoh_config(&gats_server::serve::ZenohOptions {
         config_file: None,
@@ -252,7 +251,14 @@ async fn a_foreign_error_reply_is_not_a_timeout() {
         max_message_bytes: None,
     })
     .unwrap();
-    let rogue = zenoh::open(config).await.unwrap();
+    (zenoh::open(config).await.unwrap(), endpoint)
+}
+
+/// A peer that answers gats keys with something other than a gats error body is named
+/// as such at once (it used to be reported as a timeout, after the full timeout).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_foreign_error_reply_is_not_a_timeout() {
+    let (rogue, endpoint) = made_up_server().await;
     let queryable = rogue.declare_queryable("gats/rogue/**").await.unwrap();
     let answering = tokio::spawn(async move {
         while let Ok(q) = queryable.recv_async().await {
@@ -433,15 +439,7 @@ async fn server_before_newest_frames(namespace: &str) -> (zenoh::Session, String
     struct OldBatchRequest {
         ops: Vec<BatchOp>,
     }
-    let endpoint = format!("tcp/127.0.0.1:{}", support::free_port());
-    let config = gats_server::serve::zenoh_config(&gats_server::serve::ZenohOptions {
-        config_file: None,
-        listen: Some(vec![endpoint.clone()]),
-        connect: vec![],
-        max_message_bytes: None,
-    })
-    .unwrap();
-    let old = zenoh::open(config).await.unwrap();
+    let (old, endpoint) = made_up_server().await;
     let keys = Keys::new(namespace);
     let id = "old-1";
     let info = encode(&InfoReply {
