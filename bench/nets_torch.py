@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable
+from typing import Any
 
 import torch
 from torch import nn
@@ -131,6 +132,19 @@ def infer(fn: Callable[[], object]) -> Callable[[], None]:
     return run
 
 
+def bound(fn: Callable[..., Any], *args: Any) -> Callable[[], Any]:
+    """``fn`` called on ``args`` (taken now, not when it runs)."""
+    return lambda: fn(*args)
+
+
+def mean_abs(net: nn.Module, *args: Any) -> torch.Tensor:
+    return net(*args).abs().mean()
+
+
+def mean(net: nn.Module, *args: Any) -> torch.Tensor:
+    return net(*args).mean()
+
+
 def train(model: nn.Module, loss: Callable[[], torch.Tensor]) -> Callable[[], None]:
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
 
@@ -147,22 +161,20 @@ def rows(widths: list[int]) -> list[tuple[str, Callable[[], None]]]:
     q = QNet()
     for b in (1, 36):
         inp = x(b, 4)
-        out.append((f"dqn_fwd_b{b}", infer(lambda q=q, inp=inp: q(inp))))
+        out.append((f"dqn_fwd_b{b}", infer(bound(q, inp))))
     inp32 = x(32, 4)
     out.append(("dqn_train_b32", train(q, lambda: q(inp32).square().mean())))
     for ngf in widths:
         g = Gdm(ngf)
         for b in (1, 6, 36):
             f, z, a = x(b, 4), x(b, 1), onehot(b, 1)
-            out.append((f"unet_fwd_b{b}_w{ngf}", infer(lambda g=g, f=f, z=z, a=a: g(f, a, z))))
+            out.append((f"unet_fwd_b{b}_w{ngf}", infer(bound(g, f, a, z))))
         for b in (16, 32):
             f, z, a = x(b, 4), x(b, 1), onehot(b, 1)
-            out.append(
-                (f"unet_train_b{b}_w{ngf}", train(g, lambda g=g, f=f, z=z, a=a: g(f, a, z).abs().mean()))
-            )
+            out.append((f"unet_train_b{b}_w{ngf}", train(g, bound(mean_abs, g, f, a, z))))
         c = Critic(ngf)
         f, n, a = x(16, 4), x(16, 1), onehot(16, 2)
-        out.append((f"critic_train_b16_w{ngf}", train(c, lambda c=c, f=f, n=n, a=a: c(f, n, a).mean())))
+        out.append((f"critic_train_b16_w{ngf}", train(c, bound(mean, c, f, n, a))))
     rp = RewardPredictor()
     f, n, a = x(32, 4), x(32, 1), onehot(32, 0)
 

@@ -10,6 +10,7 @@ import subprocess
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -44,7 +45,7 @@ def start(binary: str, *args: str) -> subprocess.Popen[str]:
     return p
 
 
-def single_round(env: gym.Env[np.ndarray, int], steps: int, rng: np.random.Generator) -> list[float]:
+def single_round(env: gym.Env[Any, Any], steps: int, rng: np.random.Generator) -> list[float]:
     """Per-step latencies (s) of ``steps`` random steps of ``env``, resetting at episode ends."""
     lat = []
     for _ in range(steps):
@@ -56,7 +57,7 @@ def single_round(env: gym.Env[np.ndarray, int], steps: int, rng: np.random.Gener
     return lat
 
 
-def vector_round(venv: gats_client.RealPongVectorEnv, steps: int, rng: np.random.Generator) -> float:
+def vector_round(venv: gym.vector.VectorEnv[Any, Any, Any], steps: int, rng: np.random.Generator) -> float:
     """Agent steps/s of about ``steps`` random steps of a vector env, one batch per step."""
     n = venv.num_envs
     batches = max(1, steps // n)

@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -157,7 +158,7 @@ def server() -> Iterator[Server]:
 
 
 @pytest.fixture(scope="module")
-def env_kwargs(server: Server) -> dict[str, str]:
+def env_kwargs(server: Server) -> dict[str, Any]:
     return {"endpoint": server.endpoint, "namespace": server.namespace}
 
 

@@ -32,7 +32,7 @@ def raw(server: Server) -> Iterator[Raw]:
 
 
 @pytest.fixture(scope="module")
-def bystander(env_kwargs: dict[str, str]) -> Iterator[gats_client.RealPongEnv]:
+def bystander(env_kwargs: dict[str, Any]) -> Iterator[gats_client.RealPongEnv]:
     env = gats_client.RealPongEnv(noop_max=0, repeat_action_probability=0.0, **env_kwargs)
     env.reset(seed=3)
     yield env
@@ -124,7 +124,7 @@ def test_out_of_range_options(raw: Raw) -> None:
     )
 
 
-def test_invalid_action(raw: Raw, env_kwargs: dict[str, str]) -> None:
+def test_invalid_action(raw: Raw, env_kwargs: dict[str, Any]) -> None:
     env = new_env(raw)
     ask(raw, f"env/{env}/reset", msgpack.packb({"seed": 1}))
     expect_error(raw, f"env/{env}/step", msgpack.packb({"action": 6}), "invalid_action", "Discrete(6)")
@@ -140,7 +140,7 @@ def test_invalid_action(raw: Raw, env_kwargs: dict[str, str]) -> None:
     client_env.close()
 
 
-def test_unknown_env_id(raw: Raw, env_kwargs: dict[str, str]) -> None:
+def test_unknown_env_id(raw: Raw, env_kwargs: dict[str, Any]) -> None:
     for op in ("reset", "step", "render", "close"):
         body = msgpack.packb({"action": 0} if op == "step" else {})
         expect_error(raw, f"env/987654/{op}", body, "unknown_env", "987654")
@@ -197,7 +197,7 @@ def test_batch_errors_are_per_op(raw: Raw) -> None:
     expect_error(raw, "env/batch", msgpack.packb({"ops": dup}), "invalid_argument", "twice")
 
 
-def test_concurrent_clients_are_all_served(env_kwargs: dict[str, str]) -> None:
+def test_concurrent_clients_are_all_served(env_kwargs: dict[str, Any]) -> None:
     failures: list[BaseException] = []
 
     def play(seed: int) -> None:
@@ -223,7 +223,7 @@ def test_too_many_sessions_and_idle_expiry() -> None:
         "--max-sessions", "2", "--max-sessions-per-client", "2", "--idle-timeout", "1", namespace="small"
     )
     try:
-        kw = {"endpoint": s.endpoint, "namespace": s.namespace}
+        kw: dict[str, Any] = {"endpoint": s.endpoint, "namespace": s.namespace}
         a, b = gats_client.RealPongEnv(**kw), gats_client.RealPongEnv(**kw)
         with pytest.raises(errors.TooManySessions, match="maximum of 2"):
             gats_client.RealPongEnv(**kw)
@@ -247,7 +247,7 @@ def test_one_client_cannot_take_every_session() -> None:
     # This process is one client (its Zenoh session); another process is another.
     s = start_server("--max-sessions", "4", namespace="quota")
     try:
-        kw = {"endpoint": s.endpoint, "namespace": s.namespace}
+        kw: dict[str, Any] = {"endpoint": s.endpoint, "namespace": s.namespace}
         envs = [gats_client.RealPongEnv(**kw) for _ in range(2)]  # half of 4 by default
         assert envs[0].conn.server_info["max_sessions_per_client"] == 2
         with pytest.raises(errors.TooManySessions, match="this client holds its maximum of 2"):
@@ -295,7 +295,7 @@ def test_server_unreachable_and_timeout() -> None:
         stop_server(s)
 
 
-def test_protocol_version_mismatch(env_kwargs: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_protocol_version_mismatch(env_kwargs: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(gats_client.protocol, "PROTOCOL_VERSION", 999)
     with pytest.raises(errors.ProtocolVersionMismatch, match="999"):
         gats_client.RealPongEnv(**env_kwargs)

@@ -22,7 +22,7 @@ from gats_client import errors
 MODEL = ROOT / "models" / "pong"
 
 
-def test_info_describes_the_model(server: Server, env_kwargs: dict[str, str]) -> None:
+def test_info_describes_the_model(server: Server, env_kwargs: dict[str, Any]) -> None:
     info = gats_client.Connection(**env_kwargs).server_info
     assert info["env_kinds"] == ["real", "dream", "paired"]
     model = info["model"]
@@ -33,7 +33,7 @@ def test_info_describes_the_model(server: Server, env_kwargs: dict[str, str]) ->
     assert model["path"] == MODEL.name and model["kind"] == "nets"
 
 
-def test_dream_env_passes_check_env(env_kwargs: dict[str, str]) -> None:
+def test_dream_env_passes_check_env(env_kwargs: dict[str, Any]) -> None:
     env = gym.make("gats/DreamPong-v0", render_mode="rgb_array", horizon=30, **env_kwargs)
     check_env(env.unwrapped)
     env.reset(seed=0)
@@ -56,7 +56,7 @@ def rollout(
     return frames, rewards, info
 
 
-def test_dream_is_determined_by_the_seed(env_kwargs: dict[str, str]) -> None:
+def test_dream_is_determined_by_the_seed(env_kwargs: dict[str, Any]) -> None:
     env = gats_client.DreamPongEnv(**env_kwargs)
     actions = [2, 3, 0, 1, 4, 5] * 5
     a_frames, a_rewards, a_info = rollout(env, 11, actions)
@@ -77,7 +77,7 @@ def test_dream_is_determined_by_the_seed(env_kwargs: dict[str, str]) -> None:
     real.close()
 
 
-def test_horizon_truncates_and_then_needs_reset(env_kwargs: dict[str, str]) -> None:
+def test_horizon_truncates_and_then_needs_reset(env_kwargs: dict[str, Any]) -> None:
     env = gats_client.DreamPongEnv(horizon=7, **env_kwargs)
     env.reset(seed=1)
     flags = []
@@ -93,8 +93,8 @@ def test_horizon_truncates_and_then_needs_reset(env_kwargs: dict[str, str]) -> N
     env.close()
 
 
-def test_paired_env_steps_real_and_dream_together(env_kwargs: dict[str, str]) -> None:
-    opts = {"repeat_action_probability": 0.0, "noop_max": 0}
+def test_paired_env_steps_real_and_dream_together(env_kwargs: dict[str, Any]) -> None:
+    opts: dict[str, Any] = {"repeat_action_probability": 0.0, "noop_max": 0}
     paired = gym.make("gats/PairedPong-v0", **opts, **env_kwargs).unwrapped
     real = gats_client.RealPongEnv(**opts, **env_kwargs)
     assert isinstance(paired, gats_client.PairedPongEnv)
@@ -128,7 +128,7 @@ def test_paired_env_steps_real_and_dream_together(env_kwargs: dict[str, str]) ->
     real.close()
 
 
-def test_shipped_dream_tracks_the_ball_better_than_copying(env_kwargs: dict[str, str]) -> None:
+def test_shipped_dream_tracks_the_ball_better_than_copying(env_kwargs: dict[str, Any]) -> None:
     # A held-out paired run, resynced every 8 steps: 4 steps after a sync the dream's ball
     # is nearer the real one than the ball of the synced frame is (copying, the floor).
     paired = gats_client.PairedPongEnv(**env_kwargs)
@@ -166,7 +166,7 @@ def crisp_ball(frame: np.ndarray) -> bool:
     return bool(ys.max() - ys.min() <= 2 and xs.max() - xs.min() <= 2)
 
 
-def test_shipped_dream_serves(env_kwargs: dict[str, str]) -> None:
+def test_shipped_dream_serves(env_kwargs: dict[str, Any]) -> None:
     # Pong serves 14 steps after a reset and 16 after each point; a GDM without the serve
     # latent learnt "no ball" for those waits, and its dream never showed a ball at all.
     env = gats_client.DreamPongEnv(horizon=10_000, **env_kwargs)
@@ -189,7 +189,7 @@ def test_shipped_dream_serves(env_kwargs: dict[str, str]) -> None:
     assert shown >= 0.05 * steps, f"a ball in {shown} of {steps} frames"
 
 
-def test_plan_answers_for_an_obs_and_for_an_env(env_kwargs: dict[str, str]) -> None:
+def test_plan_answers_for_an_obs_and_for_an_env(env_kwargs: dict[str, Any]) -> None:
     env = gats_client.RealPongEnv(**env_kwargs)
     obs, _ = env.reset(seed=2)
     conn = env.conn
@@ -268,7 +268,7 @@ def obs_body(shape: list[int], dtype: str = "uint8", n: int | None = None) -> di
 )
 def test_bad_model_requests_get_typed_errors(
     raw: tuple[zenoh.Session, str],
-    env_kwargs: dict[str, str],
+    env_kwargs: dict[str, Any],
     key: str,
     body: dict[str, Any],
     code: str,
@@ -297,7 +297,7 @@ def test_dream_step_before_reset_and_resync_on_real_are_refused(raw: tuple[zenoh
     ask(raw, f"env/{dream}/close", {})
 
 
-def test_vector_dream_env_steps_in_one_batch(env_kwargs: dict[str, str]) -> None:
+def test_vector_dream_env_steps_in_one_batch(env_kwargs: dict[str, Any]) -> None:
     envs = gym.make_vec("gats/DreamPong-v0", num_envs=4, horizon=20, **env_kwargs)
     obs, _ = envs.reset(seed=3)
     assert obs.shape == (4, 4, 84, 84)
@@ -352,7 +352,7 @@ def test_bad_model_is_a_clear_startup_error(tmp_path: Path, damage: str) -> None
     assert word in proc.stderr, proc.stderr
 
 
-def test_concurrent_resets_keep_the_server_up(server: Server, env_kwargs: dict[str, str]) -> None:
+def test_concurrent_resets_keep_the_server_up(server: Server, env_kwargs: dict[str, Any]) -> None:
     # A batched reset of many dream sessions reloads every emulator's ROM at once, each on
     # its own thread; ALE's loader is not thread-safe (this crashed the server once).
     envs = gym.make_vec("gats/DreamPong-v0", num_envs=32, **env_kwargs)

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -26,7 +27,7 @@ def emulator_server() -> Iterator[Server]:
 
 
 def test_a_paired_sessions_events_are_its_replies_in_order(emulator_server: Server) -> None:
-    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    kw: dict[str, Any] = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
     env = gats_client.PairedPongEnv(repeat_action_probability=0.0, **kw)
     try:
         with env.events() as stream:
@@ -62,7 +63,7 @@ def test_a_paired_sessions_events_are_its_replies_in_order(emulator_server: Serv
 
 
 def test_a_subscriber_that_falls_behind_is_told_not_fed_a_gap(emulator_server: Server) -> None:
-    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    kw: dict[str, Any] = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
     env = gym.make("gats/RealPong-v0", **kw)
     inner = env.unwrapped
     assert isinstance(inner, gats_client.RealPongEnv)
@@ -85,7 +86,7 @@ def test_a_subscriber_that_falls_behind_is_told_not_fed_a_gap(emulator_server: S
 
 @pytest.mark.parametrize("kind", ["real", "paired"])
 def test_a_streamed_env_steps_as_the_queried_one(emulator_server: Server, kind: str) -> None:
-    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    kw: dict[str, Any] = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
     cls = gats_client.RealPongEnv if kind == "real" else gats_client.PairedPongEnv
     queried = cls(repeat_action_probability=0.25, **kw)
     streamed = cls(repeat_action_probability=0.25, stream=True, **kw)
@@ -115,7 +116,7 @@ def test_a_streamed_env_steps_as_the_queried_one(emulator_server: Server, kind: 
 def test_another_client_driving_a_streamed_session_is_an_error_not_a_wrong_step(
     emulator_server: Server,
 ) -> None:
-    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    kw: dict[str, Any] = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
     env = gats_client.RealPongEnv(stream=True, **kw)
     try:
         env.reset(seed=2)
@@ -129,7 +130,7 @@ def test_another_client_driving_a_streamed_session_is_an_error_not_a_wrong_step(
 
 
 def test_the_streamed_vector_env_matches_the_batched_one(emulator_server: Server) -> None:
-    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    kw: dict[str, Any] = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
     streamed = gym.make_vec("gats/RealPong-v0", num_envs=4, stream=True, max_episode_steps=30, **kw)
     plain = gym.make_vec("gats/RealPong-v0", num_envs=4, max_episode_steps=30, **kw)
     try:
@@ -148,7 +149,7 @@ def test_the_streamed_vector_env_matches_the_batched_one(emulator_server: Server
 
 
 def test_a_streamed_session_closed_under_its_client_is_unknown_env(emulator_server: Server) -> None:
-    kw = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
+    kw: dict[str, Any] = {"endpoint": emulator_server.endpoint, "namespace": emulator_server.namespace}
     env = gats_client.RealPongEnv(stream=True, **kw)
     try:
         env.reset(seed=4)

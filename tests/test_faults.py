@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from typing import Any
 
 import gymnasium as gym
 import pytest
@@ -18,7 +19,7 @@ from gats_client import errors
 
 def test_kill_and_restart_old_ids_refused_new_sessions_untouched() -> None:
     first = start_server("--no-model", namespace="faults")
-    kw = {"endpoint": first.endpoint, "namespace": first.namespace, "timeout": 2.0}
+    kw: dict[str, Any] = {"endpoint": first.endpoint, "namespace": first.namespace, "timeout": 2.0}
     old = gats_client.RealPongEnv(**kw)
     old.reset(seed=1)
     old.step(0)
@@ -59,7 +60,7 @@ def test_kill_and_restart_old_ids_refused_new_sessions_untouched() -> None:
 
 def test_a_frozen_server_times_out_cleanly_and_recovers() -> None:
     s = start_server("--no-model", namespace="frozen")
-    kw = {"endpoint": s.endpoint, "namespace": s.namespace}
+    kw: dict[str, Any] = {"endpoint": s.endpoint, "namespace": s.namespace}
     try:
         # Set up with the default timeout (a loaded machine may take a while), then
         # freeze with a short one.
@@ -67,6 +68,7 @@ def test_a_frozen_server_times_out_cleanly_and_recovers() -> None:
         env.reset(seed=0)
         envs = gym.make_vec("gats/RealPong-v0", num_envs=3, **kw)
         envs.reset(seed=0)
+        assert isinstance(envs.unwrapped, gats_client.RealPongVectorEnv)
         env.conn.timeout = envs.unwrapped.conn.timeout = 0.5
         freeze(s)
         try:

@@ -6,6 +6,7 @@ again). What holds for any model holds for all three; what each promises of itse
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -20,7 +21,7 @@ MODELS = {"nets": str(ROOT / "models" / "pong"), "emulator": "emulator", "copy":
 
 
 @pytest.fixture(scope="module", params=list(MODELS))
-def model_server(request: pytest.FixtureRequest) -> Iterator[tuple[str, dict[str, str]]]:
+def model_server(request: pytest.FixtureRequest) -> Iterator[tuple[str, dict[str, Any]]]:
     kind = request.param
     s: Server = start_server("--model", MODELS[kind], namespace=f"m{kind}")
     yield kind, {"endpoint": s.endpoint, "namespace": s.namespace}
@@ -28,14 +29,14 @@ def model_server(request: pytest.FixtureRequest) -> Iterator[tuple[str, dict[str
     assert s.proc.returncode == 0, "".join(s.stderr)
 
 
-def test_info_names_the_model(model_server: tuple[str, dict[str, str]]) -> None:
+def test_info_names_the_model(model_server: tuple[str, dict[str, Any]]) -> None:
     kind, kw = model_server
     info = gats_client.Connection(**kw).server_info
     assert info["env_kinds"] == ["real", "dream", "paired"]
     assert info["model"]["kind"] == kind
 
 
-def test_dream_env_passes_check_env_and_is_seeded(model_server: tuple[str, dict[str, str]]) -> None:
+def test_dream_env_passes_check_env_and_is_seeded(model_server: tuple[str, dict[str, Any]]) -> None:
     _, kw = model_server
     env = gym.make("gats/DreamPong-v0", render_mode="rgb_array", horizon=30, **kw)
     check_env(env.unwrapped)
@@ -52,11 +53,12 @@ def test_dream_env_passes_check_env_and_is_seeded(model_server: tuple[str, dict[
                 break
         runs.append(frames)
     assert all(np.array_equal(a, b) for a, b in zip(*runs, strict=True))
-    assert env.render().shape == (84, 84, 3)
+    frame = env.render()
+    assert isinstance(frame, np.ndarray) and frame.shape == (84, 84, 3)
     env.close()
 
 
-def test_horizon_truncates_and_then_needs_reset(model_server: tuple[str, dict[str, str]]) -> None:
+def test_horizon_truncates_and_then_needs_reset(model_server: tuple[str, dict[str, Any]]) -> None:
     _, kw = model_server
     env = gats_client.DreamPongEnv(horizon=3, repeat_action_probability=0.0, **kw)
     env.reset(seed=1)
@@ -68,9 +70,9 @@ def test_horizon_truncates_and_then_needs_reset(model_server: tuple[str, dict[st
     env.close()
 
 
-def test_paired_follows_the_real_env(model_server: tuple[str, dict[str, str]]) -> None:
+def test_paired_follows_the_real_env(model_server: tuple[str, dict[str, Any]]) -> None:
     kind, kw = model_server
-    opts = {"repeat_action_probability": 0.0}
+    opts: dict[str, Any] = {"repeat_action_probability": 0.0}
     paired = gats_client.PairedPongEnv(**opts, **kw)
     real = gats_client.RealPongEnv(**opts, **kw)
     p_obs, _ = paired.reset(seed=5)
@@ -93,7 +95,7 @@ def test_paired_follows_the_real_env(model_server: tuple[str, dict[str, str]]) -
     real.close()
 
 
-def test_vector_dream_env_and_plans(model_server: tuple[str, dict[str, str]]) -> None:
+def test_vector_dream_env_and_plans(model_server: tuple[str, dict[str, Any]]) -> None:
     kind, kw = model_server
     envs = gym.make_vec("gats/DreamPong-v0", num_envs=3, horizon=4, **kw)
     envs.reset(seed=3)

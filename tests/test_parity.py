@@ -8,6 +8,8 @@ gats from a seeded PCG64 in Rust, ale-py from ALE's and NumPy's, so frames diffe
 
 from __future__ import annotations
 
+from typing import Any
+
 import ale_py
 import gymnasium as gym
 import numpy as np
@@ -35,7 +37,7 @@ def reference(full_action_space: bool, frameskip: int) -> gym.Env[np.ndarray, in
     [(0, False, 4, 2), (7, True, 3, 1)],
 )
 def test_whole_episodes_match_gymnasium_bit_for_bit(
-    env_kwargs: dict[str, str], seed: int, full_action_space: bool, frameskip: int, episodes: int
+    env_kwargs: dict[str, Any], seed: int, full_action_space: bool, frameskip: int, episodes: int
 ) -> None:
     ref = reference(full_action_space, frameskip)
     ours = gats_client.RealPongEnv(
@@ -55,6 +57,7 @@ def test_whole_episodes_match_gymnasium_bit_for_bit(
         steps = 0
         while True:
             # Runs of one action, as agents produce, so that the paddle really moves.
+            assert isinstance(ref.action_space, gym.spaces.Discrete)
             a = int(rng.integers(ref.action_space.n))
             for _ in range(int(rng.integers(1, 8))):
                 ref_obs, ref_r, ref_term, ref_trunc, _ = ref.step(a)

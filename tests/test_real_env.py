@@ -14,16 +14,17 @@ import gats_client
 from gats_client import errors
 
 
-def test_check_env_passes(env_kwargs: dict[str, str]) -> None:
+def test_check_env_passes(env_kwargs: dict[str, Any]) -> None:
     env = gym.make("gats/RealPong-v0", render_mode="rgb_array", **env_kwargs)
     check_env(env.unwrapped, skip_render_check=False)
     env.close()
 
 
-def test_spaces_match_ale_pong_v5(env_kwargs: dict[str, str]) -> None:
+def test_spaces_match_ale_pong_v5(env_kwargs: dict[str, Any]) -> None:
     env = gym.make("gats/RealPong-v0", **env_kwargs)
     assert env.observation_space == gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
     assert env.action_space == gym.spaces.Discrete(6)
+    assert isinstance(env.unwrapped, gats_client.RealPongEnv)
     assert env.unwrapped.get_action_meanings() == ["NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"]
     full = gym.make("gats/RealPong-v0", full_action_space=True, **env_kwargs)
     assert full.action_space == gym.spaces.Discrete(18)
@@ -31,7 +32,7 @@ def test_spaces_match_ale_pong_v5(env_kwargs: dict[str, str]) -> None:
     full.close()
 
 
-def test_plays_a_full_episode_to_21(env_kwargs: dict[str, str]) -> None:
+def test_plays_a_full_episode_to_21(env_kwargs: dict[str, Any]) -> None:
     env = gym.make("gats/RealPong-v0", render_mode="rgb_array", **env_kwargs)
     obs, info = env.reset(seed=5)
     assert obs.shape == (4, 84, 84) and info["elapsed_steps"] == 0
@@ -50,13 +51,13 @@ def test_plays_a_full_episode_to_21(env_kwargs: dict[str, str]) -> None:
     assert total == points[1.0] - points[-1.0] == info["episode_return"]
     assert info["elapsed_steps"] == steps
     frame = env.render()
-    assert frame is not None and frame.shape == (210, 160, 3) and frame.dtype == np.uint8
+    assert isinstance(frame, np.ndarray) and frame.shape == (210, 160, 3) and frame.dtype == np.uint8
     with pytest.raises(errors.NeedsReset):
         env.step(0)
     env.close()
 
 
-def test_max_episode_steps_truncates(env_kwargs: dict[str, str]) -> None:
+def test_max_episode_steps_truncates(env_kwargs: dict[str, Any]) -> None:
     env = gats_client.RealPongEnv(max_episode_steps=5, **env_kwargs)
     env.reset(seed=1)
     flags = [env.step(0)[3] for _ in range(5)]
@@ -64,7 +65,7 @@ def test_max_episode_steps_truncates(env_kwargs: dict[str, str]) -> None:
     env.close()
 
 
-def test_vector_env_steps_and_autoresets_next_step(env_kwargs: dict[str, str]) -> None:
+def test_vector_env_steps_and_autoresets_next_step(env_kwargs: dict[str, Any]) -> None:
     venv = gym.make_vec("gats/RealPong-v0", num_envs=3, max_episode_steps=4, noop_max=0, **env_kwargs)
     assert isinstance(venv.unwrapped, gats_client.RealPongVectorEnv)
     obs, _ = venv.reset(seed=10)
@@ -88,10 +89,10 @@ def test_vector_env_steps_and_autoresets_next_step(env_kwargs: dict[str, str]) -
 
 
 def test_vector_env_stacks_newest_frames_into_the_observations_of_whole_stacks(
-    env_kwargs: dict[str, str],
+    env_kwargs: dict[str, Any],
 ) -> None:
     # Sticky actions on and a short episode: the steps and the autoresets of both agree.
-    kw = {"max_episode_steps": 6, **env_kwargs}
+    kw: dict[str, Any] = {"max_episode_steps": 6, **env_kwargs}
     newest = gats_client.RealPongVectorEnv(num_envs=3, **kw)
     plain = gats_client.RealPongVectorEnv(num_envs=3, newest_frame=False, **kw)
     shapes: dict[str, list[int]] = {"newest": [], "plain": []}
@@ -127,7 +128,7 @@ def test_vector_env_stacks_newest_frames_into_the_observations_of_whole_stacks(
     plain.close()
 
 
-def test_make_with_module_prefix_registers(env_kwargs: dict[str, str]) -> None:
+def test_make_with_module_prefix_registers(env_kwargs: dict[str, Any]) -> None:
     env = gym.make("gats_client:gats/RealPong-v0", **env_kwargs)
     assert env.spec is not None and env.spec.id == "gats/RealPong-v0"
     env.close()

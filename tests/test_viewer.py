@@ -129,7 +129,7 @@ def viewer_url(server: Server) -> str:
 
 def test_the_page_shows_a_paired_session_live(viewer_server: Server, browser: DevTools) -> None:
     url = viewer_url(viewer_server)
-    kw = {"endpoint": viewer_server.endpoint, "namespace": viewer_server.namespace}
+    kw: dict[str, Any] = {"endpoint": viewer_server.endpoint, "namespace": viewer_server.namespace}
     env = gats_client.PairedPongEnv(repeat_action_probability=0.0, **kw)
     stop = threading.Event()
     stepped = [0]
