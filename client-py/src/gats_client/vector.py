@@ -67,8 +67,9 @@ class RealPongVectorEnv(gym.vector.VectorEnv[ArrayU8, npt.NDArray[np.int64], npt
 
     ``newest_frame`` (default on): a step's reply carries each sub-env's newest frame
     alone, a quarter of the bytes, and the vector env stacks it onto the previous
-    observation's last three (the observations are the same). Off, and with ``stream``,
-    every reply carries the whole stacks."""
+    observation's last three (the observations are the same). Off, with ``stream``, and
+    from a server whose ``info`` does not list the feature (an older one), every reply
+    carries the whole stacks."""
 
     metadata: dict[str, Any] = {  # noqa: RUF012
         "render_modes": [],
