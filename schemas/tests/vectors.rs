@@ -173,12 +173,7 @@ fn golden_vectors_match() {
         check(
             "batch_request_newest",
             BatchRequest {
-                ops: vec![BatchOp {
-                    env_id: 1,
-                    action: Some(2),
-                    reset: false,
-                    seed: None,
-                }],
+                ops: vec![BatchOp::step(1, 2)],
                 newest_frame: true,
             },
         ),

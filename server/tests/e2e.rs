@@ -430,8 +430,8 @@ async fn the_async_client_follows_a_sessions_events() {
 /// sends it a plain batch and is answered whole stacks.
 async fn server_before_newest_frames(namespace: &str) -> (zenoh::Session, String) {
     use gats_client::gats_schemas::{
-        decode, encode, BatchReply, BatchResult, Dtype, ErrorBody, InfoReply, Keys, Observation,
-        StepInfo, StepReply, PROTOCOL_VERSION,
+        decode, encode, BatchReply, BatchResult, Dtype, ErrorBody, Keys, Observation, StepInfo,
+        StepReply,
     };
     #[derive(serde::Deserialize)]
     #[serde(deny_unknown_fields)]
@@ -442,24 +442,7 @@ async fn server_before_newest_frames(namespace: &str) -> (zenoh::Session, String
     let (old, endpoint) = made_up_server().await;
     let keys = Keys::new(namespace);
     let id = "old-1";
-    let info = encode(&InfoReply {
-        server: "gats-serve".into(),
-        server_id: id.into(),
-        server_version: "0.1.0".into(),
-        protocol_version: PROTOCOL_VERSION,
-        namespace: namespace.into(),
-        env_kinds: vec![EnvKind::Real],
-        sessions: 2,
-        max_sessions: 64,
-        model_queue: 0,
-        plans_served: 0,
-        max_sessions_per_client: 32,
-        idle_timeout_s: 300.0,
-        max_payload_bytes: 1 << 20,
-        features: vec![],
-        model: None,
-    })
-    .unwrap();
+    let info = encode(&support::made_up_info(namespace, id)).unwrap();
     std::mem::forget(
         old.liveliness()
             .declare_token(keys.alive(id))

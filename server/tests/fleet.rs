@@ -227,7 +227,7 @@ async fn a_fleet_behind_a_router_places_balances_and_survives_a_lost_server() {
 /// `info` are there at once, its own (scoped) `info` queryable only `late` later, as the
 /// declarations of a server that has just started may reach a client.
 async fn late_server(router: &str, id: &str, late: Duration) -> zenoh::Session {
-    use gats_client::gats_schemas::{encode, Keys, PROTOCOL_VERSION};
+    use gats_client::gats_schemas::{encode, Keys};
     let mut config = zenoh::Config::default();
     config.insert_json5("mode", "\"client\"").unwrap();
     config
@@ -235,23 +235,7 @@ async fn late_server(router: &str, id: &str, late: Duration) -> zenoh::Session {
         .unwrap();
     let fake = zenoh::open(config).await.unwrap();
     let keys = Keys::new("late");
-    let info = InfoReply {
-        server: "gats-serve".into(),
-        server_id: id.into(),
-        server_version: String::new(),
-        protocol_version: PROTOCOL_VERSION,
-        namespace: "late".into(),
-        env_kinds: vec![EnvKind::Real],
-        sessions: 0,
-        max_sessions: 4,
-        model_queue: 0,
-        plans_served: 0,
-        max_sessions_per_client: 4,
-        idle_timeout_s: 60.0,
-        max_payload_bytes: 1 << 20,
-        features: vec![],
-        model: None,
-    };
+    let info = support::made_up_info("late", id);
     let bytes = encode(&info).unwrap();
     let answer = |key: String, bytes: Vec<u8>, after: Duration, fake: zenoh::Session| async move {
         tokio::time::sleep(after).await;

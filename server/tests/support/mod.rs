@@ -8,7 +8,9 @@
 
 #![allow(dead_code)] // each user takes what it needs
 
-use gats_client::gats_schemas::{EnvKind, ErrorCode, Observation, PlanRequest};
+use gats_client::gats_schemas::{
+    EnvKind, ErrorCode, InfoReply, Observation, PlanRequest, PROTOCOL_VERSION,
+};
 use gats_client::{Client, ClientError, ConnectOptions};
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
@@ -89,6 +91,29 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+/// The `info` of a made-up real-env server `id` in `namespace`, of this protocol version
+/// and listing no `features` (as one from before them): what the tests' fake servers
+/// answer.
+pub fn made_up_info(namespace: &str, id: &str) -> InfoReply {
+    InfoReply {
+        server: "gats-serve".into(),
+        server_id: id.into(),
+        server_version: String::new(),
+        protocol_version: PROTOCOL_VERSION,
+        namespace: namespace.into(),
+        env_kinds: vec![EnvKind::Real],
+        sessions: 0,
+        max_sessions: 4,
+        model_queue: 0,
+        plans_served: 0,
+        max_sessions_per_client: 4,
+        idle_timeout_s: 60.0,
+        max_payload_bytes: 1 << 20,
+        features: vec![],
+        model: None,
+    }
 }
 
 /// A loopback port that is free now, chosen below the kernel's ephemeral range (32768 and
