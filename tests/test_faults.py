@@ -1,11 +1,14 @@
 """Faults a deployment meets, each bounded in time: the server killed and restarted
-under its clients, and the server frozen (SIGSTOP). Clients get typed errors within
-their timeout, never a hang, and a restarted server refuses the ids of the old one."""
+under its clients, the server frozen (SIGSTOP), a client killed. Clients get typed errors
+within their timeout, never a hang, a restarted server refuses the ids of the old one, and
+a killed client's sessions are given back."""
 
 from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 from typing import Any
 
@@ -93,4 +96,35 @@ def test_a_frozen_server_times_out_cleanly_and_recovers() -> None:
                 time.sleep(0.1)
         env.close()
     finally:
+        stop_server(s)
+
+
+def test_a_killed_clients_sessions_are_given_back_after_the_grace() -> None:
+    s = start_server("--no-model", "--client-grace", "1", namespace="killed")
+    kw: dict[str, Any] = {"endpoint": s.endpoint, "namespace": s.namespace}
+    child = (
+        "import gats_client, sys, time\n"
+        f"envs = gats_client.RealPongVectorEnv(num_envs=3, endpoint={s.endpoint!r}, "
+        f"namespace={s.namespace!r})\n"
+        "envs.reset(seed=1); print('ready', flush=True); time.sleep(60)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    try:
+        env = gats_client.RealPongEnv(**kw)
+        env.reset(seed=0)
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        assert env.conn.servers()[0]["sessions"] == 4
+        # Killed: no close is ever sent. Its sessions used to stay to the idle timeout
+        # (300 s), holding places of the server's table.
+        proc.kill()
+        proc.wait(timeout=10)
+        t = time.monotonic()
+        while env.conn.servers()[0]["sessions"] != 1:
+            assert time.monotonic() - t < 10, "the killed client's sessions were not closed"
+            time.sleep(0.1)
+        # This client's session is not touched.
+        env.step(0)
+        env.close()
+    finally:
+        proc.kill()
         stop_server(s)

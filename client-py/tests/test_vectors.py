@@ -127,3 +127,12 @@ def test_info_reply_names_the_model_kind() -> None:
     info = protocol.decode(golden("info_reply_model"))
     assert info["model"]["kind"] == "emulator" and info["env_kinds"] == ["real", "dream", "paired"]
     assert info["model"]["precision"] == ""  # no nets: no arithmetic to name
+
+
+def test_keys_are_the_protocols() -> None:
+    # The same strings as schemas/src/keys.rs's test: both clients and the server meet there.
+    ns = protocol.Keys("lab")
+    assert ns.all_alive() == "gats/lab/alive/*"
+    assert ns.alive_server("gats/lab/alive/a1") == "a1" and ns.alive_server("gats/lab/alive/") is None
+    assert ns.client_alive("c7") == "gats/lab/client/c7"
+    assert ns.server("a1").client_alive("c7") == "gats/lab/client/c7"  # one token per namespace

@@ -143,6 +143,9 @@ pub struct Client {
     timeout: Duration,
     server: InfoReply,
     fleet: Arc<fleet::Fleet>,
+    /// `gats/<ns>/client/<zid>`, held while any clone of this client lives: a server
+    /// closes the sessions it created once the token has been gone for its grace.
+    _token: Arc<zenoh::liveliness::LivelinessToken>,
 }
 
 /// A non-gats error reply on `key` (its first 200 characters, lossy).
@@ -211,12 +214,18 @@ impl Client {
                 }
             }
         }
+        let token = session
+            .liveliness()
+            .declare_token(keys.client_alive(&session.zid().to_string()))
+            .await
+            .map_err(zerr)?;
         let mut client = Client {
             session,
             keys,
             timeout: opts.timeout,
             server: placeholder_info(),
             fleet,
+            _token: Arc::new(token),
         };
         let infos = client.gather().await?;
         client.server = infos[0].clone();

@@ -104,6 +104,22 @@ impl Keys {
             .strip_prefix("/alive/")
             .filter(|s| !s.is_empty() && !s.contains('/'))
     }
+    /// `gats/<ns>/client/<client id>`: a client's liveliness token, held while its
+    /// process lives; a server closes the sessions a client's creates named once its token
+    /// has been gone for the server's grace (`--client-grace`).
+    pub fn client_alive(&self, client_id: &str) -> String {
+        format!("{}/client/{client_id}", self.base)
+    }
+    /// `gats/<ns>/client/*`: every client's token.
+    pub fn all_clients_alive(&self) -> String {
+        format!("{}/client/*", self.base)
+    }
+    /// The client id of a `client` key of this namespace.
+    pub fn alive_client<'k>(&self, key: &'k str) -> Option<&'k str> {
+        key.strip_prefix(&self.base)?
+            .strip_prefix("/client/")
+            .filter(|s| !s.is_empty() && !s.contains('/'))
+    }
     /// `gats/<ns>/srv/*/env/<id>/events`: a session's events whichever server holds it.
     pub fn any_server_events(&self, env_id: u64) -> String {
         format!("{}/srv/*/env/{env_id}/events", self.base)
@@ -270,6 +286,11 @@ mod tests {
         assert_eq!(ns.alive_server(&a.alive("a1")), Some("a1"));
         assert_eq!(ns.alive_server("gats/lab/alive/"), None);
         assert_eq!(ns.alive_server("gats/other/alive/a1"), None);
+        assert_eq!(a.client_alive("c7"), "gats/lab/client/c7");
+        assert_eq!(ns.alive_client(&a.client_alive("c7")), Some("c7"));
+        assert_eq!(ns.alive_client("gats/lab/client/"), None);
+        assert_eq!(ns.alive_client(&a.alive("c7")), None);
+        assert_eq!(ns.all_clients_alive(), "gats/lab/client/*");
         // The unscoped routes and the own scope; another server's scope is not taken in.
         assert_eq!(
             a.queryables(),

@@ -15,9 +15,13 @@ struct Server {
 
 impl Server {
     fn start(namespace: &str) -> Server {
+        Server::start_with(namespace, &[])
+    }
+
+    fn start_with(namespace: &str, args: &[&str]) -> Server {
         let (child, endpoint) = support::spawn_listening(
             env!("CARGO_BIN_EXE_gats-serve"),
-            &["--namespace", namespace],
+            &[&["--namespace", namespace][..], args].concat(),
         );
         Server { child, endpoint }
     }
@@ -549,4 +553,90 @@ async fn newest_frames_are_asked_only_of_servers_that_list_them() {
         .unwrap();
     let obs = &reply.results[0].ok.as_ref().expect("stepped").obs;
     assert_eq!(obs.shape, [1, 84, 84]);
+}
+
+/// Sessions open on the one server `client` sees.
+async fn open_sessions(client: &Client) -> u64 {
+    client.servers().await.unwrap()[0].sessions
+}
+
+/// Waits (polling, at most `within`) until the server holds `n` sessions; the count seen last.
+async fn sessions_become(client: &Client, n: u64, within: Duration) -> u64 {
+    let start = std::time::Instant::now();
+    loop {
+        let now = open_sessions(client).await;
+        if now == n || start.elapsed() > within {
+            return now;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// A client that goes away (here the `Client` dropped, its token with it; a crashed or
+/// killed process drops its link, and so its token, the same way) gives its sessions back
+/// after the server's `--client-grace`, where they used to be held to the idle timeout
+/// (300 s); another client's session stays and steps on. A token that comes back within
+/// the grace (a link re-made) keeps its client's sessions.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_gone_clients_sessions_close_after_the_grace_and_no_one_elses() {
+    use gats_client::gats_schemas::{CreateReply, CreateRequest, Keys};
+    let ns = "rs-gone";
+    let server = Server::start_with(ns, &["--client-grace", "1"]);
+    let stay = Client::connect(server.opts(ns)).await.unwrap();
+    let kept = stay.create(EnvKind::Real, None).await.unwrap().env_id;
+    let leaving = Client::connect(server.opts(ns)).await.unwrap();
+    let mut theirs = Vec::new();
+    for kind in [EnvKind::Real, EnvKind::Dream] {
+        theirs.push(leaving.create(kind, None).await.unwrap().env_id);
+    }
+    assert_eq!(open_sessions(&stay).await, 3);
+    drop(leaving);
+    assert_eq!(
+        sessions_become(&stay, 1, Duration::from_secs(10)).await,
+        1,
+        "the gone client's two sessions are closed"
+    );
+    for id in theirs {
+        let e = stay.step(id, 0).await.unwrap_err();
+        assert_eq!(e.code(), Some(ErrorCode::UnknownEnv));
+    }
+    stay.reset(kept, Some(1)).await.unwrap();
+    stay.step(kept, 0).await.unwrap();
+
+    // A client whose token goes and comes back within the grace keeps its session.
+    let keys = Keys::new(ns);
+    let raw = zenoh::open({
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", "\"client\"").unwrap();
+        c.insert_json5("connect/endpoints", &format!("[{:?}]", server.endpoint))
+            .unwrap();
+        c
+    })
+    .await
+    .unwrap();
+    let token = raw
+        .liveliness()
+        .declare_token(keys.client_alive("blip"))
+        .await
+        .unwrap();
+    let create = CreateRequest {
+        kind: EnvKind::Real,
+        options: None,
+        client: Some("blip".into()),
+    };
+    let blip: CreateReply = stay.call(&keys.create(), Some(&create)).await.unwrap();
+    drop(token);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let token = raw
+        .liveliness()
+        .declare_token(keys.client_alive("blip"))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert_eq!(open_sessions(&stay).await, 2, "back within the grace: kept");
+    drop(token);
+    assert_eq!(sessions_become(&stay, 1, Duration::from_secs(10)).await, 1);
+    let e = stay.step(blip.env_id, 0).await.unwrap_err();
+    assert_eq!(e.code(), Some(ErrorCode::UnknownEnv));
+    raw.close().await.unwrap();
 }

@@ -101,6 +101,10 @@ class _Fleet:
         self.placing: Counter[str] = Counter()
         self.turn = itertools.count()
         self.alive: set[str] = set()
+        # This process's token, held for its life (the fleets are never dropped): a server
+        # closes the sessions this process created once the token has been gone for its
+        # grace, so a crashed or killed process gives them back at once.
+        self.token = session.liveliness().declare_token(keys.client_alive(str(session.info.zid())))
         self.subscriber = track_callback_subscriber(
             session.liveliness().declare_subscriber(keys.all_alive(), self._on_token, history=True)
         )

@@ -62,6 +62,12 @@ class Keys:
         rest = key[len(head) :] if key.startswith(head) else ""
         return rest if rest and "/" not in rest else None
 
+    def client_alive(self, client_id: str) -> str:
+        """``gats/<ns>/client/<id>``: this process's liveliness token; a server closes the
+        sessions a client's creates named once its token has been gone for the server's
+        grace (``--client-grace``)."""
+        return f"{self.base}/client/{client_id}"
+
     def any_server_env(self, env_id: int, op: str) -> str:
         """A session's key whichever server holds it (to subscribe to)."""
         return f"{self.base}/srv/*/env/{env_id}/{op}"

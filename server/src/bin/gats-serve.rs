@@ -54,6 +54,12 @@ struct Args {
     /// Seconds of inactivity after which a session is closed.
     #[arg(long, default_value_t = 300.0)]
     idle_timeout: f64,
+    /// Seconds a client's liveliness token (both gats clients hold one while their
+    /// process lives) may be gone before the sessions its creates named are closed: a
+    /// client that crashed or was killed gives its sessions back then instead of after
+    /// --idle-timeout; `off` keeps them to the idle timeout.
+    #[arg(long, default_value_t = Grace(Some(serve::handler::DEFAULT_CLIENT_GRACE)), value_parser = parse_grace)]
+    client_grace: Grace,
     /// Largest request payload accepted, in bytes.
     #[arg(long, default_value_t = 1 << 20)]
     max_payload_bytes: usize,
@@ -100,8 +106,36 @@ fn default_model() -> Option<PathBuf> {
         .find(|p| p.join("meta.json").exists())
 }
 
-/// Longest `--idle-timeout` (a year; more would overflow the clock's arithmetic).
+/// Longest `--idle-timeout` and `--client-grace` (a year; more would overflow the clock's
+/// arithmetic).
 const MAX_IDLE_TIMEOUT_S: u64 = 365 * 24 * 3600;
+
+/// `--client-grace`: a positive number of seconds, or `off`.
+#[derive(Debug, Clone, Copy)]
+struct Grace(Option<Duration>);
+
+impl std::fmt::Display for Grace {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0 {
+            Some(d) => write!(f, "{}", d.as_secs_f64()),
+            None => f.write_str("off"),
+        }
+    }
+}
+
+fn parse_grace(s: &str) -> Result<Grace, String> {
+    if s == "off" {
+        return Ok(Grace(None));
+    }
+    s.parse::<f64>()
+        .ok()
+        .and_then(|x| Duration::try_from_secs_f64(x).ok())
+        .filter(|d| !d.is_zero() && d.as_secs() <= MAX_IDLE_TIMEOUT_S)
+        .map(|d| Grace(Some(d)))
+        .ok_or_else(|| {
+            format!("a positive number of seconds (at most {MAX_IDLE_TIMEOUT_S}) or `off`")
+        })
+}
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -135,6 +169,7 @@ async fn main() -> anyhow::Result<()> {
         max_plan_states: args.max_plan_states,
         max_model_requests: args.max_model_requests,
         max_real_requests: args.max_real_requests,
+        client_grace: args.client_grace.0,
         ..Limits::default()
     };
     let config = serve::zenoh_config(&ZenohOptions {

@@ -37,6 +37,9 @@ pub struct Limits {
     pub max_real_requests: usize,
     /// How long a request waits for a place in its lane before it is `overloaded`.
     pub admission_wait: Duration,
+    /// How long a client's liveliness token may be gone before the sessions its creates
+    /// named are closed (`None`: only the idle timeout closes them).
+    pub client_grace: Option<Duration>,
 }
 
 impl Default for Limits {
@@ -50,9 +53,15 @@ impl Default for Limits {
             max_model_requests: 32,
             max_real_requests: 256,
             admission_wait: Duration::from_secs(2),
+            client_grace: Some(DEFAULT_CLIENT_GRACE),
         }
     }
 }
+
+/// How long a client's token may be gone before its sessions close, by default: past a
+/// client's Zenoh lease (10 s), so that a client cut off for less (its link re-made, its
+/// token declared again) keeps its sessions.
+pub const DEFAULT_CLIENT_GRACE: Duration = Duration::from_secs(15);
 
 /// Serves the protocol of one namespace, dream and paired sessions and plans in the
 /// simulator `S` when it has one.
@@ -503,6 +512,20 @@ impl<S: Simulator> Service<S> {
     pub fn expire_idle(&self, timeout: Duration) -> Vec<u64> {
         self.sessions
             .expire_idle(timeout)
+            .into_iter()
+            .map(|(id, entry)| {
+                self.closed(id, &entry);
+                id
+            })
+            .collect()
+    }
+
+    /// Client `client` is gone (its token has been away for the grace): closes every
+    /// session its creates named (their watchers get the close event); returns their ids.
+    /// A client holding none costs a lookup.
+    pub fn close_client(&self, client: &str) -> Vec<u64> {
+        self.sessions
+            .remove_client(client)
             .into_iter()
             .map(|(id, entry)| {
                 self.closed(id, &entry);

@@ -235,6 +235,28 @@ impl<S: Simulator> Sessions<S> {
         out
     }
 
+    /// Whether `client` holds a session.
+    pub fn holds(&self, client: &str) -> bool {
+        self.map().per_client.contains_key(client)
+    }
+
+    /// Removes every session `client` holds; returns them.
+    pub fn remove_client(&self, client: &str) -> Vec<(u64, Arc<Entry<S>>)> {
+        let mut map = self.map();
+        if !map.per_client.contains_key(client) {
+            return Vec::new();
+        }
+        let ids: Vec<u64> = map
+            .by_id
+            .iter()
+            .filter(|(_, s)| s.client == client)
+            .map(|(&id, _)| id)
+            .collect();
+        ids.into_iter()
+            .filter_map(|id| Some((id, map.remove(id)?)))
+            .collect()
+    }
+
     /// Closes every session idle for longer than `timeout`; returns them.
     pub fn expire_idle(&self, timeout: Duration) -> Vec<(u64, Arc<Entry<S>>)> {
         let now = Instant::now();

@@ -2,7 +2,8 @@
 //! namespace's unscoped routes, announce the server with a liveliness token, answer every
 //! query on the blocking pool, publish session events ([`ZenohEvents`]), run streamed
 //! ops (`env/*/act`) in order per session, serve the live viewer when asked, expire idle
-//! sessions, stop cleanly on SIGINT/SIGTERM.
+//! sessions and those of clients gone (their liveliness tokens dropped), stop cleanly on
+//! SIGINT/SIGTERM.
 
 use super::events::{EventSink, Watchers};
 use super::handler::Service;
@@ -301,6 +302,32 @@ pub async fn serve<S: Simulator>(
         }
         None => None,
     };
+    // Clients' tokens: a client gone past the grace has its sessions closed.
+    let clients = match service.limits().client_grace {
+        Some(grace) => {
+            let (tx, rx) = tokio::sync::mpsc::channel(CLIENT_EVENTS);
+            let keys = service.namespace_keys().clone();
+            let key = keys.all_clients_alive();
+            let subscriber = session
+                .liveliness()
+                .declare_subscriber(&key)
+                .history(true)
+                .callback(move |sample| {
+                    let Some(client) = keys.alive_client(sample.key_expr().as_str()) else {
+                        return;
+                    };
+                    let alive = sample.kind() == zenoh::sample::SampleKind::Put;
+                    if tx.try_send((client.to_string(), alive)).is_err() {
+                        tracing::debug!(client, alive, "client token event dropped");
+                    }
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("cannot subscribe to {key}: {e}"))?;
+            let task = tokio::spawn(follow_clients(service.clone(), rx, grace));
+            Some((subscriber, task))
+        }
+        None => None,
+    };
     // Announced once it answers: clients place sessions on the servers whose tokens live,
     // and a token gone (the server stopped, crashed or was cut off) fails its sessions'
     // requests at once.
@@ -357,12 +384,78 @@ pub async fn serve<S: Simulator>(
     for task in answering {
         task.abort();
     }
+    if let Some((subscriber, task)) = clients {
+        task.abort();
+        subscriber.undeclare().await.map_err(anyhow::Error::msg)?;
+    }
     stream_subscriber
         .undeclare()
         .await
         .map_err(anyhow::Error::msg)?;
     session.close().await.map_err(anyhow::Error::msg)?;
     Ok(())
+}
+
+/// Client token events queued for [`follow_clients`]; past this (a flood of tokens) they
+/// are dropped, and a dropped one's sessions wait for the idle timeout instead.
+const CLIENT_EVENTS: usize = 1024;
+
+/// Follows the clients' tokens (`gats/<ns>/client/<id>`, declared by both gats clients
+/// for as long as their process holds its Zenoh session): when a client's token goes and
+/// does not come back within `grace`, the sessions its creates named are closed, so a
+/// client that crashed or was killed gives its sessions back at once instead of after the
+/// idle timeout. A client holding no session is not followed (what is kept is bounded by
+/// the sessions), and one that never declared a token (older clients) only idles out.
+async fn follow_clients<S: Simulator>(
+    service: Arc<Service<S>>,
+    mut events: tokio::sync::mpsc::Receiver<(String, bool)>,
+    grace: Duration,
+) {
+    let mut gone: HashMap<String, tokio::time::Instant> = HashMap::new();
+    loop {
+        let first = gone.values().min().copied();
+        let event = match first {
+            Some(at) => tokio::select! {
+                e = events.recv() => e,
+                _ = tokio::time::sleep_until(at) => {
+                    let now = tokio::time::Instant::now();
+                    let due: Vec<String> = gone
+                        .iter()
+                        .filter(|(_, &at)| at <= now)
+                        .map(|(c, _)| c.clone())
+                        .collect();
+                    for client in due {
+                        gone.remove(&client);
+                        let service = service.clone();
+                        // Blocking: the close events are published with Zenoh's blocking calls.
+                        let closed = tokio::task::spawn_blocking(move || {
+                            let ids = service.close_client(&client);
+                            (client, ids)
+                        })
+                        .await;
+                        if let Ok((client, ids)) = closed {
+                            if !ids.is_empty() {
+                                tracing::info!(
+                                    client,
+                                    sessions = ids.len(),
+                                    "client gone for {grace:?}: closed its sessions"
+                                );
+                            }
+                        }
+                    }
+                    continue;
+                }
+            },
+            None => events.recv().await,
+        };
+        let Some((client, alive)) = event else { break };
+        if alive {
+            gone.remove(&client);
+        } else if service.sessions().holds(&client) {
+            gone.entry(client)
+                .or_insert_with(|| tokio::time::Instant::now() + grace);
+        }
+    }
 }
 
 async fn answer<S: Simulator>(service: Arc<Service<S>>, query: zenoh::query::Query) {
