@@ -510,8 +510,12 @@ impl<S: Simulator> Service<S> {
     /// Closes every session idle for longer than `timeout` (their watchers get the
     /// close event); returns their ids.
     pub fn expire_idle(&self, timeout: Duration) -> Vec<u64> {
-        self.sessions
-            .expire_idle(timeout)
+        self.all_closed(self.sessions.expire_idle(timeout))
+    }
+
+    /// Sessions just removed are gone: their close events; returns their ids.
+    fn all_closed(&self, removed: Vec<(u64, Arc<Entry<S>>)>) -> Vec<u64> {
+        removed
             .into_iter()
             .map(|(id, entry)| {
                 self.closed(id, &entry);
@@ -524,14 +528,7 @@ impl<S: Simulator> Service<S> {
     /// session its creates named (their watchers get the close event); returns their ids.
     /// A client holding none costs a lookup.
     pub fn close_client(&self, client: &str) -> Vec<u64> {
-        self.sessions
-            .remove_client(client)
-            .into_iter()
-            .map(|(id, entry)| {
-                self.closed(id, &entry);
-                id
-            })
-            .collect()
+        self.all_closed(self.sessions.remove_client(client))
     }
 
     /// Runs `f` on session `id` under its lock.
