@@ -100,8 +100,12 @@ impl Keys {
     }
     /// The server id of an `alive` key of this namespace.
     pub fn alive_server<'k>(&self, key: &'k str) -> Option<&'k str> {
+        self.token_id(key, "/alive/")
+    }
+    /// The id a token key `gats/<ns><kind><id>` of this namespace names (one key chunk).
+    fn token_id<'k>(&self, key: &'k str, kind: &str) -> Option<&'k str> {
         key.strip_prefix(&self.base)?
-            .strip_prefix("/alive/")
+            .strip_prefix(kind)
             .filter(|s| !s.is_empty() && !s.contains('/'))
     }
     /// `gats/<ns>/client/<client id>`: a client's liveliness token, held while its
@@ -116,9 +120,7 @@ impl Keys {
     }
     /// The client id of a `client` key of this namespace.
     pub fn alive_client<'k>(&self, key: &'k str) -> Option<&'k str> {
-        key.strip_prefix(&self.base)?
-            .strip_prefix("/client/")
-            .filter(|s| !s.is_empty() && !s.contains('/'))
+        self.token_id(key, "/client/")
     }
     /// `gats/<ns>/srv/*/env/<id>/events`: a session's events whichever server holds it.
     pub fn any_server_events(&self, env_id: u64) -> String {

@@ -129,12 +129,18 @@ fn parse_grace(s: &str) -> Result<Grace, String> {
     }
     s.parse::<f64>()
         .ok()
-        .and_then(|x| Duration::try_from_secs_f64(x).ok())
-        .filter(|d| !d.is_zero() && d.as_secs() <= MAX_IDLE_TIMEOUT_S)
+        .and_then(positive_seconds)
         .map(|d| Grace(Some(d)))
         .ok_or_else(|| {
             format!("a positive number of seconds (at most {MAX_IDLE_TIMEOUT_S}) or `off`")
         })
+}
+
+/// `x` seconds where that is positive and at most [`MAX_IDLE_TIMEOUT_S`].
+fn positive_seconds(x: f64) -> Option<Duration> {
+    Duration::try_from_secs_f64(x)
+        .ok()
+        .filter(|d| !d.is_zero() && d.as_secs() <= MAX_IDLE_TIMEOUT_S)
 }
 
 #[global_allocator]
@@ -147,14 +153,11 @@ async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     args.precision.apply()?;
     gats_schemas::validate_namespace(&args.namespace).map_err(anyhow::Error::msg)?;
-    let idle_timeout = Duration::try_from_secs_f64(args.idle_timeout)
-        .ok()
-        .filter(|d| !d.is_zero() && d.as_secs() <= MAX_IDLE_TIMEOUT_S)
-        .ok_or_else(|| {
-            anyhow::anyhow!(
-                "--idle-timeout must be a positive number of seconds, at most {MAX_IDLE_TIMEOUT_S}"
-            )
-        })?;
+    let idle_timeout = positive_seconds(args.idle_timeout).ok_or_else(|| {
+        anyhow::anyhow!(
+            "--idle-timeout must be a positive number of seconds, at most {MAX_IDLE_TIMEOUT_S}"
+        )
+    })?;
     let mut rom = Rom::locate(args.rom.as_deref())?;
     if args.spare_emulators > 0 {
         rom = rom.with_spares(args.spare_emulators);
