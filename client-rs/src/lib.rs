@@ -143,6 +143,9 @@ pub struct Client {
     timeout: Duration,
     server: InfoReply,
     fleet: Arc<fleet::Fleet>,
+    /// Who this client is to the servers: its Zenoh session's id, named in its creates
+    /// (the per-client session quota) and in its liveliness token.
+    id: String,
     /// `gats/<ns>/client/<zid>`, held while any clone of this client lives: a server
     /// closes the sessions it created once the token has been gone for its grace.
     _token: Arc<zenoh::liveliness::LivelinessToken>,
@@ -214,9 +217,10 @@ impl Client {
                 }
             }
         }
+        let id = session.zid().to_string();
         let token = session
             .liveliness()
-            .declare_token(keys.client_alive(&session.zid().to_string()))
+            .declare_token(keys.client_alive(&id))
             .await
             .map_err(zerr)?;
         let mut client = Client {
@@ -225,6 +229,7 @@ impl Client {
             timeout: opts.timeout,
             server: placeholder_info(),
             fleet,
+            id,
             _token: Arc::new(token),
         };
         let infos = client.gather().await?;
@@ -457,7 +462,7 @@ impl Client {
         let req = CreateRequest {
             kind,
             options,
-            client: Some(self.session.zid().to_string()),
+            client: Some(self.id.clone()),
         };
         self.fleet.placing(&id, 1);
         let created: Result<CreateReply> = self

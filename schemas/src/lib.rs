@@ -28,6 +28,11 @@ pub const NEWEST_FRAME: &str = "newest_frame";
 /// `InfoReply::features`.
 pub const FEATURES: &[&str] = &[NEWEST_FRAME];
 
+/// [`FEATURES`] as `InfoReply::features` carries them.
+pub fn features() -> Vec<String> {
+    FEATURES.iter().map(|f| f.to_string()).collect()
+}
+
 /// Why a payload could not be turned into a message.
 #[derive(Debug, thiserror::Error)]
 pub enum CodecError {

@@ -333,7 +333,7 @@ fn golden_vectors_match() {
                 max_sessions_per_client: 32,
                 idle_timeout_s: 300.0,
                 max_payload_bytes: 1 << 20,
-                features: FEATURES.iter().map(|f| f.to_string()).collect(),
+                features: features(),
                 model: Some(ModelInfo {
                     kind: "emulator".into(),
                     path: "emulator".into(),

@@ -60,6 +60,11 @@ fn main() -> anyhow::Result<()> {
                 r.ok.ok_or_else(|| anyhow::anyhow!("reset failed: {:?}", r.error))?;
             states.extend_from_slice(&ok.obs.data);
         }
+        // Later resets go on with each session's stream, as a vector env's do (a seed
+        // kept in the op would start every episode from the same state).
+        for op in ops.iter_mut() {
+            op.seed = None;
+        }
         let mut served_step = |rng: &mut Pcg64| -> anyhow::Result<()> {
             for op in ops.iter_mut() {
                 op.action = Some(rng.gen_range(0..6));

@@ -90,7 +90,7 @@ class _Fleet:
     last ``info``, the server of each session, the servers gone (their liveliness tokens
     dropped) and the requests in flight to each (cancelled when it goes)."""
 
-    def __init__(self, session: zenoh.Session, keys: protocol.Keys) -> None:
+    def __init__(self, session: zenoh.Session, keys: protocol.Keys, client_id: str) -> None:
         self.keys = keys
         self.lock = threading.Lock()
         self.servers: list[dict[str, Any]] = []
@@ -104,7 +104,7 @@ class _Fleet:
         # This process's token, held for its life (the fleets are never dropped): a server
         # closes the sessions this process created once the token has been gone for its
         # grace, so a crashed or killed process gives them back at once.
-        self.token = session.liveliness().declare_token(keys.client_alive(str(session.info.zid())))
+        self.token = session.liveliness().declare_token(keys.client_alive(client_id))
         self.subscriber = track_callback_subscriber(
             session.liveliness().declare_subscriber(keys.all_alive(), self._on_token, history=True)
         )
@@ -146,11 +146,13 @@ class _Fleet:
 _fleets: dict[tuple[str, str | None, str], _Fleet] = {}
 
 
-def _fleet(session: zenoh.Session, key: tuple[str, str | None, str], keys: protocol.Keys) -> _Fleet:
+def _fleet(
+    session: zenoh.Session, key: tuple[str, str | None, str], keys: protocol.Keys, client_id: str
+) -> _Fleet:
     with _lock:
         fleet = _fleets.get(key)
         if fleet is None:
-            fleet = _fleets[key] = _Fleet(session, keys)
+            fleet = _fleets[key] = _Fleet(session, keys, client_id)
         return fleet
 
 
@@ -239,7 +241,7 @@ class Connection:
         # Who this process is to the server's per-client session quota: the Zenoh session's
         # id, shared by every env this process opens on the same endpoint.
         self.client_id = str(self.session.info.zid())
-        self._fleet = _fleet(self.session, (self.endpoint, config, namespace), self.keys)
+        self._fleet = _fleet(self.session, (self.endpoint, config, namespace), self.keys, self.client_id)
         self.server_info: dict[str, Any] = self.servers()[0]
 
     def servers(self) -> list[dict[str, Any]]:

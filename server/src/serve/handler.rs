@@ -562,7 +562,7 @@ impl<S: Simulator> Service<S> {
             max_sessions_per_client: self.sessions.max_per_client() as u64,
             idle_timeout_s: self.limits.idle_timeout.as_secs_f64(),
             max_payload_bytes: self.limits.max_payload_bytes as u64,
-            features: FEATURES.iter().map(|f| f.to_string()).collect(),
+            features: features(),
             model: self.model_info.clone(),
         }
     }
