@@ -219,11 +219,22 @@ fn stages_chain_from_an_export() {
             "{name} differs after resume"
         );
     }
-    // The same rows, but for the wall-clock rate in the last column.
-    let rows = |dir: &Path| -> Vec<String> {
+    // The same rows, but for the wall-clock rate.
+    let rows = |dir: &Path| -> Vec<Vec<String>> {
         let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        let rate = csv
+            .lines()
+            .next()
+            .and_then(|h| h.split(',').position(|c| c == "updates_per_s"))
+            .expect("a rate column");
         csv.lines()
-            .map(|l| l[..l.rfind(',').unwrap()].to_string())
+            .map(|l| {
+                l.split(',')
+                    .enumerate()
+                    .filter(|&(i, _)| i != rate)
+                    .map(|(_, x)| x.to_string())
+                    .collect()
+            })
             .collect()
     };
     assert_eq!(rows(&m1), rows(&m2));

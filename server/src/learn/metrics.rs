@@ -81,6 +81,9 @@ metrics_row! {
         self_fed: "{:.4}",
         /// Model updates per wall second.
         updates_per_s: "{:.3}",
+        /// `--gdm-best-of`: the chosen noise planes' loss over the first draw's (NaN at
+        /// K = 1; after `updates_per_s`, so that rows of a stage begun before it line up).
+        best_of: "{:.4}",
     }
 }
 
@@ -139,14 +142,15 @@ mod tests {
             chain_l1: f64::NAN,
             self_fed: 1.0,
             updates_per_s: 0.2,
+            best_of: 0.9375,
         };
         assert_eq!(
             ModelRow::header(),
-            "update,gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss,chain_l1,self_fed,updates_per_s"
+            "update,gdm_l1,gdm_l2,gdm_w,rp_acc,qp_loss,chain_l1,self_fed,updates_per_s,best_of"
         );
         assert_eq!(
             row.csv(),
-            "40,0.500000,0.250000,NaN,0.7500,0.125000,NaN,1.0000,0.200"
+            "40,0.500000,0.250000,NaN,0.7500,0.125000,NaN,1.0000,0.200,0.9375"
         );
         let dir = std::env::temp_dir().join(format!("gats-metrics-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -93,6 +93,11 @@ pub struct ModelStats {
     pub qp_loss: f32,
     /// Mean L1 of the long self-fed chains' step (NaN without chains).
     pub chain_l1: f32,
+    /// With `--gdm-best-of K > 1`, the chosen planes' pixel loss over the first draw's,
+    /// the mean over the rollout's steps: 1 where the GDM's frames do not depend on its
+    /// noise, lower the more it draws different frames from different planes (NaN at
+    /// K = 1).
+    pub best_of: f32,
 }
 
 /// A pool of long self-fed GDM rollouts (see `--chain-batch`): each chain holds a stack
@@ -183,6 +188,8 @@ struct Judged {
     real: Tensor,
     fake: Tensor,
     act: Tensor,
+    /// Each step's [`ModelStats::best_of`] ratio (empty at K = 1).
+    best_of: Vec<f32>,
 }
 
 /// What a model update draws from: the replay, and the times of its serves and of the
@@ -266,10 +273,18 @@ fn pixel_losses(
 
 /// Each sample's pixel losses of `pred` against `real` as `--gdm-best-of` ranks them:
 /// λ1·|d| + λ2·d² at every pixel, weighted by `w`, summed over the sample's pixels.
-fn sample_scores(pred: &Tensor, real: &Tensor, w: &Tensor, cfg: &Config) -> Result<Vec<f32>> {
+fn sample_scores(
+    pred: &Tensor,
+    real: &Tensor,
+    w: Option<&Tensor>,
+    cfg: &Config,
+) -> Result<Vec<f32>> {
     let d = (pred - real)?;
-    let per = ((d.abs()? * cfg.lambda_l1 as f64)? + (d.sqr()? * cfg.lambda_l2 as f64)?)?;
-    (w * per)?.flatten_from(1)?.sum(1)?.to_vec1()
+    let mut per = ((d.abs()? * cfg.lambda_l1 as f64)? + (d.sqr()? * cfg.lambda_l2 as f64)?)?;
+    if let Some(w) = w {
+        per = (w * per)?;
+    }
+    per.flatten_from(1)?.sum(1)?.to_vec1()
 }
 
 fn huber(x: &Tensor, delta: f32) -> Result<Tensor> {
@@ -510,6 +525,7 @@ impl Agent {
                 rp_acc: nan,
                 qp_loss,
                 chain_l1: nan,
+                best_of: nan,
             }));
         }
         let l = cfg.rollout_len;
@@ -580,6 +596,10 @@ impl Agent {
             rp_acc: rp_acc.unwrap_or(f32::NAN),
             qp_loss: qp_loss.unwrap_or(f32::NAN),
             chain_l1,
+            best_of: match judged.best_of.len() {
+                0 => f32::NAN,
+                n => judged.best_of.iter().sum::<f32>() / n as f32,
+            },
         }))
     }
 
@@ -609,14 +629,15 @@ impl Agent {
         let latent = self.has_serve_latent();
         let mut cur_bytes = if latent { start } else { Vec::new() };
         let judged_at = cfg.critic_steps().min(len) - 1;
-        let (mut acts, mut judged) = (Vec::new(), None);
+        let (mut acts, mut judged, mut best_of) = (Vec::new(), None, Vec::new());
         for k in 0..len {
             let real_bytes = frames_at(replay, ts, k as u64 + 1);
             let real = signed_frames(&real_bytes, n, 1, SIDE, dev)?;
             let act = one_hot(&actions_at(replay, ts, k as u64), self.num_actions, dev)?;
-            let z = self.step_noise((&cur, &act), (&real, &prev), cfg, rng, |noise| {
+            let (z, ratio) = self.step_noise((&cur, &act), (&real, &prev), cfg, rng, |noise| {
                 self.posterior(&cur_bytes, &real_bytes, noise)
             })?;
+            best_of.extend(ratio);
             let pred = self.gdm.forward(&cur, &act, &z)?;
             each(&pred, &real, &prev, (&cur, &act, &z))?;
             if k <= judged_at {
@@ -647,6 +668,7 @@ impl Agent {
             real,
             fake,
             act: Tensor::cat(&acts, 1)?,
+            best_of,
         })
     }
 
@@ -658,6 +680,7 @@ impl Agent {
             real,
             fake,
             act,
+            ..
         } = judged;
         let d_real = self.critic.forward_t(first, real, act, true)?.mean_all()?;
         let d_fake = self
@@ -718,7 +741,8 @@ impl Agent {
     /// written in). One draw; with `--gdm-best-of K`, K draws, and per sample the plane
     /// whose frame (a forward pass without gradient) scores lowest by the pixel losses'
     /// own weights. The first draw is the one a single draw takes, so K = 1 draws the
-    /// same numbers as before.
+    /// same numbers as before. Returns the planes and, with K > 1, the chosen planes' loss
+    /// over the first draw's ([`ModelStats::best_of`]).
     fn step_noise(
         &self,
         (cur, act): (&Tensor, &Tensor),
@@ -726,22 +750,25 @@ impl Agent {
         cfg: &Config,
         rng: &mut Pcg64,
         planes: impl Fn(Vec<f32>) -> Vec<f32>,
-    ) -> Result<Tensor> {
+    ) -> Result<(Tensor, Option<f32>)> {
         let (n, dev) = (real.dim(0)?, &self.dev);
         let shape = (n, 1, SIDE, SIDE);
         let mut best = planes(draw_noise(rng, n, SIDE));
         if cfg.gdm_best_of == 1 {
-            return Tensor::from_vec(best, shape, dev);
+            return Ok((Tensor::from_vec(best, shape, dev)?, None));
         }
-        let w = if cfg.motion_weight > 0.0 {
-            motion_weights(real, prev, cfg.motion_weight)?
-        } else {
-            real.ones_like()?
-        };
+        let w = (cfg.motion_weight > 0.0)
+            .then(|| motion_weights(real, prev, cfg.motion_weight))
+            .transpose()?;
         let cur = cur.detach();
         let score = |z: &[f32]| -> Result<Vec<f32>> {
             let z = Tensor::from_slice(z, shape, dev)?;
-            sample_scores(&self.gdm.forward(&cur, act, &z)?.detach(), real, &w, cfg)
+            sample_scores(
+                &self.gdm.forward(&cur, act, &z)?.detach(),
+                real,
+                w.as_ref(),
+                cfg,
+            )
         };
         let mut best_score = score(&best)?;
         let first: f32 = best_score.iter().sum();
@@ -754,9 +781,9 @@ impl Agent {
                 }
             }
         }
-        let chosen: f32 = best_score.iter().sum();
-        tracing::trace!(target: "gats::best_of", "chosen / first draw's score {:.4}", chosen / first);
-        Tensor::from_vec(best, shape, dev)
+        let ratio = best_score.iter().sum::<f32>() / first;
+        tracing::trace!(target: "gats::best_of", "chosen / first draw's score {ratio:.4}");
+        Ok((Tensor::from_vec(best, shape, dev)?, Some(ratio)))
     }
 
     /// Advances every chain one step: the GDM's next frame from each chain's stack and
@@ -785,7 +812,7 @@ impl Agent {
             signed_frames(&frames_at(replay, &chains.at, 0), n, 1, SIDE, dev)?
         };
         let act = one_hot(&acts, self.num_actions, dev)?;
-        let z = self.step_noise((&cur, &act), (&real, &prev), cfg, rng, |noise| {
+        let (z, _) = self.step_noise((&cur, &act), (&real, &prev), cfg, rng, |noise| {
             self.posterior(&chains.stacks, &real_bytes, noise)
         })?;
         let pred = self.gdm.forward(&cur, &act, &z)?;
@@ -969,26 +996,27 @@ mod tests {
         let agent = Agent::new(&single, 6, &dev, &mut Pcg64::seed_from_u64(3))?;
         let act = one_hot(&actions_at(&r, &ts, 0), 6, &dev)?;
         // The planes step_noise picks under `cfg`, its draws from seed 9.
-        let picked = |cfg: &Config| -> Result<Vec<f32>> {
+        let picked = |cfg: &Config| -> Result<(Vec<f32>, Option<f32>)> {
             let mut rng = Pcg64::seed_from_u64(9);
-            let z = agent.step_noise((&cur, &act), (&real, &prev), cfg, &mut rng, |v| v)?;
-            z.flatten_all()?.to_vec1()
+            let (z, ratio) =
+                agent.step_noise((&cur, &act), (&real, &prev), cfg, &mut rng, |v| v)?;
+            Ok((z.flatten_all()?.to_vec1()?, ratio))
         };
         let want = draw_noise(&mut Pcg64::seed_from_u64(9), n, SIDE);
-        assert_eq!(picked(&single)?, want, "K = 1 is one draw");
+        assert_eq!(picked(&single)?, (want, None), "K = 1 is one draw");
 
         let k = 4;
         let cfg = config(&["--ngf", "4", "--gdm-best-of", "4", "--motion-weight", "5"]);
         let mut rng = Pcg64::seed_from_u64(9);
         let draws: Vec<Vec<f32>> = (0..k).map(|_| draw_noise(&mut rng, n, SIDE)).collect();
-        let got = picked(&cfg)?;
+        let (got, ratio) = picked(&cfg)?;
         // Each draw's score per sample, its frame from the GDM.
         let w = motion_weights(&real, &prev, 5.0)?;
         let scores: Vec<Vec<f32>> = draws
             .iter()
             .map(|d| {
                 let z = Tensor::from_slice(d, (n, 1, SIDE, SIDE), &dev)?;
-                sample_scores(&agent.gdm.forward(&cur, &act, &z)?, &real, &w, &cfg)
+                sample_scores(&agent.gdm.forward(&cur, &act, &z)?, &real, Some(&w), &cfg)
             })
             .collect::<Result<_>>()?;
         let mut not_first = 0;
@@ -1007,6 +1035,17 @@ mod tests {
         assert!(
             not_first > 0,
             "the draws differ, so some sample takes a later one"
+        );
+        // The ratio a metrics row reports: the chosen scores' sum over the first draw's.
+        let chosen: f32 = (0..n)
+            .map(|i| (0..k).map(|j| scores[j][i]).fold(f32::INFINITY, f32::min))
+            .sum();
+        let first: f32 = scores[0].iter().sum();
+        let ratio = ratio.expect("K > 1 reports its ratio");
+        assert!(
+            (ratio - chosen / first).abs() < 1e-5 && ratio < 1.0,
+            "ratio {ratio}, want {}",
+            chosen / first
         );
         Ok(())
     }

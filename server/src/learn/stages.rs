@@ -611,6 +611,7 @@ impl ModelStage {
                     chain_l1: m.chain_l1,
                     self_fed: self.cfg.self_feed(self.updates),
                     updates_per_s: rate,
+                    best_of: m.best_of,
                 };
                 let mut f = std::fs::OpenOptions::new()
                     .append(true)
@@ -714,6 +715,10 @@ impl ModelStage {
                 ("critic Wasserstein estimate", t.series("gdm_w")),
                 ("RP accuracy (oversampled batches)", t.series("rp_acc")),
                 ("Q' loss", t.series("qp_loss")),
+                (
+                    "best-of-K noise: chosen / first draw's loss",
+                    t.series("best_of"),
+                ),
             ],
         )?;
         let mut rng = Pcg64::seed_from_u64(self.cfg.seed ^ self.updates);

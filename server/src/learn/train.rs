@@ -480,6 +480,7 @@ pub(crate) struct ModelMeans {
     pub rp_acc: f64,
     pub qp_loss: f64,
     pub chain_l1: f64,
+    pub best_of: f64,
 }
 
 pub(crate) fn model_means(window: &[ModelStats]) -> ModelMeans {
@@ -491,6 +492,7 @@ pub(crate) fn model_means(window: &[ModelStats]) -> ModelMeans {
         rp_acc: m(|x| x.rp_acc),
         qp_loss: m(|x| x.qp_loss),
         chain_l1: m(|x| x.chain_l1),
+        best_of: m(|x| x.best_of),
     }
 }
 
