@@ -332,11 +332,13 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
     let (dir, run) = model_dirs(model);
     let mut csv = String::from(
         "k,ball_px,copy_ball_px,ball_presence,copy_ball_presence,player_px,copy_player_px,\
-         opponent_px,copy_opponent_px,changed_l1,copy_changed_l1,psnr_db,copy_psnr_db,l1\n",
+         opponent_px,copy_opponent_px,changed_l1,copy_changed_l1,psnr_db,copy_psnr_db,l1,\
+         ball_missed,copy_ball_missed,ball_phantom,copy_ball_phantom\n",
     );
     for k in 0..a.horizon {
         csv.push_str(&format!(
-            "{},{:.3},{:.3},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4}\n",
+            "{},{:.3},{:.3},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},\
+             {:.4},{:.4},{:.4},{:.4}\n",
             k + 1,
             f.ball_px[k],
             f.copy_ball_px[k],
@@ -351,6 +353,10 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
             f.psnr[k],
             f.copy_psnr[k],
             f.l1[k],
+            f.ball_missed[k],
+            f.copy_ball_missed[k],
+            f.ball_phantom[k],
+            f.copy_ball_phantom[k],
         ));
     }
     std::fs::write(run.join("eval.csv"), csv)?;
@@ -380,6 +386,18 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
                 "share",
                 &f.ball_presence,
                 &f.copy_ball_presence,
+            ),
+            vs_copy(
+                "Ball missed: the true frame has one, the prediction none",
+                "share",
+                &f.ball_missed,
+                &f.copy_ball_missed,
+            ),
+            vs_copy(
+                "Phantom ball: the prediction has one, the true frame none",
+                "share",
+                &f.ball_phantom,
+                &f.copy_ball_phantom,
             ),
             vs_copy(
                 "Player paddle error (median)",

@@ -37,6 +37,17 @@ pub struct Fidelity {
     pub ball_presence: Vec<f64>,
     /// Copying's.
     pub copy_ball_presence: Vec<f64>,
+    /// Share of rollouts where the true frame has a ball and the generated one none (a
+    /// ball lost, or a serve not yet drawn): with [`Fidelity::ball_phantom`], what
+    /// presence agreement misses.
+    pub ball_missed: Vec<f64>,
+    /// Copying's (the serves since the sync).
+    pub copy_ball_missed: Vec<f64>,
+    /// Share of rollouts where the generated frame has a ball and the true one none (a
+    /// ball kept past its exit, or served early).
+    pub ball_phantom: Vec<f64>,
+    /// Copying's (the exits since the sync).
+    pub copy_ball_phantom: Vec<f64>,
     /// Median vertical error of the player's paddle (px).
     pub player_px: Vec<f64>,
     /// Copying's.
@@ -469,6 +480,10 @@ pub fn rollout_strip(
 struct AtK {
     ball: [Vec<f32>; 2],
     presence: [u64; 2],
+    /// The true frame has a ball and the prediction none.
+    missed: [u64; 2],
+    /// The prediction has a ball and the true frame none.
+    phantom: [u64; 2],
     player: [Vec<f32>; 2],
     opponent: [Vec<f32>; 2],
     changed: [(f64, u64); 2],
@@ -492,6 +507,8 @@ impl AtK {
         let e: ObjectErrors = found.errors(truth);
         self.ball[i].extend(e.ball_px);
         self.presence[i] += e.ball_agree as u64;
+        self.missed[i] += (truth.ball.is_some() && found.ball.is_none()) as u64;
+        self.phantom[i] += (truth.ball.is_none() && found.ball.is_some()) as u64;
         self.player[i].extend(e.player_px);
         self.opponent[i].extend(e.opponent_px);
         let (sum, count) = changed_pixel_l1(pred, real, synced);
@@ -558,6 +575,10 @@ pub fn fidelity(
         copy_ball_px: col(|a| median(&a.ball[1])),
         ball_presence: col(|a| a.presence[0] as f64 / a.n[0].max(1) as f64),
         copy_ball_presence: col(|a| a.presence[1] as f64 / a.n[1].max(1) as f64),
+        ball_missed: col(|a| a.missed[0] as f64 / a.n[0].max(1) as f64),
+        copy_ball_missed: col(|a| a.missed[1] as f64 / a.n[1].max(1) as f64),
+        ball_phantom: col(|a| a.phantom[0] as f64 / a.n[0].max(1) as f64),
+        copy_ball_phantom: col(|a| a.phantom[1] as f64 / a.n[1].max(1) as f64),
         player_px: col(|a| median(&a.player[0])),
         copy_player_px: col(|a| median(&a.player[1])),
         opponent_px: col(|a| median(&a.opponent[0])),
