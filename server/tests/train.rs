@@ -272,6 +272,11 @@ fn eval_runs_on_an_exported_model() {
             assert!((sum - 1.0).abs() < 1e-9, "{who} k = {}: {sum}", k + 1);
         }
     }
+    // The leaves' gap (Q′ on generated frames) beside Q's, both against Q on real ones.
+    for key in ["q_gap", "q_prime_gap"] {
+        let gap = f[key].as_f64().unwrap_or(f64::NAN);
+        assert!(gap.is_finite() && gap >= 0.0, "{key} {gap}");
+    }
     let header = csv.lines().next().unwrap();
     assert!(
         header.ends_with("ball_missed,copy_ball_missed,ball_phantom,copy_ball_phantom"),

@@ -77,6 +77,9 @@ pub struct Fidelity {
     pub rp_confusion: [[u64; 3]; 3],
     /// Mean |Q(ŝ′) − Q(s′)| / mean |Q(s′)| over actions, ŝ′ with a generated last frame.
     pub q_gap: f64,
+    /// The same with Q′ on the generated frames, `mean |Q′(ŝ′) − Q(s′)| / mean |Q(s′)|`:
+    /// the gap of the values a plan's leaves take (Q′ is trained on generated frames).
+    pub q_prime_gap: f64,
     /// Held-out episodes and transitions used.
     pub episodes: u64,
     /// Transitions used.
@@ -550,7 +553,7 @@ pub fn fidelity(
     let mut starts_rng = Pcg64::seed_from_u64(seed);
     let mut rng = Pcg64::seed_from_u64(seed ^ 0x6e6f_6973_6520_7273);
     let mut at_k = vec![AtK::default(); horizon];
-    let (mut mistakes, mut gap, mut scale) = ([0usize; 2], 0.0, 0.0);
+    let (mut mistakes, mut gap, mut scale) = ([0usize; 2], [0.0; 2], 0.0);
     let mut confusion = [[0u64; 3]; 3];
     let (mut rollouts_done, mut transitions) = (0, 0);
     for (replay, _) in plays {
@@ -592,7 +595,16 @@ pub fn fidelity(
         rp_mistakes_per_episode: mistakes[0] as f64 / episodes as f64,
         rp_mistakes_per_episode_generated: mistakes[1] as f64 / episodes as f64,
         rp_confusion: confusion,
-        q_gap: if scale > 0.0 { gap / scale } else { f64::NAN },
+        q_gap: if scale > 0.0 {
+            gap[0] / scale
+        } else {
+            f64::NAN
+        },
+        q_prime_gap: if scale > 0.0 {
+            gap[1] / scale
+        } else {
+            f64::NAN
+        },
         episodes,
         transitions,
         plays: plays.len(),
@@ -628,13 +640,14 @@ fn rollout_errors(
 
 /// Over every stored transition of `replay`: the RP's mistakes on the real and on the
 /// generated next frames (`mistakes`), its confusion on the real ones, and the sums of
-/// the Q gap (`|Q(ŝ′) − Q(s′)|` and `|Q(s′)|`). Returns the transitions counted.
+/// the Q gaps (`|Q(ŝ′) − Q(s′)|`, `|Q′(ŝ′) − Q(s′)|`) and `|Q(s′)|`. Returns the
+/// transitions counted.
 fn rp_and_q(
     nets: &Nets,
     replay: &Replay,
     mistakes: &mut [usize; 2],
     confusion: &mut [[u64; 3]; 3],
-    (gap, scale): (&mut f64, &mut f64),
+    (gap, scale): (&mut [f64; 2], &mut f64),
     rng: &mut Pcg64,
 ) -> anyhow::Result<usize> {
     let all: Vec<u64> = (0..replay.len() as u64)
@@ -681,13 +694,15 @@ fn rp_and_q(
             }
         }
         let q_real = nets.q_values(Leaf::Q, &s_next)?;
-        let q_gen = nets.q_values(Leaf::Q, &gen)?;
-        for (r, g) in q_real.iter().zip(&q_gen) {
-            for (a, b) in r.iter().zip(g) {
-                *gap += (a - b).abs() as f64;
-                *scale += a.abs() as f64;
+        for (i, leaf) in [Leaf::Q, Leaf::QPrime].into_iter().enumerate() {
+            let q_gen = nets.q_values(leaf, &gen)?;
+            for (r, g) in q_real.iter().zip(&q_gen) {
+                for (a, b) in r.iter().zip(g) {
+                    gap[i] += (a - b).abs() as f64;
+                }
             }
         }
+        *scale += q_real.iter().flatten().map(|a| a.abs() as f64).sum::<f64>();
     }
     Ok(all.len())
 }
