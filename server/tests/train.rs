@@ -264,11 +264,20 @@ fn eval_runs_on_an_exported_model() {
     // Presence agreement is a share; the long-horizon play is recorded for both envs.
     let presence = f["copy_ball_presence"][0].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&presence), "{presence}");
-    // What presence misses is a missed ball or a phantom one, model and copy alike.
-    for who in ["", "copy_"] {
-        for k in 0..2 {
-            let at = |name: &str| f[format!("{who}{name}")][k].as_f64().unwrap();
-            let sum = at("ball_presence") + at("ball_missed") + at("ball_phantom");
+    // What presence misses is a ball lost or kept, a serve early or late; copying only
+    // keeps a ball that left and misses a serve.
+    for k in 0..2 {
+        let at = |name: &str| f[name][k].as_f64().unwrap();
+        let model = [
+            "ball_presence",
+            "ball_lost",
+            "ball_kept",
+            "serve_early",
+            "serve_late",
+        ];
+        let copy = ["copy_ball_presence", "copy_ball_kept", "copy_serve_late"];
+        for (who, parts) in [("model", &model[..]), ("copy", &copy[..])] {
+            let sum: f64 = parts.iter().map(|p| at(p)).sum();
             assert!((sum - 1.0).abs() < 1e-9, "{who} k = {}: {sum}", k + 1);
         }
     }
@@ -279,7 +288,8 @@ fn eval_runs_on_an_exported_model() {
     }
     let header = csv.lines().next().unwrap();
     assert!(
-        header.ends_with("ball_missed,copy_ball_missed,ball_phantom,copy_ball_phantom"),
+        header
+            .ends_with("ball_lost,ball_kept,copy_ball_kept,serve_early,serve_late,copy_serve_late"),
         "{header}"
     );
     assert_eq!(f["real_steps"].as_u64(), Some(40));

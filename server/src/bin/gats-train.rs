@@ -333,12 +333,12 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
     let mut csv = String::from(
         "k,ball_px,copy_ball_px,ball_presence,copy_ball_presence,player_px,copy_player_px,\
          opponent_px,copy_opponent_px,changed_l1,copy_changed_l1,psnr_db,copy_psnr_db,l1,\
-         ball_missed,copy_ball_missed,ball_phantom,copy_ball_phantom\n",
+         ball_lost,ball_kept,copy_ball_kept,serve_early,serve_late,copy_serve_late\n",
     );
     for k in 0..a.horizon {
         csv.push_str(&format!(
             "{},{:.3},{:.3},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},\
-             {:.4},{:.4},{:.4},{:.4}\n",
+             {:.4},{:.4},{:.4},{:.4},{:.4},{:.4}\n",
             k + 1,
             f.ball_px[k],
             f.copy_ball_px[k],
@@ -353,10 +353,12 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
             f.psnr[k],
             f.copy_psnr[k],
             f.l1[k],
-            f.ball_missed[k],
-            f.copy_ball_missed[k],
-            f.ball_phantom[k],
-            f.copy_ball_phantom[k],
+            f.ball_lost[k],
+            f.ball_kept[k],
+            f.copy_ball_kept[k],
+            f.serve_early[k],
+            f.serve_late[k],
+            f.copy_serve_late[k],
         ));
     }
     std::fs::write(run.join("eval.csv"), csv)?;
@@ -388,17 +390,26 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
                 &f.copy_ball_presence,
             ),
             vs_copy(
-                "Ball missed: the true frame has one, the prediction none",
-                "share",
-                &f.ball_missed,
-                &f.copy_ball_missed,
+                "Ball kept past its exit (presence misses)",
+                "share of rollouts",
+                &f.ball_kept,
+                &f.copy_ball_kept,
             ),
             vs_copy(
-                "Phantom ball: the prediction has one, the true frame none",
-                "share",
-                &f.ball_phantom,
-                &f.copy_ball_phantom,
+                "Serve drawn late or not at all (presence misses)",
+                "share of rollouts",
+                &f.serve_late,
+                &f.copy_serve_late,
             ),
+            plot::Panel {
+                title: "Ball lost in flight, serve drawn early (presence misses)",
+                x_label: "rollout step k after a sync",
+                y_label: "share of rollouts",
+                series: vec![
+                    ("ball lost", by_k(&f.ball_lost)),
+                    ("serve early", by_k(&f.serve_early)),
+                ],
+            },
             vs_copy(
                 "Player paddle error (median)",
                 "px",

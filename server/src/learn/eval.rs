@@ -37,17 +37,24 @@ pub struct Fidelity {
     pub ball_presence: Vec<f64>,
     /// Copying's.
     pub copy_ball_presence: Vec<f64>,
-    /// Share of rollouts where the true frame has a ball and the generated one none (a
-    /// ball lost, or a serve not yet drawn): with [`Fidelity::ball_phantom`], what
-    /// presence agreement misses.
-    pub ball_missed: Vec<f64>,
-    /// Copying's (the serves since the sync).
-    pub copy_ball_missed: Vec<f64>,
-    /// Share of rollouts where the generated frame has a ball and the true one none (a
-    /// ball kept past its exit, or served early).
-    pub ball_phantom: Vec<f64>,
-    /// Copying's (the exits since the sync).
-    pub copy_ball_phantom: Vec<f64>,
+    /// What presence agreement misses, in four shares of the rollouts that add up to
+    /// `1 − ball_presence`, by the synced frame: it and the true frame have a ball, the
+    /// generated one none (a ball lost in flight).
+    pub ball_lost: Vec<f64>,
+    /// The synced frame has a ball, the true one none (it left), the generated one still
+    /// has one (a ball kept past its exit).
+    pub ball_kept: Vec<f64>,
+    /// Copying's: the exits since the sync.
+    pub copy_ball_kept: Vec<f64>,
+    /// Neither the synced nor the true frame has a ball, the generated one has (a serve
+    /// drawn early).
+    pub serve_early: Vec<f64>,
+    /// The synced frame has no ball, the true one has (a serve), the generated one none (a
+    /// serve drawn late or not at all).
+    pub serve_late: Vec<f64>,
+    /// Copying's: the serves since the sync. (Copying never loses a ball or serves
+    /// early.)
+    pub copy_serve_late: Vec<f64>,
     /// Median vertical error of the player's paddle (px).
     pub player_px: Vec<f64>,
     /// Copying's.
@@ -483,10 +490,8 @@ pub fn rollout_strip(
 struct AtK {
     ball: [Vec<f32>; 2],
     presence: [u64; 2],
-    /// The true frame has a ball and the prediction none.
-    missed: [u64; 2],
-    /// The prediction has a ball and the true frame none.
-    phantom: [u64; 2],
+    /// Presence misses by kind: lost, kept, early, late ([`Fidelity::ball_lost`]..).
+    misses: [[u64; 4]; 2],
     player: [Vec<f32>; 2],
     opponent: [Vec<f32>; 2],
     changed: [(f64, u64); 2],
@@ -497,7 +502,8 @@ struct AtK {
 
 impl AtK {
     /// Adds the prediction `pred` (objects `found`) of the true frame `real` (objects
-    /// `truth`), rolled out from `synced`, as entry `i` (0 model, 1 copy).
+    /// `truth`), rolled out from `synced` (whose ball `had`), as entry `i` (0 model, 1
+    /// copy).
     fn add(
         &mut self,
         i: usize,
@@ -505,13 +511,21 @@ impl AtK {
         found: &Objects,
         real: &[u8],
         truth: &Objects,
-        synced: &[u8],
+        (synced, had): (&[u8], bool),
     ) {
         let e: ObjectErrors = found.errors(truth);
         self.ball[i].extend(e.ball_px);
         self.presence[i] += e.ball_agree as u64;
-        self.missed[i] += (truth.ball.is_some() && found.ball.is_none()) as u64;
-        self.phantom[i] += (truth.ball.is_none() && found.ball.is_some()) as u64;
+        let miss = match (had, truth.ball.is_some(), found.ball.is_some()) {
+            (true, true, false) => Some(0),
+            (true, false, true) => Some(1),
+            (false, false, true) => Some(2),
+            (false, true, false) => Some(3),
+            _ => None,
+        };
+        if let Some(m) = miss {
+            self.misses[i][m] += 1;
+        }
         self.player[i].extend(e.player_px);
         self.opponent[i].extend(e.opponent_px);
         let (sum, count) = changed_pixel_l1(pred, real, synced);
@@ -519,6 +533,11 @@ impl AtK {
         self.changed[i].1 += count;
         self.psnr[i] += l1_psnr(pred, real).1;
         self.n[i] += 1;
+    }
+
+    /// Entry `i`'s share of presence misses of kind `m` (lost, kept, early, late).
+    fn miss_share(&self, i: usize, m: usize) -> f64 {
+        self.misses[i][m] as f64 / self.n[i].max(1) as f64
     }
 }
 
@@ -578,10 +597,12 @@ pub fn fidelity(
         copy_ball_px: col(|a| median(&a.ball[1])),
         ball_presence: col(|a| a.presence[0] as f64 / a.n[0].max(1) as f64),
         copy_ball_presence: col(|a| a.presence[1] as f64 / a.n[1].max(1) as f64),
-        ball_missed: col(|a| a.missed[0] as f64 / a.n[0].max(1) as f64),
-        copy_ball_missed: col(|a| a.missed[1] as f64 / a.n[1].max(1) as f64),
-        ball_phantom: col(|a| a.phantom[0] as f64 / a.n[0].max(1) as f64),
-        copy_ball_phantom: col(|a| a.phantom[1] as f64 / a.n[1].max(1) as f64),
+        ball_lost: col(|a| a.miss_share(0, 0)),
+        ball_kept: col(|a| a.miss_share(0, 1)),
+        copy_ball_kept: col(|a| a.miss_share(1, 1)),
+        serve_early: col(|a| a.miss_share(0, 2)),
+        serve_late: col(|a| a.miss_share(0, 3)),
+        copy_serve_late: col(|a| a.miss_share(1, 3)),
         player_px: col(|a| median(&a.player[0])),
         copy_player_px: col(|a| median(&a.player[1])),
         opponent_px: col(|a| median(&a.opponent[0])),
@@ -629,8 +650,9 @@ fn rollout_errors(
             for (k, acc) in at_k.iter_mut().enumerate() {
                 let real = replay.frame(t + k as u64 + 1);
                 let truth = Objects::detect(real);
-                acc.add(0, &g[k], &Objects::detect(&g[k]), real, &truth, synced);
-                acc.add(1, synced, &copied, real, &truth, synced);
+                let from = (synced, copied.ball.is_some());
+                acc.add(0, &g[k], &Objects::detect(&g[k]), real, &truth, from);
+                acc.add(1, synced, &copied, real, &truth, from);
                 acc.l1 += l1_psnr(&g[k], real).0 * 255.0;
             }
         }
@@ -862,5 +884,41 @@ mod tests {
         assert!(one.rp_mistakes_per_episode > 0.0, "an untrained RP errs");
         assert_eq!(two.rp_mistakes_per_episode, one.rp_mistakes_per_episode);
         assert_eq!(two.ball_px.len(), 2);
+    }
+
+    /// Presence misses are told apart by the synced frame's ball: in flight and lost, left
+    /// and kept, not yet served and drawn, served and not drawn; agreements count none.
+    #[test]
+    fn presence_misses_are_sorted_by_the_synced_frames_ball() {
+        let with = |ball: bool| Objects {
+            ball: ball.then_some((40.0, 40.0)),
+            player: None,
+            opponent: None,
+        };
+        let frame = vec![0u8; PIX];
+        // (synced has a ball, the true frame has, the prediction has) → kind.
+        let cases = [
+            ((true, true, false), Some(0)),
+            ((true, false, true), Some(1)),
+            ((false, false, true), Some(2)),
+            ((false, true, false), Some(3)),
+            ((true, true, true), None),
+            ((true, false, false), None),
+            ((false, false, false), None),
+            ((false, true, true), None),
+        ];
+        for ((had, real, pred), kind) in cases {
+            let mut at = AtK::default();
+            at.add(0, &frame, &with(pred), &frame, &with(real), (&frame, had));
+            let mut want = [0u64; 4];
+            if let Some(m) = kind {
+                want[m] = 1;
+            }
+            assert_eq!(
+                at.misses[0], want,
+                "synced {had}, real {real}, predicted {pred}"
+            );
+            assert_eq!(at.presence[0], u64::from(kind.is_none()));
+        }
     }
 }
