@@ -2,6 +2,9 @@
 //! ball has been gone, as eval's do) from 512 held-out starts of eval's play, counted by
 //! whether the start frame shows the ball, what the real ball did in the 8 steps (`-` it
 //! left, `+` it came), and whether the real and the generated frame at k = 8 show it.
+//! (`gats-train eval` reports the same kinds of miss at every k, pooled over its plays:
+//! `ball_lost`, `ball_kept`, `serve_early`, `serve_late` in `eval.csv`; this probe is the
+//! one to dump the rollouts.)
 //!
 //! `cargo run --release -p gats-server --example presence_probe -- MODEL_DIR`
 //! (`GATS_ROM` or `scripts/setup`'s ROM). With `DUMP=DIR` it writes each rollout where the real
