@@ -672,9 +672,9 @@ pub enum EventKind {
     Close,
 }
 
-/// One event of `gats/<ns>/srv/<server id>/env/<id>/events`: published by the server after each reset,
-/// step and resync of the session, and once when it closes, while anyone subscribes
-/// (nothing is built or sent otherwise).
+/// One event of `gats/<ns>/srv/<server id>/env/<id>/events`: published by the server
+/// after each reset, step and resync of the session, and once when it closes, while
+/// anyone subscribes (nothing is built or sent otherwise).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EnvEvent {
     /// The session.

@@ -592,6 +592,7 @@ pub fn fidelity(
     }
     let episodes: u64 = plays.iter().map(|(_, e)| e).sum::<u64>().max(1);
     let col = |f: fn(&AtK) -> f64| at_k.iter().map(f).collect::<Vec<f64>>();
+    let relative = |gap: f64| if scale > 0.0 { gap / scale } else { f64::NAN };
     Ok(Fidelity {
         ball_px: col(|a| median(&a.ball[0])),
         copy_ball_px: col(|a| median(&a.ball[1])),
@@ -616,16 +617,8 @@ pub fn fidelity(
         rp_mistakes_per_episode: mistakes[0] as f64 / episodes as f64,
         rp_mistakes_per_episode_generated: mistakes[1] as f64 / episodes as f64,
         rp_confusion: confusion,
-        q_gap: if scale > 0.0 {
-            gap[0] / scale
-        } else {
-            f64::NAN
-        },
-        q_prime_gap: if scale > 0.0 {
-            gap[1] / scale
-        } else {
-            f64::NAN
-        },
+        q_gap: relative(gap[0]),
+        q_prime_gap: relative(gap[1]),
         episodes,
         transitions,
         plays: plays.len(),
