@@ -29,6 +29,7 @@ def test_info_describes_the_model(server: Server, env_kwargs: dict[str, Any]) ->
     assert model["train_steps"] > 0
     assert model["ngf"] == 24
     assert model["max_plan_depth"] >= 2
+    assert model["leaves"] == "q"  # gats-serve's default; --leaves q-prime for the paper's Q'
     # The model's directory by name, not where it lies on the server's disk.
     assert model["path"] == MODEL.name and model["kind"] == "nets"
 

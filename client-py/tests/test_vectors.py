@@ -127,6 +127,7 @@ def test_info_reply_names_the_model_kind() -> None:
     info = protocol.decode(golden("info_reply_model"))
     assert info["model"]["kind"] == "emulator" and info["env_kinds"] == ["real", "dream", "paired"]
     assert info["model"]["precision"] == ""  # no nets: no arithmetic to name
+    assert info["model"]["leaves"] == ""  # no nets: its leaves are valued 0
 
 
 def test_keys_are_the_protocols() -> None:

@@ -238,6 +238,7 @@ mod tests {
                 ngf: 0,
                 max_plan_depth: 2,
                 precision: "f32".into(),
+                leaves: "q_prime".into(),
                 fidelity: None,
             }),
         }

@@ -216,7 +216,7 @@ pub struct InfoReply {
 /// What `info` says about the served model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelInfo {
-    /// What steps the dream: `"nets"` (the learned GDM + RP, Q′ at the leaves),
+    /// What steps the dream: `"nets"` (the learned GDM + RP, [`ModelInfo::leaves`] at the leaves),
     /// `"emulator"` (the real game: an exact dream) or `"copy"` (the last frame again).
     #[serde(default = "nets_kind")]
     pub kind: String,
@@ -246,6 +246,12 @@ pub struct ModelInfo {
     /// without nets. Servers before it were all f32.
     #[serde(default = "f32_name")]
     pub precision: String,
+    /// What a plan's leaves are valued by: `"q_prime"` (Q′, trained on generated frames:
+    /// the paper's, and every server's before this field) or `"q"` (Q, trained on real
+    /// frames), as `gats-serve --leaves` set it; `""` for kinds without nets (their
+    /// leaves are 0).
+    #[serde(default = "q_prime_name")]
+    pub leaves: String,
     /// Fidelity figures of `gats-train eval` (PSNR per step, RP mistakes, Q gap), if run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fidelity: Option<std::collections::BTreeMap<String, f64>>,
@@ -253,6 +259,10 @@ pub struct ModelInfo {
 
 fn nets_kind() -> String {
     "nets".into()
+}
+
+fn q_prime_name() -> String {
+    "q_prime".into()
 }
 
 fn f32_name() -> String {

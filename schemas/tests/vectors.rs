@@ -346,6 +346,7 @@ fn golden_vectors_match() {
                     ngf: 0,
                     max_plan_depth: 3,
                     precision: String::new(),
+                    leaves: String::new(),
                     fidelity: None,
                 }),
             },

@@ -78,6 +78,8 @@ impl Simulator for Extrapolate {
             max_plan_depth: 0,
             // No nets, no arithmetic to name.
             precision: String::new(),
+            // Its leaves are valued 0 (no value net).
+            leaves: String::new(),
             fidelity: None,
         }
     }

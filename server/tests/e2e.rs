@@ -302,6 +302,10 @@ fn rust_client_dreams_pairs_and_plans_on_the_shipped_model() {
         .clone()
         .expect("the shipped model is served");
     assert!(model.train_steps > 0 && model.max_plan_depth >= 2);
+    assert_eq!(
+        model.leaves, "q",
+        "leaves valued by Q unless --leaves q-prime"
+    );
 
     let opts = EnvOptions {
         horizon: Some(12),

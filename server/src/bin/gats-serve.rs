@@ -6,7 +6,7 @@
 
 use clap::Parser;
 use gats_server::env::Rom;
-use gats_server::nets::Precision;
+use gats_server::nets::{Leaf, Precision};
 use gats_server::plan::oracle::Emulator;
 use gats_server::serve::{self, Limits, Service, ZenohOptions};
 use gats_server::sim::{CopySim, EmulatorSim, NetSim, Simulator};
@@ -92,6 +92,13 @@ struct Args {
     /// where the CPU has AMX, else int8 where it has VNNI, else f32.
     #[arg(long, value_enum, default_value_t = Precision::Auto)]
     precision: Precision,
+    /// What a plan's leaves are valued by: q (Q, trained on real frames) or q-prime (Q′,
+    /// trained on the model's generated frames: the paper's choice). With the shipped
+    /// model, Q's depth-1 choices agree with the true game's in 49 % of the states of a
+    /// Q-greedy episode and Q′'s in 37 % (`gats-train plan-check`, server/README.md);
+    /// `info` reports it as `model.leaves`.
+    #[arg(long, value_enum, default_value_t = Leaf::Q)]
+    leaves: Leaf,
 }
 
 /// The shipped model: `models/pong` under the working directory, else in the source tree.
@@ -217,15 +224,17 @@ async fn main() -> anyhow::Result<()> {
                 return run(service, config, args.viewer).await;
             };
             let t = std::time::Instant::now();
-            let sim =
-                NetSim::load(&path).map_err(|e| anyhow::anyhow!("cannot load the model: {e}"))?;
+            let sim = NetSim::load(&path)
+                .map_err(|e| anyhow::anyhow!("cannot load the model: {e}"))?
+                .with_leaves(args.leaves);
             tracing::info!(
-                "model {} loaded in {:.1} s: trained {} steps, ngf {}, {} arithmetic",
+                "model {} loaded in {:.1} s: trained {} steps, ngf {}, {} arithmetic, {} at the leaves",
                 path.display(),
                 t.elapsed().as_secs_f64(),
                 sim.meta().step,
                 sim.meta().config.nets.ngf,
-                Precision::current().name()
+                Precision::current().name(),
+                args.leaves.name()
             );
             run(service.with_model(sim, depth)?, config, args.viewer).await
         }

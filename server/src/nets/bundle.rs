@@ -145,12 +145,22 @@ pub struct ServedMeta {
 }
 
 /// Which Q values the leaves of a plan take.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Leaf {
     /// Q, trained on real frames.
     Q,
     /// Q′, trained on generated frames (the paper's choice for leaves).
     QPrime,
+}
+
+impl Leaf {
+    /// The name `info` reports (`model.leaves`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Leaf::Q => "q",
+            Leaf::QPrime => "q_prime",
+        }
+    }
 }
 
 /// The served nets.

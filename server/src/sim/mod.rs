@@ -68,6 +68,7 @@ fn untrained(kind: &str) -> ModelInfo {
         ngf: 0,
         max_plan_depth: 0,
         precision: String::new(),
+        leaves: String::new(),
         fidelity: None,
     }
 }

@@ -131,7 +131,10 @@ pub struct NetSim {
     announced: Arc<Announced>,
     meta: ServedMeta,
     path: PathBuf,
-    digest: String,
+    /// The nets' digest ([`Nets::digest`]).
+    nets_digest: String,
+    /// What a plan's leaves take ([`NetSim::with_leaves`]).
+    leaves: Leaf,
 }
 
 impl NetSim {
@@ -158,8 +161,27 @@ impl NetSim {
             announced,
             meta,
             path: path.to_path_buf(),
-            digest,
+            nets_digest: digest,
+            leaves: Leaf::QPrime,
         })
+    }
+
+    /// The values a plan's leaves take: Q′ (the paper's, and the default) or Q.
+    pub fn with_leaves(mut self, leaves: Leaf) -> Self {
+        self.leaves = leaves;
+        self
+    }
+
+    /// What identifies how this model plans: the nets' digest, with Q′ at the leaves; a
+    /// digest of it and the leaves' name with Q (the same nets plan otherwise then).
+    fn digest(&self) -> String {
+        match self.leaves {
+            Leaf::QPrime => self.nets_digest.clone(),
+            other => format!(
+                "{:x}",
+                md5::compute(format!("{} leaves {}", self.nets_digest, other.name()))
+            ),
+        }
     }
 
     /// Loads a model directory or a training run ([`Nets::load`]) and starts its worker.
@@ -497,7 +519,7 @@ impl Simulator for NetSim {
                 .path
                 .file_name()
                 .map_or_else(|| "model".into(), |n| n.to_string_lossy().into_owned()),
-            digest: self.digest.clone(),
+            digest: self.digest(),
             gats_version: m.gats_version.clone(),
             train_steps: m.step,
             model_updates: m.model_updates,
@@ -506,6 +528,7 @@ impl Simulator for NetSim {
             ngf: m.config.nets.ngf as u32,
             max_plan_depth: 0,
             precision: crate::nets::Precision::current().name().into(),
+            leaves: self.leaves.name().into(),
             fidelity: m.fidelity.as_ref().map(flat_figures),
         }
     }
@@ -529,11 +552,12 @@ impl Simulator for NetSim {
         state.stack.clone()
     }
 
-    /// Q′, the paper's leaf values (trained on generated frames).
+    /// Q′ (the paper's leaf values, trained on generated frames) or Q, as
+    /// [`NetSim::with_leaves`] set.
     fn leaf_values(&self, states: &[NetState]) -> BlockResult<Vec<Vec<f32>>> {
         let mut out = Vec::with_capacity(states.len());
         for chunk in states.chunks(MAX_BATCH) {
-            out.extend(self.values(stacks(chunk), Leaf::QPrime)?);
+            out.extend(self.values(stacks(chunk), self.leaves)?);
         }
         Ok(out)
     }
@@ -765,6 +789,34 @@ mod tests {
         // Values go through the same worker.
         let v = handle.values(input(0).states, Leaf::QPrime).unwrap();
         assert_eq!((v.len(), v[0].len()), (1, 6));
+    }
+
+    /// A plan's leaves take Q′ by default and Q with `with_leaves(Leaf::Q)`, and `info`
+    /// names which; the same nets planning with other leaves have another digest (clients
+    /// balance plans only over servers that plan alike).
+    #[test]
+    fn the_leaves_take_the_chosen_net_and_info_names_it() {
+        let states = [
+            NetState::of_frames(input(0).states),
+            NetState::of_frames(input(1).states),
+        ];
+        let stacks: Vec<u8> = states.iter().flat_map(|s| s.stack.clone()).collect();
+        let paper = small_model();
+        let q_prime = paper.values(stacks.clone(), Leaf::QPrime).unwrap();
+        let q = paper.values(stacks, Leaf::Q).unwrap();
+        assert_ne!(q, q_prime, "the test needs Q and Q′ to differ");
+        assert_eq!(paper.leaf_values(&states).unwrap(), q_prime);
+        let (paper_info, paper_digest) = (paper.describe(), paper.describe().digest);
+        assert_eq!(paper_info.leaves, "q_prime");
+        let by_q = small_model().with_leaves(Leaf::Q);
+        assert_eq!(by_q.leaf_values(&states).unwrap(), q);
+        let info = by_q.describe();
+        assert_eq!(info.leaves, "q");
+        assert_ne!(info.digest, paper_digest);
+        assert_eq!(
+            small_model().with_leaves(Leaf::Q).describe().digest,
+            info.digest
+        );
     }
 
     /// Steps a batch request announced run as one model call even when they reach the
