@@ -221,7 +221,7 @@ def test_plan_answers_for_an_obs_and_for_an_env(env_kwargs: dict[str, Any]) -> N
     # Each of the 20 simulations expands one node's six children in one model call.
     assert u["planner"] == "uct" and len(u["values"]) == 6
     assert 0 < u["model_calls"] <= 20 and u["leaves"] <= 1 + 6 * 20
-    # H = 0 is plain DQN: the values are Q' of the root.
+    # H = 0 is plain DQN: the values are the leaf net's (Q by default) of the root.
     q0 = conn.plan(obs, depth=0)["values"]
     assert conn.plan(obs, depth=0)["values"] == q0
     env.close()

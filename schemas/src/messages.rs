@@ -222,8 +222,9 @@ pub struct ModelInfo {
     pub kind: String,
     /// Where it was loaded from.
     pub path: String,
-    /// What identifies the model's nets (hex): servers with the same digest plan alike,
-    /// and clients balance plans over them only.
+    /// What identifies how the model plans (hex: its nets' digest, and its `leaves` where
+    /// they are Q): servers with the same digest plan alike, and clients balance plans
+    /// over them only.
     #[serde(default)]
     pub digest: String,
     /// gats version that trained it.
@@ -247,9 +248,10 @@ pub struct ModelInfo {
     #[serde(default = "f32_name")]
     pub precision: String,
     /// What a plan's leaves are valued by: `"q_prime"` (Q′, trained on generated frames:
-    /// the paper's, and every server's before this field) or `"q"` (Q, trained on real
-    /// frames), as `gats-serve --leaves` set it; `""` for kinds without nets (their
-    /// leaves are 0).
+    /// the paper's, and every `"nets"` server's before this field) or `"q"` (Q, trained
+    /// on real frames), as `gats-serve --leaves` set it; `""` for kinds without nets
+    /// (their leaves are 0; a server before the field left it out for them too, and it
+    /// reads as `"q_prime"` there).
     #[serde(default = "q_prime_name")]
     pub leaves: String,
     /// Fidelity figures of `gats-train eval` (PSNR per step, RP mistakes, Q gap), if run.

@@ -388,7 +388,46 @@ fn wrong_types_are_refused_with_the_type_named() {
     assert!(decode::<StepRequest>(b"\xc1garbage").is_err());
 }
 
+/// An old server's `ModelInfo` (before `digest`, `precision` and `leaves`) reads as such a
+/// server served: Q′ at the leaves, f32 arithmetic; and a newer one's extra field is
+/// ignored by this one's reader.
+#[test]
+fn an_old_servers_model_info_reads_with_its_defaults() {
+    let old = rmp_serde::to_vec_named(&serde_json_like::OldModelInfo {
+        kind: "nets",
+        path: "pong",
+        gats_version: "0.0.9",
+        train_steps: 10,
+        model_updates: 2,
+        wall_s: 1.5,
+        train_depth: 0,
+        ngf: 24,
+        max_plan_depth: 3,
+        from_the_future: 7,
+    })
+    .unwrap();
+    let m: ModelInfo = decode(&old).unwrap();
+    assert_eq!(
+        (m.leaves.as_str(), m.precision.as_str(), m.digest.as_str()),
+        ("q_prime", "f32", "")
+    );
+    assert_eq!((m.ngf, m.max_plan_depth), (24, 3));
+}
+
 mod serde_json_like {
+    #[derive(serde::Serialize)]
+    pub struct OldModelInfo {
+        pub kind: &'static str,
+        pub path: &'static str,
+        pub gats_version: &'static str,
+        pub train_steps: u64,
+        pub model_updates: u64,
+        pub wall_s: f64,
+        pub train_depth: u32,
+        pub ngf: u32,
+        pub max_plan_depth: u32,
+        pub from_the_future: u8,
+    }
     #[derive(serde::Serialize)]
     pub struct Typo {
         pub kind: &'static str,

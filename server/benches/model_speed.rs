@@ -1,7 +1,8 @@
 //! The shipped model's own speed in process, the work `bench/dream.py` times through the
 //! server: a dream step at batch 1, dream frames/s at batch 8, 16 and 32 (GDM + RP on
 //! real Pong states, noise drawn as the server draws it), and the full-tree plan over
-//! Pong's distinct actions at depth 1, 2 and 3 with Q′ leaves (the server's default);
+//! Pong's distinct actions at depth 1, 2 and 3 with Q′ leaves (as fast as Q's: one Q
+//! net per leaf either way);
 //! then the GDM's decoder for a tree level of 1, 3 and 9 states with 3 children each,
 //! the plain decoder on the repeated encodings against the children's decoder
 //! (`Gdm::decode_children`: skip and action shares once per state and per action),

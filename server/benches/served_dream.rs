@@ -64,6 +64,7 @@ fn main() -> anyhow::Result<()> {
         // kept in the op would start every episode from the same state).
         for op in ops.iter_mut() {
             op.seed = None;
+            op.reset = false;
         }
         let mut served_step = |rng: &mut Pcg64| -> anyhow::Result<()> {
             for op in ops.iter_mut() {

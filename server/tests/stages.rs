@@ -458,6 +458,28 @@ fn stages_chain_from_an_export() {
         l1 > 0.0 && l2 > 0.0,
         "losses against the true frames: {l1} {l2}"
     );
+    // --gdm-best-of: the row reports the chosen planes' loss over the first draw's (at most
+    // 1: the first draw is among the candidates); a single draw reports none.
+    let best_of = |dir: &Path| -> f64 {
+        let t = gats_server::learn::metrics::Table::read(&dir.join("metrics.csv")).unwrap();
+        t.series("best_of")[0].1
+    };
+    assert!(best_of(&m6).is_nan(), "K = 1 has no ratio");
+    let m7 = tmp("model7");
+    let cfg = Config {
+        gdm_best_of: 3,
+        ..tiny()
+    };
+    ModelStage::new(cfg, inputs(1), &m7)
+        .unwrap()
+        .run(1, 1, true)
+        .unwrap();
+    let ratio = best_of(&m7);
+    assert!(
+        ratio > 0.0 && ratio <= 1.0,
+        "best of 3 over the first: {ratio}"
+    );
+    let _ = std::fs::remove_dir_all(m7);
     let resumed = ModelStage::resume(&m5, None).unwrap();
     assert_eq!(resumed.cfg.gdm_teacher.as_deref(), Some(exported.as_path()));
     assert!(resumed.agent.teacher.is_some());

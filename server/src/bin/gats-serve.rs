@@ -96,7 +96,8 @@ struct Args {
     /// trained on the model's generated frames: the paper's choice). With the shipped
     /// model, Q's depth-1 choices agree with the true game's in 49 % of the states of a
     /// Q-greedy episode and Q′'s in 37 % (`gats-train plan-check`, server/README.md);
-    /// `info` reports it as `model.leaves`.
+    /// `info` reports it as `model.leaves`. (`--model emulator` and `copy` value their
+    /// leaves 0 whatever this says.)
     #[arg(long, value_enum, default_value_t = Leaf::Q)]
     leaves: Leaf,
 }

@@ -133,7 +133,7 @@ enum Cmd {
         /// Planning depth H (0: greedy on the value net).
         #[arg(long, default_value_t = 0)]
         depth: usize,
-        /// Value the leaves with Q′ (as gats-serve's plan queries do) instead of Q.
+        /// Value the leaves with Q′ (as `gats-serve --leaves q-prime` does) instead of Q.
         #[arg(long)]
         q_prime: bool,
         /// Plan in the learned model or in the true game (the emulator: the bound on

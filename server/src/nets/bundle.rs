@@ -375,7 +375,8 @@ impl Nets {
     }
 
     /// What identifies these nets: the MD5 (hex) of every variable's name, shape and f32
-    /// values, net by net and name by name. Two servers with equal digests plan alike.
+    /// values, net by net and name by name (what a server's `model.digest` is made from:
+    /// `NetSim` folds in the leaves where they are Q).
     pub fn digest(&self) -> String {
         let mut ctx = md5::Context::new();
         for (net, vars) in self.vars.named() {

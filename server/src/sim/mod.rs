@@ -2,7 +2,7 @@
 //! from the real game and show its frames. Three are built in, and a user's own model
 //! is served by implementing [`Simulator`] (see `server/examples/own_model.rs`):
 //!
-//! - [`nets::NetSim`]: the learned GDM + RP (Q′ at the leaves), run by one worker
+//! - [`nets::NetSim`]: the learned GDM + RP (Q or Q′ at the leaves), run by one worker
 //!   thread that micro-batches every request in flight;
 //! - [`EmulatorSim`]: the real game (an exact dream; plans are the oracle's);
 //! - [`CopySim`]: the last frame again (the baseline of every fidelity figure).

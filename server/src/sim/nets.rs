@@ -162,18 +162,20 @@ impl NetSim {
             meta,
             path: path.to_path_buf(),
             nets_digest: digest,
-            leaves: Leaf::QPrime,
+            leaves: Leaf::Q,
         })
     }
 
-    /// The values a plan's leaves take: Q′ (the paper's, and the default) or Q.
+    /// The values a plan's leaves take: Q (the default, as `gats-serve`'s) or Q′ (the
+    /// paper's; server/README.md has why Q is the default).
     pub fn with_leaves(mut self, leaves: Leaf) -> Self {
         self.leaves = leaves;
         self
     }
 
-    /// What identifies how this model plans: the nets' digest, with Q′ at the leaves; a
-    /// digest of it and the leaves' name with Q (the same nets plan otherwise then).
+    /// What identifies how this model plans: the nets' digest, with Q′ at the leaves (as
+    /// every server's before the choice); a digest of it and the leaves' name with Q (the
+    /// same nets plan otherwise then).
     fn digest(&self) -> String {
         match self.leaves {
             Leaf::QPrime => self.nets_digest.clone(),
@@ -552,7 +554,7 @@ impl Simulator for NetSim {
         state.stack.clone()
     }
 
-    /// Q′ (the paper's leaf values, trained on generated frames) or Q, as
+    /// Q (the default) or Q′ (the paper's leaf values, trained on generated frames), as
     /// [`NetSim::with_leaves`] set.
     fn leaf_values(&self, states: &[NetState]) -> BlockResult<Vec<Vec<f32>>> {
         let mut out = Vec::with_capacity(states.len());
@@ -791,9 +793,9 @@ mod tests {
         assert_eq!((v.len(), v[0].len()), (1, 6));
     }
 
-    /// A plan's leaves take Q′ by default and Q with `with_leaves(Leaf::Q)`, and `info`
-    /// names which; the same nets planning with other leaves have another digest (clients
-    /// balance plans only over servers that plan alike).
+    /// A plan's leaves take Q by default and Q′ with `with_leaves(Leaf::QPrime)`, and
+    /// `info` names which; the same nets planning with other leaves have another digest
+    /// (clients balance plans only over servers that plan alike).
     #[test]
     fn the_leaves_take_the_chosen_net_and_info_names_it() {
         let states = [
@@ -801,22 +803,23 @@ mod tests {
             NetState::of_frames(input(1).states),
         ];
         let stacks: Vec<u8> = states.iter().flat_map(|s| s.stack.clone()).collect();
-        let paper = small_model();
-        let q_prime = paper.values(stacks.clone(), Leaf::QPrime).unwrap();
-        let q = paper.values(stacks, Leaf::Q).unwrap();
+        let default = small_model();
+        let q_prime = default.values(stacks.clone(), Leaf::QPrime).unwrap();
+        let q = default.values(stacks, Leaf::Q).unwrap();
         assert_ne!(q, q_prime, "the test needs Q and Q′ to differ");
-        assert_eq!(paper.leaf_values(&states).unwrap(), q_prime);
-        let (paper_info, paper_digest) = (paper.describe(), paper.describe().digest);
-        assert_eq!(paper_info.leaves, "q_prime");
-        let by_q = small_model().with_leaves(Leaf::Q);
-        assert_eq!(by_q.leaf_values(&states).unwrap(), q);
-        let info = by_q.describe();
+        assert_eq!(default.leaf_values(&states).unwrap(), q);
+        let info = default.describe();
         assert_eq!(info.leaves, "q");
-        assert_ne!(info.digest, paper_digest);
+        let paper = small_model().with_leaves(Leaf::QPrime);
+        assert_eq!(paper.leaf_values(&states).unwrap(), q_prime);
+        let paper_info = paper.describe();
+        assert_eq!(paper_info.leaves, "q_prime");
+        assert_ne!(info.digest, paper_info.digest);
         assert_eq!(
-            small_model().with_leaves(Leaf::Q).describe().digest,
-            info.digest
+            paper_info.digest, paper.nets_digest,
+            "Q′ leaves: the nets' own digest"
         );
+        assert_eq!(small_model().describe().digest, info.digest);
     }
 
     /// Steps a batch request announced run as one model call even when they reach the
