@@ -11,6 +11,7 @@
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use gats_server::env::Rom;
+use gats_server::learn::metrics::EvalRow;
 use gats_server::learn::train::{env_options, Trainer};
 use gats_server::learn::RunCheckpoint;
 use gats_server::learn::{eval, plot, stages, Config};
@@ -330,36 +331,31 @@ fn evaluate(rom: &Rom, a: EvalArgs) -> anyhow::Result<()> {
     let f = eval::fidelity(agent, &plays, a.horizon, a.samples, a.seed)?;
     let held_out = &plays[0].0;
     let (dir, run) = model_dirs(model);
-    let mut csv = String::from(
-        "k,ball_px,copy_ball_px,ball_presence,copy_ball_presence,player_px,copy_player_px,\
-         opponent_px,copy_opponent_px,changed_l1,copy_changed_l1,psnr_db,copy_psnr_db,l1,\
-         ball_lost,ball_kept,copy_ball_kept,serve_early,serve_late,copy_serve_late\n",
-    );
+    let mut csv = format!("{}\n", EvalRow::header());
     for k in 0..a.horizon {
-        csv.push_str(&format!(
-            "{},{:.3},{:.3},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},\
-             {:.4},{:.4},{:.4},{:.4},{:.4},{:.4}\n",
-            k + 1,
-            f.ball_px[k],
-            f.copy_ball_px[k],
-            f.ball_presence[k],
-            f.copy_ball_presence[k],
-            f.player_px[k],
-            f.copy_player_px[k],
-            f.opponent_px[k],
-            f.copy_opponent_px[k],
-            f.changed_l1[k],
-            f.copy_changed_l1[k],
-            f.psnr[k],
-            f.copy_psnr[k],
-            f.l1[k],
-            f.ball_lost[k],
-            f.ball_kept[k],
-            f.copy_ball_kept[k],
-            f.serve_early[k],
-            f.serve_late[k],
-            f.copy_serve_late[k],
-        ));
+        let row = EvalRow {
+            k: (k + 1) as f64,
+            ball_px: f.ball_px[k],
+            copy_ball_px: f.copy_ball_px[k],
+            ball_presence: f.ball_presence[k],
+            copy_ball_presence: f.copy_ball_presence[k],
+            player_px: f.player_px[k],
+            copy_player_px: f.copy_player_px[k],
+            opponent_px: f.opponent_px[k],
+            copy_opponent_px: f.copy_opponent_px[k],
+            changed_l1: f.changed_l1[k],
+            copy_changed_l1: f.copy_changed_l1[k],
+            psnr_db: f.psnr[k],
+            copy_psnr_db: f.copy_psnr[k],
+            l1: f.l1[k],
+            ball_lost: f.ball_lost[k],
+            ball_kept: f.ball_kept[k],
+            copy_ball_kept: f.copy_ball_kept[k],
+            serve_early: f.serve_early[k],
+            serve_late: f.serve_late[k],
+            copy_serve_late: f.copy_serve_late[k],
+        };
+        csv.push_str(&format!("{}\n", row.csv()));
     }
     std::fs::write(run.join("eval.csv"), csv)?;
     let by_k = |v: &[f64]| -> Vec<(f64, f64)> {

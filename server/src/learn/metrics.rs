@@ -87,6 +87,34 @@ metrics_row! {
     }
 }
 
+metrics_row! {
+    /// A row of `gats-train eval`'s `eval.csv`: rollout step k after a sync, each figure
+    /// of [`super::eval::Fidelity`] at that k (`copy_*`: copying the synced frame).
+    EvalRow {
+        /// Rollout step after the sync, from 1.
+        k: "{}",
+        ball_px: "{:.3}",
+        copy_ball_px: "{:.3}",
+        ball_presence: "{:.4}",
+        copy_ball_presence: "{:.4}",
+        player_px: "{:.3}",
+        copy_player_px: "{:.3}",
+        opponent_px: "{:.3}",
+        copy_opponent_px: "{:.3}",
+        changed_l1: "{:.3}",
+        copy_changed_l1: "{:.3}",
+        psnr_db: "{:.3}",
+        copy_psnr_db: "{:.3}",
+        l1: "{:.4}",
+        ball_lost: "{:.4}",
+        ball_kept: "{:.4}",
+        copy_ball_kept: "{:.4}",
+        serve_early: "{:.4}",
+        serve_late: "{:.4}",
+        copy_serve_late: "{:.4}",
+    }
+}
+
 /// A metrics CSV read back, columns by name.
 pub struct Table {
     header: Vec<String>,
