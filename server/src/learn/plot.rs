@@ -77,16 +77,21 @@ fn ticks(lo: f64, hi: f64) -> Vec<f64> {
     (first..=last).map(|k| k as f64 * step).collect()
 }
 
-fn label(v: f64) -> String {
-    let a = v.abs();
-    if a >= 1e5 {
-        format!("{:.0}k", v / 1e3)
-    } else if a >= 100.0 || v == v.trunc() {
-        format!("{v:.0}")
-    } else if a >= 1.0 {
-        format!("{v:.1}")
-    } else {
-        format!("{v:.2}")
+/// A tick's label: as many decimals as its axis's tick spacing `step` needs, so that
+/// ticks 0.001 apart read 0.912, 0.913, … rather than 0.91 twice.
+fn label(v: f64, step: f64) -> String {
+    if v.abs() >= 1e5 {
+        return format!("{:.0}k", v / 1e3);
+    }
+    let decimals = (-step.log10().floor()).clamp(0.0, 6.0) as usize;
+    format!("{v:.decimals$}")
+}
+
+/// [`ticks`]' spacing (0 for fewer than two ticks).
+fn spacing(t: &[f64]) -> f64 {
+    match t {
+        [a, b, ..] => b - a,
+        _ => 0.0,
     }
 }
 
@@ -156,20 +161,22 @@ fn draw_panel(img: &mut RgbImage, top: u32, p: &Panel) {
     };
     let px = |x: f64| x_min + (x - x0) / (x1 - x0) * (x_max - x_min);
     let py = |y: f64| y_max - (y - y0) / (y1 - y0) * (y_max - y_min);
-    for t in ticks(y0, y1) {
+    let ys = ticks(y0, y1);
+    for &t in &ys {
         let y = py(t) as i64;
         for x in x_min as i64..x_max as i64 {
             put(img, x, y, GRID);
         }
-        let s = label(t);
+        let s = label(t, spacing(&ys));
         text(img, x_min as i64 - 6 - text_width(&s), y - 4, &s, INK);
     }
-    for t in ticks(x0, x1) {
+    let xs = ticks(x0, x1);
+    for &t in &xs {
         let x = px(t) as i64;
         for y in y_min as i64..y_max as i64 {
             put(img, x, y, GRID);
         }
-        let s = label(t);
+        let s = label(t, spacing(&xs));
         text(img, x - text_width(&s) / 2, y_max as i64 + 8, &s, INK);
     }
     for x in x_min as i64..=x_max as i64 {
@@ -309,6 +316,27 @@ mod tests {
             t.iter().all(|v| (0.31 - 1e-9..=0.38 + 1e-9).contains(v)),
             "{t:?}"
         );
+    }
+
+    /// Tick labels are as fine as their spacing: no two ticks of an axis read the same.
+    #[test]
+    fn tick_labels_tell_their_ticks_apart() {
+        for (lo, hi) in [
+            (0.905, 0.925),
+            (0.0301, 0.0312),
+            (0.0, 10.0),
+            (1.0, 400.0),
+            (0.9992, 1.0),
+        ] {
+            let t = ticks(lo, hi);
+            let labels: Vec<String> = t.iter().map(|&v| label(v, spacing(&t))).collect();
+            let mut unique = labels.clone();
+            unique.dedup();
+            assert_eq!(unique.len(), labels.len(), "{lo}..{hi}: {labels:?}");
+        }
+        assert_eq!(label(2.0, 2.0), "2");
+        assert_eq!(label(0.912, 0.002), "0.912");
+        assert_eq!(label(250_000.0, 50_000.0), "250k");
     }
 
     #[test]
